@@ -261,12 +261,12 @@ void bind_filter(py::module_& m) {
       });
 
   py::class_<FilterCounters>(m, "FilterCounters", "How often the square-root form was repaired.")
-      .def_readonly("downdate_recoveries", &FilterCounters::downdate_recoveries)
+      .def_readonly("posterior_repairs", &FilterCounters::posterior_repairs)
       .def_readonly("predict_recoveries", &FilterCounters::predict_recoveries)
       .def_readonly("numerical_resets", &FilterCounters::numerical_resets)
       .def("__repr__", [](const FilterCounters& c) {
         std::ostringstream os;
-        os << "FilterCounters(downdate_recoveries=" << c.downdate_recoveries
+        os << "FilterCounters(posterior_repairs=" << c.posterior_repairs
            << ", predict_recoveries=" << c.predict_recoveries
            << ", numerical_resets=" << c.numerical_resets << ")";
         return os.str();

@@ -29,10 +29,42 @@ Vec5 residual(const Vec5& a, const Vec5& b) {
   return d;
 }
 
+// Lower-triangular L (diag >= 0) with L L^T = rows^T rows: Householder QR written out for a
+// fixed row count (Eigen's HouseholderQR works on dynamic blocks, which dominate at this size);
+// Golub & Van Loan, Matrix Computations, alg. 5.1.1 and 5.2.1. Non-finite input falls back to
+// Eigen's implementation.
 template <int Rows>
 Mat5 lower_from_qr_fixed(const Eigen::Matrix<double, Rows, 5>& rows) {
-  Eigen::HouseholderQR<Eigen::Matrix<double, Rows, 5>> qr(rows);
-  Mat5 r = qr.matrixQR().template topRows<5>().template triangularView<Eigen::Upper>();
+  Eigen::Matrix<double, Rows, 5> a = rows;
+  for (int k = 0; k < kN; ++k) {
+    double sigma = 0.0;
+    for (int i = k + 1; i < Rows; ++i) sigma += a(i, k) * a(i, k);
+    const double x0 = a(k, k);
+    if (sigma == 0.0) continue;  // column already reduced (its sign is fixed below)
+    const double norm = std::sqrt(x0 * x0 + sigma);
+    if (!std::isfinite(norm)) {
+      Eigen::HouseholderQR<Eigen::Matrix<double, Rows, 5>> qr(rows);
+      Mat5 r = qr.matrixQR().template topRows<5>().template triangularView<Eigen::Upper>();
+      for (int j = 0; j < kN; ++j) {
+        if (r(j, j) < 0.0) r.row(j) = -r.row(j);
+      }
+      return r.transpose();
+    }
+    // H = I - tau v v^T with v = [1, x_1 / (x0 - beta), ...] maps x to beta e_1.
+    const double beta = x0 > 0.0 ? -norm : norm;
+    const double tau = (beta - x0) / beta;
+    const double inv = 1.0 / (x0 - beta);
+    for (int i = k + 1; i < Rows; ++i) a(i, k) *= inv;
+    for (int j = k + 1; j < kN; ++j) {
+      double t = a(k, j);
+      for (int i = k + 1; i < Rows; ++i) t += a(i, k) * a(i, j);
+      t *= tau;
+      a(k, j) -= t;
+      for (int i = k + 1; i < Rows; ++i) a(i, j) -= t * a(i, k);
+    }
+    a(k, k) = beta;
+  }
+  Mat5 r = a.template topRows<5>().template triangularView<Eigen::Upper>();
   for (int k = 0; k < kN; ++k) {
     if (r(k, k) < 0.0) r.row(k) = -r.row(k);
   }
@@ -101,7 +133,7 @@ Mat5 factor_psd(const Mat5& p) {
 }  // namespace detail
 
 FilterCounters& FilterCounters::operator+=(const FilterCounters& o) {
-  downdate_recoveries += o.downdate_recoveries;
+  posterior_repairs += o.posterior_repairs;
   predict_recoveries += o.predict_recoveries;
   numerical_resets += o.numerical_resets;
   return *this;
@@ -280,46 +312,75 @@ UpdateInfo SquareRootUkf::innovation(const Vec2& z, const Mat2& R) const {
   return info;
 }
 
+namespace {
+
+// Plane rotation of columns a and b of m that zeroes m(row, b) and leaves m(row, a) >= 0.
+template <class M>
+void givens_cols(M& m, int row, int a, int b) {
+  const double p = m(row, a), q = m(row, b);
+  if (q == 0.0 && p >= 0.0) return;
+  double r = std::sqrt(p * p + q * q);
+  if (!(r > 1e-150 && r < 1e150)) r = std::hypot(p, q);  // no over/underflow of the squares
+  const double c = p / r, s = q / r;
+  for (int i = 0; i < M::RowsAtCompileTime; ++i) {
+    const double u = m(i, a), v = m(i, b);
+    m(i, a) = c * u + s * v;
+    m(i, b) = c * v - s * u;
+  }
+  m(row, b) = 0.0;
+}
+
+}  // namespace
+
 UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
-  UpdateInfo info = innovation(z, R);
-  Mat2 lz;
-  if (!chol2(info.innovation_cov, lz)) {
+  check_noise(R);
+  KSE_CHECK(z.allFinite(), "z: must be finite");
+  UpdateInfo info;
+  const Mat2 s00 = s_.topLeftCorner<2, 2>();
+  info.innovation = z - x_.head<2>();
+  info.innovation_cov = s00 * s00.transpose() + R;
+  Mat2 lr;
+  if (!chol2(R, lr)) {
+    info.nis = std::numeric_limits<double>::infinity();
+    info.log_likelihood = -std::numeric_limits<double>::infinity();
     ++counters_.numerical_resets;
     return info;
   }
-  const Mat2 s00 = s_.topLeftCorner<2, 2>();
-  const Eigen::Matrix<double, 5, 2> pxz = s_.leftCols<2>() * s00.transpose();  // P H^T
-  // K = Pxz Sz^-1 with Sz = Lz Lz^T; U = K Lz = Pxz Lz^-T; P+ = P - U U^T.
-  const Eigen::Matrix<double, 5, 2> u =
-      lz.triangularView<Eigen::Lower>().solve(pxz.transpose()).transpose();
-  const Eigen::Matrix<double, 5, 2> k =
-      lz.transpose().triangularView<Eigen::Upper>().solve(u.transpose()).transpose();
-  Vec5 x_new = x_ + k * info.innovation;
+  // Array form with H = [I 0]: the LQ factorisation of the pre-array
+  //   [[Lr, H S], [0, S]] = [[Lz, 0], [Kbar, S+]] Q
+  // (Lz Lz^T = H P H^T + R, Kbar = P H^T Lz^-T, S+ S+^T = P - Kbar Kbar^T). H S = [S00 0] for
+  // lower-triangular S, so only four columns take part: those of Lr and the first two of S. The
+  // other three columns of S are [0; S11] and are untouched, i.e. the posterior keeps the
+  // conditional factor of (theta, v, theta_dot) given (x, y). Four plane rotations of 7-vectors
+  // replace two rank-one downdates and cannot lose positivity (no subtraction of squares).
+  Eigen::Matrix<double, 7, 4> m = Eigen::Matrix<double, 7, 4>::Zero();
+  m.block<2, 2>(0, 0) = lr;
+  m.block<2, 2>(0, 2) = s00;
+  m.block<5, 2>(2, 2) = s_.leftCols<2>();
+  givens_cols(m, 0, 0, 2);  // row 0 -> [Lz00 0 0 0]
+  givens_cols(m, 1, 1, 2);  // row 1 -> [Lz10 Lz11 0 0]
+  givens_cols(m, 1, 1, 3);
+  givens_cols(m, 2, 2, 3);  // first state row of the posterior factor -> [t00 0]
+  const double l00 = m(0, 0), l10 = m(1, 0), l11 = m(1, 1);
+  // Whitened innovation w = Lz^-1 nu: NIS = |w|^2 and x+ = x + K nu = x + Kbar w.
+  const Vec2 w(info.innovation(0) / l00,
+               (info.innovation(1) - l10 * info.innovation(0) / l00) / l11);
+  info.nis = w.squaredNorm();
+  info.log_likelihood = -kLog2Pi - std::log(l00 * l11) - 0.5 * info.nis;
+  Vec5 x_new = x_ + m.block<5, 2>(2, 0) * w;
   x_new(2) = wrap_angle(x_new(2));
   Mat5 s_new = s_;
-  bool ok = detail::chol_rank1(s_new, u.col(0), -1.0) && detail::chol_rank1(s_new, u.col(1), -1.0);
-  if (!ok) {
-    // Recovery: the array form. LQ of [[Lr, H S], [0, S]] = [[Lz, 0], [Kbar, S+]] by a QR of
-    // the transpose; S+ is the posterior factor, SPD by construction (counted).
-    ++counters_.downdate_recoveries;
-    Mat2 lr;
-    chol2(R, lr);
-    Eigen::Matrix<double, 7, 7> pre = Eigen::Matrix<double, 7, 7>::Zero();
-    pre.topLeftCorner<2, 2>() = lr;
-    pre.block<2, 2>(0, 2) = s00;
-    pre.bottomRightCorner<5, 5>() = s_;
-    Eigen::HouseholderQR<Eigen::Matrix<double, 7, 7>> qr(pre.transpose());
-    Eigen::Matrix<double, 7, 7> r = qr.matrixQR().triangularView<Eigen::Upper>();
-    Mat5 post = r.bottomRightCorner<5, 5>().transpose();
-    for (int c = 0; c < kN; ++c) {
-      if (post(c, c) < 0.0) post.col(c) = -post.col(c);
-    }
-    // A zero pivot (an exactly singular posterior) is lifted to keep the factor SPD.
-    const double floor = std::max(post.cwiseAbs().maxCoeff(), 1e-300) * 1e-15;
-    for (int c = 0; c < kN; ++c) post(c, c) = std::max(post(c, c), floor);
-    s_new = post;
+  s_new.leftCols<2>() = m.block<5, 2>(2, 2);
+  if (s_new(1, 1) < 0.0) s_new.col(1) = -s_new.col(1);
+  // A zero pivot (an exactly singular posterior, e.g. a prior with no spread in x) is lifted to
+  // keep the factor SPD (counted).
+  const double floor = std::max(s_new.cwiseAbs().maxCoeff(), 1e-300) * 1e-15;
+  if (s_new(0, 0) < floor || s_new(1, 1) < floor) {
+    ++counters_.posterior_repairs;
+    s_new(0, 0) = std::max(s_new(0, 0), floor);
+    s_new(1, 1) = std::max(s_new(1, 1), floor);
   }
-  if (!all_finite(x_new, s_new)) {
+  if (!(l00 > 0.0 && l11 > 0.0) || !all_finite(x_new, s_new) || !std::isfinite(info.nis)) {
     ++counters_.numerical_resets;
     return info;
   }
@@ -339,7 +400,7 @@ void check_gsf_options(const GsfOptions& o) {
 }
 
 void add_delta(FilterCounters& acc, const FilterCounters& after, const FilterCounters& before) {
-  acc.downdate_recoveries += after.downdate_recoveries - before.downdate_recoveries;
+  acc.posterior_repairs += after.posterior_repairs - before.posterior_repairs;
   acc.predict_recoveries += after.predict_recoveries - before.predict_recoveries;
   acc.numerical_resets += after.numerical_resets - before.numerical_resets;
 }
@@ -350,23 +411,6 @@ double log_det_factor(const Mat5& s) {
   const double prod = s.diagonal().prod();
   if (prod > 1e-280 && prod < 1e280) return 2.0 * std::log(prod);
   return 2.0 * s.diagonal().array().log().sum();
-}
-
-// log det of a symmetric positive definite 5x5 by symmetric elimination (the product of the
-// LDL^T pivots; no square roots); NaN when a pivot is not positive.
-double log_det_spd(Mat5 a) {
-  double prod = 1.0;
-  for (int k = 0; k < kN; ++k) {
-    const double piv = a(k, k);
-    if (!(piv > 0.0)) return std::numeric_limits<double>::quiet_NaN();
-    prod *= piv;
-    for (int j = k + 1; j < kN; ++j) {
-      const double f = a(j, k) / piv;
-      for (int i = j; i < kN; ++i) a(i, j) -= f * a(i, k);
-    }
-  }
-  if (prod > 1e-280 && prod < 1e280) return std::log(prod);
-  return std::numeric_limits<double>::quiet_NaN();
 }
 
 }  // namespace
@@ -425,11 +469,13 @@ double GaussianSumFilter::update_impl(const Vec2& z, const std::vector<double>& 
   KSE_CHECK(z.allFinite(), "z: must be finite");
   scratch_.clear();
   logw_.clear();
+  parent_.clear();
   std::vector<double>& logw = logw_;
   const int kn = static_cast<int>(weights.size());
   log_noise_w_.resize(kn);
   for (int k = 0; k < kn; ++k) log_noise_w_[k] = weights[k] > 0.0 ? std::log(weights[k]) : 0.0;
-  for (const auto& c : bank_) {
+  for (int ci = 0; ci < static_cast<int>(bank_.size()); ++ci) {
+    const GsfComponent& c = bank_[ci];
     const double log_wc = std::log(c.weight);
     for (int k = 0; k < kn; ++k) {
       const double wk = weights[k];
@@ -441,6 +487,7 @@ double GaussianSumFilter::update_impl(const Vec2& z, const std::vector<double>& 
       const double lw = log_wc + log_noise_w_[k] + info.log_likelihood;
       if (!std::isfinite(lw)) continue;
       logw.push_back(lw);
+      parent_.push_back(ci);
       scratch_.push_back(std::move(cand));
     }
   }
@@ -458,6 +505,29 @@ double GaussianSumFilter::update_impl(const Vec2& z, const std::vector<double>& 
   return log_total;
 }
 
+namespace {
+
+// log det of a (symmetric positive definite) 5x5 given by its lower triangle, by symmetric
+// elimination (the product of the LDL^T pivots: no square roots); NaN when a pivot is not
+// positive or the product leaves the safe range.
+double log_det_spd_lower(double a[kN][kN]) {
+  double prod = 1.0;
+  for (int k = 0; k < kN; ++k) {
+    const double piv = a[k][k];
+    if (!(piv > 0.0)) return std::numeric_limits<double>::quiet_NaN();
+    prod *= piv;
+    const double inv = 1.0 / piv;
+    for (int j = k + 1; j < kN; ++j) {
+      const double f = a[j][k] * inv;
+      for (int i = j; i < kN; ++i) a[i][j] -= f * a[i][k];
+    }
+  }
+  if (prod > 1e-280 && prod < 1e280) return std::log(prod);
+  return std::numeric_limits<double>::quiet_NaN();
+}
+
+}  // namespace
+
 void GaussianSumFilter::reduce() {
   // 1. Prune: drop normalised weights below prune_weight (the heaviest always survives).
   const auto heaviest = std::max_element(
@@ -467,109 +537,198 @@ void GaussianSumFilter::reduce() {
   size_t kept = 0;
   for (size_t i = 0; i < bank_.size(); ++i) {
     if (bank_[i].weight >= options_.prune_weight || bank_[i].weight == wmax) {
-      if (kept != i) bank_[kept] = std::move(bank_[i]);
+      if (kept != i) {
+        bank_[kept] = std::move(bank_[i]);
+        parent_[kept] = parent_[i];
+      }
       ++kept;
     } else {
       ++prunes_;
     }
   }
   bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(kept), bank_.end());
-  // 2. Merge: cost B(i,j) by Runnalls (2007) 0.5 [(wi + wj) log det P_ij - wi log det P_i
-  //    - wj log det P_j], P_ij the moment-matched covariance of the pair, or by Salmond; merge
-  //    the cheapest pair until the cap holds.
   const int cap = options_.max_components;
-  if (static_cast<int>(bank_.size()) > cap) {
-    const int n = static_cast<int>(bank_.size());
-    std::vector<Mat5> p(n);
-    std::vector<double> ld(n);
-    for (int i = 0; i < n; ++i) {
-      const Mat5& s = bank_[i].filter.factor();
-      p[i] = s * s.transpose();
-      ld[i] = log_det_factor(s);
+  const int n = static_cast<int>(bank_.size());
+  if (n > cap) merge_to_cap(n, cap);
+  double total = 0.0;
+  for (const auto& comp : bank_) total += comp.weight;
+  for (auto& comp : bank_) comp.weight /= total;
+}
+
+void GaussianSumFilter::merge_to_cap(int n, int cap) {
+  // Greedy pairwise merging: the cheapest pair by the dissimilarity below is replaced by its
+  // moment-matched merge until the cap holds; only the costs of the merged component are
+  // recomputed after a merge.
+  //
+  // Runnalls (2007): B(i,j) = 0.5 [(wi + wj) log det P_ij - wi log det P_i - wj log det P_j],
+  // P_ij = a P_i + b P_j + a b d d^T (a = wi/w, b = wj/w, d the mean difference). Siblings -
+  // components updated from the same prior component with different noise components - share
+  // the factor block of (theta, v, theta_dot) given (x, y) (the update with H = [I 0] leaves it
+  // untouched), and their mean differences lie in the same conditional direction; the 5-D
+  // log-dets then differ from the (x, y) log-dets by one common term, which cancels in B
+  // (w = wi + wj). Their cost is the 2-D formula on the position blocks, exactly; a merge of
+  // two siblings is again a sibling of the same family.
+  // Salmond (1990): (wi wj / (wi + wj)) d^T P^-1 d with P the bank covariance.
+  p_.resize(n);
+  ld_.resize(n);
+  ld2_.resize(n);
+  for (int i = 0; i < n; ++i) {
+    const Mat5& s = bank_[i].filter.factor();
+    p_[i].noalias() = s * s.transpose();
+    ld_[i] = log_det_factor(s);
+    ld2_[i] = 2.0 * std::log(s(0, 0) * s(1, 1));
+  }
+  const bool salmond = options_.merge == MergeCriterion::kSalmond;
+  Mat5 l_tot = Mat5::Identity();
+  if (salmond) {  // the bank covariance is invariant under moment-matching merges
+    Eigen::LLT<Mat5> llt(cov());
+    if (llt.info() == Eigen::Success) l_tot = llt.matrixL();
+  }
+  constexpr double kPi = 3.14159265358979323846;
+  const double neg_inf = -std::numeric_limits<double>::infinity();
+  // Exact cost of the pair (5-D Runnalls, or Salmond).
+  auto full_cost = [&](int i, int j) {
+    const double wi = bank_[i].weight, wj = bank_[j].weight, w = wi + wj;
+    const Vec5 d = residual(bank_[i].filter.state(), bank_[j].filter.state());
+    if (salmond) {
+      return (wi * wj / w) * l_tot.triangularView<Eigen::Lower>().solve(d).squaredNorm();
     }
-    const bool salmond = options_.merge == MergeCriterion::kSalmond;
-    Mat5 l_tot = Mat5::Identity();
-    if (salmond) {  // the bank covariance is invariant under moment-matching merges
-      Eigen::LLT<Mat5> llt(cov());
-      if (llt.info() == Eigen::Success) l_tot = llt.matrixL();
+    const double a = wi / w, b = wj / w, ab = a * b;
+    const Mat5& pi = p_[i];
+    const Mat5& pj = p_[j];
+    double m[kN][kN];
+    for (int col = 0; col < kN; ++col) {
+      for (int r = col; r < kN; ++r)
+        m[r][col] = a * pi(r, col) + b * pj(r, col) + ab * d(r) * d(col);
     }
-    auto cost = [&](int i, int j) {
-      if (salmond) {
-        const double wi = bank_[i].weight, wj = bank_[j].weight;
-        const Vec5 d = residual(bank_[i].filter.state(), bank_[j].filter.state());
-        return (wi * wj / (wi + wj)) * l_tot.triangularView<Eigen::Lower>().solve(d).squaredNorm();
-      }
-      const double wi = bank_[i].weight, wj = bank_[j].weight, w = wi + wj;
-      const Vec5 d = residual(bank_[i].filter.state(), bank_[j].filter.state());
-      const Mat5 pij = (wi * p[i] + wj * p[j]) / w + (wi * wj / (w * w)) * d * d.transpose();
-      const double ldij = log_det_spd(pij);
-      if (!std::isfinite(ldij)) return 0.0;  // degenerate pair: merge it first
-      return 0.5 * (w * ldij - wi * ld[i] - wj * ld[j]);
-    };
-    std::vector<double> c(static_cast<size_t>(n) * n, 0.0);
-    for (int i = 0; i < n; ++i)
-      for (int j = i + 1; j < n; ++j) c[i * n + j] = cost(i, j);
-    std::vector<char> alive(n, 1);
-    int count = n;
-    while (count > cap) {
-      int bi = -1, bj = -1;
+    const double ldij = log_det_spd_lower(m);
+    if (!std::isfinite(ldij)) return 0.0;  // degenerate pair: merge it first
+    return 0.5 * (w * ldij - wi * ld_[i] - wj * ld_[j]);
+  };
+  // Runnalls on the position blocks only: the exact cost for siblings, and a lower bound for
+  // any pair: log det P = log det P_aa + log det(P / P_aa) (Schur complement), the Schur
+  // complement is matrix-concave and monotone in P, and log det is concave, so the
+  // (theta, v, theta_dot | x, y) part of B(i,j) is >= 0. Returns false when not finite.
+  auto position_cost = [&](int i, int j, double& out) {
+    const double wi = bank_[i].weight, wj = bank_[j].weight, w = wi + wj;
+    const double a = wi / w, b = wj / w, ab = a * b;
+    const Vec5& xi = bank_[i].filter.state();
+    const Vec5& xj = bank_[j].filter.state();
+    const double dx = xi(0) - xj(0), dy = xi(1) - xj(1);
+    const Mat5& pi = p_[i];
+    const Mat5& pj = p_[j];
+    const double m00 = a * pi(0, 0) + b * pj(0, 0) + ab * dx * dx;
+    const double m10 = a * pi(1, 0) + b * pj(1, 0) + ab * dy * dx;
+    const double m11 = a * pi(1, 1) + b * pj(1, 1) + ab * dy * dy;
+    const double det = m00 * m11 - m10 * m10;
+    if (!(det > 0.0)) return false;
+    out = 0.5 * (w * std::log(det) - wi * ld2_[i] - wj * ld2_[j]);
+    return std::isfinite(out);
+  };
+  // Pair value: exact cost (exact_ = 1) or a lower bound, evaluated exactly only when it is the
+  // smallest value left (lazy greedy: the same choice as evaluating every cost).
+  auto set_cost = [&](int i, int j) {
+    const size_t at = static_cast<size_t>(i) * n + j;
+    double v = 0.0;
+    if (!salmond && position_cost(i, j, v)) {
+      const double raw_dtheta = bank_[i].filter.state()(2) - bank_[j].filter.state()(2);
+      const bool sibling =
+          parent_[i] >= 0 && parent_[i] == parent_[j] && raw_dtheta > -kPi && raw_dtheta <= kPi;
+      cost_[at] = v;
+      exact_[at] = sibling ? 1 : 0;
+    } else if (!salmond) {
+      cost_[at] = neg_inf;
+      exact_[at] = 0;
+    } else {
+      cost_[at] = full_cost(i, j);
+      exact_[at] = 1;
+    }
+  };
+  cost_.assign(static_cast<size_t>(n) * n, 0.0);
+  exact_.assign(static_cast<size_t>(n) * n, 0);
+  const std::vector<double>& c = cost_;
+  for (int i = 0; i < n; ++i)
+    for (int j = i + 1; j < n; ++j) set_cost(i, j);
+  alive_.assign(n, 1);
+  live_.resize(n);
+  for (int i = 0; i < n; ++i) live_[i] = i;
+  int count = n;
+  while (count > cap) {
+    int bi = -1, bj = -1;
+    for (;;) {
+      bi = bj = -1;
       double best = std::numeric_limits<double>::infinity();
-      for (int i = 0; i < n; ++i) {
-        if (!alive[i]) continue;
-        for (int j = i + 1; j < n; ++j) {
-          if (alive[j] && (bi < 0 || c[i * n + j] < best)) {
-            best = c[i * n + j];
+      const int nl = static_cast<int>(live_.size());  // alive indices, ascending
+      for (int u = 0; u < nl; ++u) {
+        const int i = live_[u];
+        const double* row = &c[static_cast<size_t>(i) * n];
+        for (int v = u + 1; v < nl; ++v) {
+          const int j = live_[v];
+          if (bi < 0 || row[j] < best) {
+            best = row[j];
             bi = i;
             bj = j;
           }
         }
       }
-      // Merge bj into bi by moment matching.
-      GsfComponent& a = bank_[bi];
-      const GsfComponent& b = bank_[bj];
-      const double wi = a.weight, wj = b.weight, w = wi + wj;
-      const Vec5 d = residual(a.filter.state(), b.filter.state());
-      Vec5 mean = a.filter.state() - (wj / w) * d;
-      // The merged component is new: its factor is the Cholesky factor of its moment-matched
-      // covariance (wi P_i + wj P_j) / w + (wi wj / w^2) d d^T; if that fails numerically, a QR
-      // of the stacked factors [sqrt(wi/w) S_i, sqrt(wj/w) S_j, sqrt(wi wj)/w d].
-      const Mat5 pm = (wi * p[bi] + wj * p[bj]) / w + (wi * wj / (w * w)) * d * d.transpose();
-      Eigen::LLT<Mat5> llt(pm);
-      Mat5 s = llt.matrixL();
-      const bool ok = llt.info() == Eigen::Success && s.allFinite() && s.diagonal().minCoeff() > 0;
-      if (!ok) {
-        Eigen::Matrix<double, 11, 5> rows;
-        rows.topRows<5>() = std::sqrt(wi / w) * a.filter.factor().transpose();
-        rows.middleRows<5>(5) = std::sqrt(wj / w) * b.filter.factor().transpose();
-        rows.row(10) = (std::sqrt(wi * wj) / w) * d.transpose();
-        s = lower_from_qr_fixed(rows);
-      }
-      const double floor = std::max(s.cwiseAbs().maxCoeff(), 1e-300) * 1e-15;
-      for (int k = 0; k < kN; ++k) s(k, k) = std::max(s(k, k), floor);
-      a.filter = SquareRootUkf::from_factor(mean, s, params_);
-      a.weight = w;
-      alive[bj] = 0;
-      --count;
-      ++merges_;
-      p[bi] = s * s.transpose();
-      ld[bi] = log_det_factor(s);
-      for (int j = 0; j < n; ++j) {
-        if (!alive[j] || j == bi) continue;
-        const int lo = std::min(bi, j), hi = std::max(bi, j);
-        c[lo * n + hi] = cost(lo, hi);
+      const size_t at = static_cast<size_t>(bi) * n + bj;
+      if (exact_[at]) break;
+      cost_[at] = full_cost(bi, bj);
+      exact_[at] = 1;
+    }
+    // Merge bj into bi by moment matching.
+    GsfComponent& a = bank_[bi];
+    const GsfComponent& b = bank_[bj];
+    const double wi = a.weight, wj = b.weight, w = wi + wj;
+    const Vec5 d = residual(a.filter.state(), b.filter.state());
+    Vec5 mean = a.filter.state() - (wj / w) * d;
+    mean(2) = wrap_angle(mean(2));
+    // The merged component is new: its factor is the Cholesky factor of its moment-matched
+    // covariance (wi P_i + wj P_j) / w + (wi wj / w^2) d d^T; if that fails numerically, a QR
+    // of the stacked factors [sqrt(wi/w) S_i, sqrt(wj/w) S_j, sqrt(wi wj)/w d].
+    const Mat5 pm = (wi / w) * p_[bi] + (wj / w) * p_[bj] + (wi * wj / (w * w)) * d * d.transpose();
+    Eigen::LLT<Mat5> llt(pm);
+    Mat5 s = llt.matrixL();
+    const bool ok = llt.info() == Eigen::Success && s.allFinite() && s.diagonal().minCoeff() > 0;
+    if (!ok) {
+      Eigen::Matrix<double, 11, 5> rows;
+      rows.topRows<5>() = std::sqrt(wi / w) * a.filter.factor().transpose();
+      rows.middleRows<5>(5) = std::sqrt(wj / w) * b.filter.factor().transpose();
+      rows.row(10) = (std::sqrt(wi * wj) / w) * d.transpose();
+      s = lower_from_qr_fixed(rows);
+    }
+    const double floor = std::max(s.cwiseAbs().maxCoeff(), 1e-300) * 1e-15;
+    bool lifted = false;
+    for (int k = 0; k < kN; ++k) {
+      if (s(k, k) < floor) {
+        s(k, k) = floor;
+        lifted = true;
       }
     }
-    size_t out = 0;
-    for (int i = 0; i < n; ++i) {
-      if (!alive[i]) continue;
-      if (static_cast<int>(out) != i) bank_[out] = std::move(bank_[i]);
-      ++out;
+    a.filter.x_ = mean;
+    a.filter.s_ = s;
+    a.weight = w;
+    if (parent_[bi] != parent_[bj]) parent_[bi] = -1;
+    alive_[bj] = 0;
+    live_.erase(std::find(live_.begin(), live_.end(), bj));
+    --count;
+    ++merges_;
+    if (count <= cap) break;  // the last merge needs no new costs
+    p_[bi] = ok && !lifted ? pm : Mat5(s * s.transpose());
+    ld_[bi] = log_det_factor(s);
+    ld2_[bi] = 2.0 * std::log(s(0, 0) * s(1, 1));
+    for (int j = 0; j < n; ++j) {
+      if (!alive_[j] || j == bi) continue;
+      set_cost(std::min(bi, j), std::max(bi, j));
     }
-    bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(out), bank_.end());
   }
-  double total = 0.0;
-  for (const auto& comp : bank_) total += comp.weight;
-  for (auto& comp : bank_) comp.weight /= total;
+  size_t out = 0;
+  for (int i = 0; i < n; ++i) {
+    if (!alive_[i]) continue;
+    if (static_cast<int>(out) != i) bank_[out] = std::move(bank_[i]);
+    ++out;
+  }
+  bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(out), bank_.end());
 }
 
 Vec5 GaussianSumFilter::mean() const {
@@ -586,14 +745,42 @@ Vec5 GaussianSumFilter::mean() const {
 }
 
 Mat5 GaussianSumFilter::cov() const {
-  if (bank_.size() == 1) return bank_[0].filter.cov();
-  const Vec5 m = mean();
+  Vec5 m;
+  Mat5 p;
+  moments(m, p);
+  return p;
+}
+
+void GaussianSumFilter::moments(Vec5& mean_out, Mat5& cov_out) const {
+  mean_out = mean();
+  if (bank_.size() == 1) {
+    cov_out = bank_[0].filter.cov();
+    return;
+  }
   Mat5 p = Mat5::Zero();
   for (const auto& c : bank_) {
-    const Vec5 d = residual(c.filter.state(), m);
-    p += c.weight * (c.filter.cov() + d * d.transpose());
+    const Vec5 d = residual(c.filter.state(), mean_out);
+    const Mat5& s = c.filter.factor();
+    p.noalias() += c.weight * (s * s.transpose());
+    p.noalias() += c.weight * (d * d.transpose());
   }
-  return 0.5 * (p + p.transpose());
+  cov_out = 0.5 * (p + p.transpose());
+}
+
+Gaussian2 GaussianSumFilter::position_condensed() const {
+  Gaussian2 g;
+  g.mean.setZero();
+  for (const auto& c : bank_) g.mean += c.weight * c.filter.state().head<2>();
+  double a = 0.0, b = 0.0, e = 0.0;
+  for (const auto& c : bank_) {
+    const Mat5& s = c.filter.factor();  // H P H^T = S00 S00^T
+    const double dx = c.filter.state()(0) - g.mean(0), dy = c.filter.state()(1) - g.mean(1);
+    a += c.weight * (s(0, 0) * s(0, 0) + dx * dx);
+    b += c.weight * (s(1, 0) * s(0, 0) + dx * dy);
+    e += c.weight * (s(1, 0) * s(1, 0) + s(1, 1) * s(1, 1) + dy * dy);
+  }
+  g.cov << a, b, b, e;
+  return g;
 }
 
 FilterCounters GaussianSumFilter::counters() const { return retired_; }

@@ -452,8 +452,7 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
       fill_noise(mixtures, static_cast<int>(i), k_count, prior_mean(2), noise);
       bool reject = false;
       if (gsf) {
-        const Gmm2 pred = bank->predicted_measurement();
-        const Gaussian2 pc = pred.condense();
+        const Gaussian2 pc = bank->position_condensed();
         const Vec2 nu = z - pc.mean;
         const Mat2 s = pc.cov + noise.condensed;
         res.nis(i) = nu.dot(s.ldlt().solve(nu));
@@ -461,7 +460,7 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
           reject = res.nis(i) > chi2_thr;
         } else if (gating) {
           const Gmm2 meas(noise.w, noise.cov_inertial);
-          reject = gm_gate(nu, meas, pred, config.reject_level).reject;
+          reject = gm_gate(nu, meas, bank->predicted_measurement(), config.reject_level).reject;
         }
         if (!reject) bank->update(z, noise.w, noise.cov_inertial);
       } else {
@@ -491,8 +490,9 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
       pending.bridge(t(i), sb, res.covs[i]);
       res.states.row(i) = sb.transpose();
     } else if (gsf) {
-      res.states.row(i) = bank->mean().transpose();
-      res.covs[i] = bank->cov();
+      Vec5 m;
+      bank->moments(m, res.covs[i]);
+      res.states.row(i) = m.transpose();
     } else {
       res.states.row(i) = spf->state().transpose();
       res.covs[i] = spf->cov();

@@ -366,7 +366,8 @@ Gmm2::Gmm2(std::vector<double> weights, std::vector<Vec2> means, std::vector<Mat
     KSE_CHECK(means_[i].allFinite(), "means: must be finite, got means["
                                          << i << "] = (" << means_[i].x() << ", " << means_[i].y()
                                          << ")");
-    check_cov(covs_[i], row_name("covs", i));
+    // The argument's name (a formatted string) is only built for a bad covariance.
+    if (!spd2(covs_[i])) check_cov(covs_[i], row_name("covs", i));
     covs_[i] = symmetrized(covs_[i]);
   }
 }

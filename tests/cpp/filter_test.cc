@@ -5,7 +5,9 @@
 
 #include <Eigen/Cholesky>
 #include <Eigen/LU>
+#include <algorithm>
 #include <cmath>
+#include <limits>
 #include <random>
 
 #include "kse/errors.h"
@@ -105,9 +107,9 @@ TEST(FilterSpf, PredictMatchesTextbookUkfForAnyBeta) {
   }
 }
 
-TEST(FilterSpf, DowndateFailureTakesTheCountedRecoveryPath) {
-  // R << P: the two rank-one downdates lose positivity in floating point; the array form gives
-  // the Kalman posterior and the recovery is counted.
+TEST(FilterSpf, ArrayFormUpdateHandlesRMuchSmallerThanP) {
+  // R << P: two rank-one downdates would lose positivity in floating point; the array form gives
+  // the Kalman posterior without any repair.
   Mat5 p = Mat5::Identity() * 1e12;
   p(2, 2) = 1.0;
   kse::SquareRootUkf f(Vec5::Zero(), p);
@@ -123,8 +125,24 @@ TEST(FilterSpf, DowndateFailureTakesTheCountedRecoveryPath) {
   EXPECT_NEAR(f.state()(0), 1.0, 1e-9);
   EXPECT_TRUE(f.factor().allFinite());
   EXPECT_GT(f.factor().diagonal().minCoeff(), 0.0);
-  EXPECT_EQ(f.counters().downdate_recoveries, 1);
+  EXPECT_EQ(f.counters().posterior_repairs, 0);
   EXPECT_EQ(f.counters().numerical_resets, 0);
+}
+
+TEST(FilterSpf, SingularPosteriorPivotIsLiftedAndCounted) {
+  // A prior factor with no spread in x (S00 = 0): the posterior variance of x is exactly 0, the
+  // zero pivot is lifted to keep the factor SPD, and the repair is counted.
+  Mat5 s = Mat5::Identity();
+  s(0, 0) = 0.0;
+  auto f = kse::SquareRootUkf::from_factor(Vec5::Zero(), s, {});
+  f.update(kse::Vec2(0.5, 2.0), kse::Mat2::Identity());
+  EXPECT_EQ(f.counters().posterior_repairs, 1);
+  EXPECT_EQ(f.counters().numerical_resets, 0);
+  EXPECT_GT(f.factor().diagonal().minCoeff(), 0.0);
+  EXPECT_TRUE(f.factor().allFinite());
+  EXPECT_DOUBLE_EQ(f.state()(0), 0.0);    // x is known exactly: the fix does not move it
+  EXPECT_NEAR(f.state()(1), 1.0, 1e-15);  // y: prior var 1, R 1 -> halfway
+  EXPECT_NEAR(f.cov()(1, 1), 0.5, 1e-15);
 }
 
 TEST(FilterSpf, UnobservedYawRateKeepsLowerTriangularSpdFactor) {
@@ -196,6 +214,161 @@ TEST(FilterGsf, ReductionHonoursTheCapAndPreservesTheMean) {
   full.update(kse::Vec2(1.0, 0.5), noise);
   EXPECT_LT((g.mean() - full.mean()).cwiseAbs().maxCoeff(), 1e-12);
   EXPECT_LT((g.cov() - full.cov()).cwiseAbs().maxCoeff(), 1e-12);
+}
+
+// ---- reduction against a brute-force greedy merge ----------------------------------------------
+
+struct PlainComponent {
+  double w;
+  Vec5 x;
+  Mat5 p;
+};
+
+Vec5 wrapped_diff(const Vec5& a, const Vec5& b) {
+  Vec5 d = a - b;
+  d(2) = kse::wrap_angle(d(2));
+  return d;
+}
+
+// Oracle: every pair cost from scratch with Eigen's determinant, the cheapest pair (first in
+// (i, j) order on ties) merged by moment matching into the lower slot, until the cap holds.
+std::vector<PlainComponent> brute_force_reduce(std::vector<PlainComponent> c, int cap,
+                                               bool salmond) {
+  Mat5 bank_cov = Mat5::Zero();
+  if (salmond) {
+    const Vec5 ref = std::max_element(c.begin(), c.end(), [](const auto& a, const auto& b) {
+                       return a.w < b.w;
+                     })->x;
+    Vec5 m = Vec5::Zero();
+    for (const auto& k : c) m += k.w * wrapped_diff(k.x, ref);
+    m += ref;
+    for (const auto& k : c) {
+      const Vec5 d = wrapped_diff(k.x, m);
+      bank_cov += k.w * (k.p + d * d.transpose());
+    }
+  }
+  while (static_cast<int>(c.size()) > cap) {
+    size_t bi = 0, bj = 1;
+    double best = std::numeric_limits<double>::infinity();
+    for (size_t i = 0; i < c.size(); ++i) {
+      for (size_t j = i + 1; j < c.size(); ++j) {
+        const double w = c[i].w + c[j].w;
+        const Vec5 d = wrapped_diff(c[i].x, c[j].x);
+        double cost;
+        if (salmond) {
+          cost = c[i].w * c[j].w / w * d.dot(bank_cov.inverse() * d);
+        } else {
+          const Mat5 pij = (c[i].w * c[i].p + c[j].w * c[j].p) / w +
+                           c[i].w * c[j].w / (w * w) * d * d.transpose();
+          cost = 0.5 * (w * std::log(pij.determinant()) - c[i].w * std::log(c[i].p.determinant()) -
+                        c[j].w * std::log(c[j].p.determinant()));
+        }
+        if (cost < best) {
+          best = cost;
+          bi = i;
+          bj = j;
+        }
+      }
+    }
+    const double wi = c[bi].w, wj = c[bj].w, w = wi + wj;
+    const Vec5 d = wrapped_diff(c[bi].x, c[bj].x);
+    PlainComponent m{w, c[bi].x - wj / w * d,
+                     (wi * c[bi].p + wj * c[bj].p) / w + wi * wj / (w * w) * d * d.transpose()};
+    m.x(2) = kse::wrap_angle(m.x(2));
+    c[bi] = m;
+    c.erase(c.begin() + static_cast<std::ptrdiff_t>(bj));
+  }
+  return c;
+}
+
+std::vector<PlainComponent> plain(const kse::GaussianSumFilter& g) {
+  std::vector<PlainComponent> out;
+  for (const auto& c : g.components()) out.push_back({c.weight, c.filter.state(), c.filter.cov()});
+  return out;
+}
+
+TEST(FilterGsf, ReductionEqualsBruteForceGreedyMerging) {
+  // cap prior components x three noise components, reduced to cap (2..4);
+  // the filter (lazy lower bounds, sibling shortcut) must pick the same pairs as evaluating every
+  // cost from scratch, for both criteria, over random problems.
+  std::mt19937 gen(7);
+  std::normal_distribution<double> nd;
+  std::uniform_real_distribution<double> ud(0.3, 6.0);
+  for (int trial = 0; trial < 60; ++trial) {
+    const bool salmond = trial % 3 == 2;
+    const int cap = 2 + trial % 3;
+    Vec5 x;
+    x << nd(gen), nd(gen), nd(gen), 5.0 + nd(gen), 0.2 * nd(gen);
+    const Mat5 p0 = random_spd(gen, 0.5);
+    // First update: cap noise components (a bank of cap, nothing merged); second: three, so
+    // 3 cap candidates are reduced back to cap.
+    const std::vector<double> w1 = cap == 2   ? std::vector<double>{0.6, 0.4}
+                                   : cap == 3 ? std::vector<double>{0.5, 0.3, 0.2}
+                                              : std::vector<double>{0.4, 0.3, 0.2, 0.1};
+    const std::vector<double> w2{0.5, 0.3, 0.2};
+    auto noise = [&](int kn) {
+      std::vector<kse::Mat2> covs;
+      for (int k = 0; k < kn; ++k) {
+        const double sx = ud(gen), sy = ud(gen), rho = 0.8 * (2 * ud(gen) / 6.0 - 1.0);
+        kse::Mat2 r;
+        r << sx * sx, rho * sx * sy, rho * sx * sy, sy * sy;
+        covs.push_back(r);
+      }
+      return covs;
+    };
+    const auto r1 = noise(cap), r2 = noise(3);
+    const kse::Vec2 z1(x(0) + 2 * nd(gen), x(1) + 2 * nd(gen));
+    const kse::Vec2 z2(x(0) + 2 * nd(gen), x(1) + 2 * nd(gen));
+    const kse::MergeCriterion crit =
+        salmond ? kse::MergeCriterion::kSalmond : kse::MergeCriterion::kRunnalls;
+    kse::GaussianSumFilter full(x, p0, {}, kse::GsfOptions{100, 0.0, crit});
+    kse::GaussianSumFilter red(x, p0, {}, kse::GsfOptions{cap, 0.0, crit});
+    for (auto* g : {&full, &red}) {
+      g->predict(0.1, kse::CtrvNoise{});
+      g->update(z1, w1, r1);
+    }
+    ASSERT_EQ(red.size(), cap);
+    for (auto* g : {&full, &red}) {
+      g->predict(0.1, kse::CtrvNoise{});
+      g->update(z2, w2, r2);
+    }
+    ASSERT_EQ(full.size(), 3 * cap);
+    const auto want = brute_force_reduce(plain(full), cap, salmond);
+    const auto got = plain(red);
+    ASSERT_EQ(got.size(), want.size());
+    for (size_t i = 0; i < got.size(); ++i) {
+      EXPECT_NEAR(got[i].w, want[i].w, 1e-12) << "trial " << trial << " component " << i;
+      EXPECT_LT(wrapped_diff(got[i].x, want[i].x).cwiseAbs().maxCoeff(), 1e-9) << "trial " << trial;
+      EXPECT_LT((got[i].p - want[i].p).cwiseAbs().maxCoeff(), 1e-9 * (1 + want[i].p.norm()))
+          << "trial " << trial;
+    }
+  }
+}
+
+TEST(FilterGsf, PositionRunnallsCostIsALowerBoundOfTheFullCost) {
+  // The reduction evaluates 5-D costs lazily behind the (x, y)-block cost; that is only exact if
+  // the block cost never exceeds the full one (Schur-complement concavity). Check on random pairs
+  // with Eigen's determinant.
+  std::mt19937 gen(11);
+  std::normal_distribution<double> nd;
+  std::uniform_real_distribution<double> uw(0.01, 1.0);
+  auto runnalls = [](double wi, double wj, const Eigen::MatrixXd& pi, const Eigen::MatrixXd& pj,
+                     const Eigen::VectorXd& d) {
+    const double w = wi + wj;
+    const Eigen::MatrixXd pij = (wi * pi + wj * pj) / w + wi * wj / (w * w) * d * d.transpose();
+    return 0.5 * (w * std::log(pij.determinant()) - wi * std::log(pi.determinant()) -
+                  wj * std::log(pj.determinant()));
+  };
+  for (int trial = 0; trial < 5000; ++trial) {
+    const Mat5 pi = random_spd(gen, std::exp(nd(gen))), pj = random_spd(gen, std::exp(nd(gen)));
+    Vec5 d;
+    for (int k = 0; k < 5; ++k) d(k) = 2.0 * nd(gen);
+    const double wi = uw(gen), wj = uw(gen);
+    const double full = runnalls(wi, wj, pi, pj, d);
+    const double pos =
+        runnalls(wi, wj, pi.topLeftCorner<2, 2>(), pj.topLeftCorner<2, 2>(), d.head<2>());
+    ASSERT_LE(pos, full + 1e-9 * (1 + std::abs(full))) << "trial " << trial;
+  }
 }
 
 }  // namespace

@@ -27,9 +27,9 @@ struct SigmaPointParams {
 
 /// How often the square-root form needed a repair (each repair keeps the filter finite and SPD).
 struct FilterCounters {
-  std::int64_t downdate_recoveries = 0;  ///< measurement downdate failed: redone in array form
-  std::int64_t predict_recoveries = 0;   ///< negative-weight downdate (beta < alpha^2) failed
-  std::int64_t numerical_resets = 0;     ///< a non-finite result was discarded (step skipped)
+  std::int64_t posterior_repairs = 0;   ///< update met an exactly singular posterior: pivot lifted
+  std::int64_t predict_recoveries = 0;  ///< negative-weight downdate (beta < alpha^2) failed
+  std::int64_t numerical_resets = 0;    ///< a non-finite result was discarded (step skipped)
   FilterCounters& operator+=(const FilterCounters& o);
 };
 
@@ -51,7 +51,7 @@ struct UpdateInfo {
 /// Square-root UKF on the 5-state: keeps x and a lower-triangular factor S with P = S S^T and
 /// positive diagonal (the Cholesky factor). Predict: sigma points through f, then QR of the
 /// weighted deviations and the process-noise factor, plus a rank-one update; measurement update:
-/// rank-one downdates, with the array (QR) form as the counted recovery path.
+/// the array form (four plane rotations; no downdate, so it cannot lose positivity).
 class SquareRootUkf {
  public:
   /// Starts from N(state, cov); cov is factored once here. Throws InvalidArgument unless the
@@ -91,6 +91,7 @@ class SquareRootUkf {
                                                  const SigmaPointParams& params);
 
  private:
+  friend class GaussianSumFilter;  // merges write a component's mean and factor in place
   SquareRootUkf() = default;
   void set_weights();
   template <class F>
@@ -151,6 +152,11 @@ class GaussianSumFilter {
   /// about the heaviest component and wrapped.
   [[nodiscard]] Vec5 mean() const;
   [[nodiscard]] Mat5 cov() const;
+  /// mean() and cov() in one pass.
+  void moments(Vec5& mean, Mat5& cov) const;
+  /// Moment-matched (x, y) mean and covariance of the bank: eq. (9) applied to
+  /// position_mixture(), without building the mixture.
+  [[nodiscard]] Gaussian2 position_condensed() const;
   /// The bank's position mixture sum_j w_j N(H x_j, H P_j H^T) (same as predicted_measurement).
   [[nodiscard]] Gmm2 position_mixture() const { return predicted_measurement(); }
   [[nodiscard]] const std::vector<GsfComponent>& components() const { return bank_; }
@@ -162,11 +168,19 @@ class GaussianSumFilter {
 
  private:
   void reduce();
+  void merge_to_cap(int n, int cap);
   double update_impl(const Vec2& z, const std::vector<double>& weights,
                      const std::vector<Vec2>* means, const std::vector<Mat2>& covs);
   std::vector<GsfComponent> bank_;
   std::vector<double> logw_, log_noise_w_;
   std::vector<GsfComponent> scratch_;
+  // Reduction workspace (kept to avoid allocations per step): covariances, log-dets (5-D and of
+  // the position block), pair costs, liveness, and each candidate's prior component (-1 once
+  // merged across families).
+  std::vector<Mat5> p_;
+  std::vector<double> ld_, ld2_, cost_;
+  std::vector<char> alive_, exact_;
+  std::vector<int> parent_, live_;
   SigmaPointParams params_;
   GsfOptions options_;
   FilterCounters retired_;  // counters of components that were merged away
