@@ -21,7 +21,8 @@
 namespace {
 
 const char* kUsage =
-    "usage: kse_track INPUT.csv OUTPUT.csv [--filter spf|gsf] [--gating none|chi2|gm]\n"
+    "usage: kse_track INPUT.csv OUTPUT.csv [--filter spf|gsf] [--gating "
+    "none|chi2|gm|mixture_chi2]\n"
     "       [--level 1-alpha] [--sigma-accel A] [--sigma-yaw-accel W] [--alpha A] [--beta B]\n"
     "       [--kappa K] [--max-components C] [--prune-weight P]\n"
     "Input columns: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y] (empty x,y = no fix).\n";
@@ -72,11 +73,12 @@ int run(int argc, char** argv) {
     } else if (a == "--gating") {
       KSE_CHECK(i + 1 < argc, "--gating: needs a value");
       const std::string v = argv[++i];
-      KSE_CHECK(v == "none" || v == "chi2" || v == "gm",
-                "--gating: must be none, chi2 or gm, got " << v);
-      cfg.gating = v == "chi2" ? kse::GatingMode::kChi2
-                   : v == "gm" ? kse::GatingMode::kGm
-                               : kse::GatingMode::kNone;
+      KSE_CHECK(v == "none" || v == "chi2" || v == "gm" || v == "mixture_chi2",
+                "--gating: must be none, chi2, gm or mixture_chi2, got " << v);
+      cfg.gating = v == "chi2"           ? kse::GatingMode::kChi2
+                   : v == "gm"           ? kse::GatingMode::kGm
+                   : v == "mixture_chi2" ? kse::GatingMode::kMixtureChi2
+                                         : kse::GatingMode::kNone;
     } else if (a == "--level") {
       cfg.reject_level = number_arg(i, argc, argv);
     } else if (a == "--sigma-accel") {

@@ -50,13 +50,17 @@ FilterKind parse_filter(const std::string& s) {
   KSE_CHECK(false, "filter: must be 'spf' or 'gsf', got '" << s << "'");
 }
 std::string gating_name(GatingMode g) {
-  return g == GatingMode::kChi2 ? "chi2" : g == GatingMode::kGm ? "gm" : "none";
+  return g == GatingMode::kChi2          ? "chi2"
+         : g == GatingMode::kGm          ? "gm"
+         : g == GatingMode::kMixtureChi2 ? "mixture_chi2"
+                                         : "none";
 }
 GatingMode parse_gating(const std::string& s) {
   if (s == "none") return GatingMode::kNone;
   if (s == "chi2") return GatingMode::kChi2;
   if (s == "gm") return GatingMode::kGm;
-  KSE_CHECK(false, "gating: must be 'none', 'chi2' or 'gm', got '" << s << "'");
+  if (s == "mixture_chi2") return GatingMode::kMixtureChi2;
+  KSE_CHECK(false, "gating: must be 'none', 'chi2', 'gm' or 'mixture_chi2', got '" << s << "'");
 }
 
 py::array_t<double> mat_to_array(const Eigen::Ref<const Eigen::MatrixXd>& m) {

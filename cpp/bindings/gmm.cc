@@ -396,6 +396,21 @@ void bind_gmm(py::module_& m) {
         return gm_gate(to_vec2(nu, "innovation"), meas, pred, level);
       },
       py::arg("innovation"), py::arg("measurement"), py::arg("predicted"), py::arg("reject_level"));
+  m.def(
+      "mixture_chi2_gate",
+      [](const py::object& nu, const Gmm2& meas, const Gmm2& pred, double level) {
+        return mixture_chi2_gate(to_vec2(nu, "innovation"), meas, pred, level);
+      },
+      py::arg("innovation"), py::arg("measurement"), py::arg("predicted"), py::arg("reject_level"),
+      "Mixture chi2 gate: reject when the innovation lies outside the (1 - level) chi2 region of "
+      "every (prediction x measurement) pair component; false-rejection rate <= level on data from "
+      "the mixture (d2 = the smallest pair distance).");
+  m.def(
+      "mixture_chi2_gate",
+      [](const py::object& nu, const Gmm2& meas, const Gaussian2& pred, double level) {
+        return mixture_chi2_gate(to_vec2(nu, "innovation"), meas, pred, level);
+      },
+      py::arg("innovation"), py::arg("measurement"), py::arg("predicted"), py::arg("reject_level"));
 
   // ---- batched (GIL released)
   // ---------------------------------------------------------------------

@@ -458,9 +458,13 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
         res.nis(i) = nu.dot(s.ldlt().solve(nu));
         if (gating && config.gating == GatingMode::kChi2) {
           reject = res.nis(i) > chi2_thr;
-        } else if (gating) {
+        } else if (gating && config.gating == GatingMode::kGm) {
           const Gmm2 meas(noise.w, noise.cov_inertial);
           reject = gm_gate(nu, meas, bank->predicted_measurement(), config.reject_level).reject;
+        } else if (gating) {
+          const Gmm2 meas(noise.w, noise.cov_inertial);
+          reject = mixture_chi2_gate(nu, meas, bank->predicted_measurement(), config.reject_level)
+                       .reject;
         }
         if (!reject) bank->update(z, noise.w, noise.cov_inertial);
       } else {
@@ -471,8 +475,10 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
         } else if (gating) {
           const MeasurementPrediction mp = spf->predict_measurement();
           const Gmm2 meas(noise.w, noise.cov_inertial);
-          reject = gm_gate(info.innovation, meas, Gaussian2{mp.mean, mp.cov}, config.reject_level)
-                       .reject;
+          const Gaussian2 pred{mp.mean, mp.cov};
+          reject = config.gating == GatingMode::kGm
+                       ? gm_gate(info.innovation, meas, pred, config.reject_level).reject
+                       : mixture_chi2_gate(info.innovation, meas, pred, config.reject_level).reject;
         }
         if (!reject) spf->update(z, noise.condensed);
       }

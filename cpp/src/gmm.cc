@@ -649,6 +649,39 @@ GmGateResult gm_gate(const Vec2& innovation, const Gmm2& measurement, const Gaus
   return gm_gate(innovation, measurement, Gmm2::from_gaussian(predicted), reject_level);
 }
 
+Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement,
+                                 const Gmm2& predicted, double reject_level) {
+  KSE_CHECK(innovation.allFinite(), "innovation: must be finite");
+  check_level(reject_level);
+  Vec2 pbar = Vec2::Zero(), mbar = Vec2::Zero();
+  for (int j = 0; j < predicted.size(); ++j) pbar += predicted.weights()[j] * predicted.means()[j];
+  for (int k = 0; k < measurement.size(); ++k)
+    mbar += measurement.weights()[k] * measurement.means()[k];
+  Chi2GateResult r;
+  r.d2 = kInf;
+  for (int j = 0; j < predicted.size(); ++j) {
+    if (!(predicted.weights()[j] > 0.0)) continue;
+    for (int k = 0; k < measurement.size(); ++k) {
+      if (!(measurement.weights()[k] > 0.0)) continue;
+      // Residual of z about the pair's mean, z = innovation + pbar + mbar.
+      const Vec2 u = innovation - (predicted.means()[j] - pbar) - (measurement.means()[k] - mbar);
+      const Mat2 c = predicted.covs()[j] + measurement.covs()[k];  // both SPD (validated)
+      const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
+      const double d2 =
+          (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
+      r.d2 = std::min(r.d2, d2);
+    }
+  }
+  r.threshold = reject_level == 0.0 ? kInf : chi2_quantile(1.0 - reject_level, 2);
+  r.reject = r.d2 > r.threshold;
+  return r;
+}
+
+Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement,
+                                 const Gaussian2& predicted, double reject_level) {
+  return mixture_chi2_gate(innovation, measurement, Gmm2::from_gaussian(predicted), reject_level);
+}
+
 // ---- batched
 // -----------------------------------------------------------------------------------------
 

@@ -115,6 +115,14 @@ def gm_gate(
 def gm_gate(
     innovation: _ArrayLike, measurement: Gmm2, predicted: Gaussian2, reject_level: float
 ) -> GmGateResult: ...
+@_gmm_overload
+def mixture_chi2_gate(
+    innovation: _ArrayLike, measurement: Gmm2, predicted: Gmm2, reject_level: float
+) -> Chi2GateResult: ...
+@_gmm_overload
+def mixture_chi2_gate(
+    innovation: _ArrayLike, measurement: Gmm2, predicted: Gaussian2, reject_level: float
+) -> Chi2GateResult: ...
 def tail_threshold_batch(
     weights: _ArrayLike, means: _ArrayLike | None, sigmas: _ArrayLike, tail: float
 ) -> _F64: ...

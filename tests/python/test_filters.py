@@ -336,7 +336,49 @@ def test_gm_gating_rate_bound(rng: np.random.Generator, filt: str, level: float)
     assert 0 < res.n_rejected <= hi, f"{res.n_rejected}/{res.n_fixes} rejected, bound {bound:.3f}"
 
 
-@pytest.mark.parametrize(("filt", "gating"), [("spf", "chi2"), ("spf", "gm"), ("gsf", "gm")])
+@pytest.mark.parametrize("filt", ["gsf", "spf"])
+@pytest.mark.parametrize("level", [0.01, 0.025])
+def test_mixture_chi2_gating_stays_within_its_level(
+    rng: np.random.Generator, filt: str, level: float
+) -> None:
+    """The runner's mixture chi2 gate on data drawn from the filter's own K = 3 model: the
+    false-rejection rate stays at or below the level (one-sided binomial bound over three
+    traversals), where eq. (15) reaches exp(-z^2 / 2) (test above)."""
+    rejected = offered = 0
+    for _ in range(3):
+        t, truth, fixes, mix = traversal(rng, 2000, 3)
+        cfg = kse.TrackConfig(
+            filter=filt,
+            gating="mixture_chi2",
+            reject_level=level,
+            sigma_accel=0.5,
+            max_components=3,
+            sigma_yaw_accel=0.1,
+            initial_state=truth[0],
+            initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
+        )
+        res = kse.run_track(t, fixes, mix, cfg)
+        rejected += res.n_rejected
+        offered += res.n_fixes
+    hi = stats.binom.ppf(0.999, offered, level)
+    assert 0 < rejected <= hi, f"{rejected}/{offered} rejected at level {level}"
+
+
+def test_mixture_chi2_gating_with_one_component_is_chi2_gating(rng: np.random.Generator) -> None:
+    t, truth, fixes, mix = traversal(rng, 1500, 1)
+    fixes[100::50] += 15.0  # some outliers so that both gates reject
+    flags = {}
+    for gating in ("chi2", "mixture_chi2"):
+        cfg = kse.TrackConfig(gating=gating, reject_level=0.025, initial_state=truth[0])
+        flags[gating] = kse.run_track(t, fixes, mix, cfg).rejected
+    assert flags["chi2"].sum() > 0
+    np.testing.assert_array_equal(flags["chi2"], flags["mixture_chi2"])
+
+
+@pytest.mark.parametrize(
+    ("filt", "gating"),
+    [("spf", "chi2"), ("spf", "gm"), ("gsf", "gm"), ("gsf", "mixture_chi2")],
+)
 def test_gating_rejects_gross_outliers(rng: np.random.Generator, filt: str, gating: str) -> None:
     n = 600
     t, truth, fixes, mix = traversal(rng, n, 3)

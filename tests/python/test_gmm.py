@@ -339,6 +339,60 @@ def test_gm_gate_betas_match_scipy(rng: np.random.Generator) -> None:
     assert "GmGateResult(distance=" in repr(r)
 
 
+def test_mixture_chi2_gate_d2_is_the_smallest_pair_distance(rng: np.random.Generator) -> None:
+    # Oracle: numpy over every (prediction, measurement) pair, residuals about the pair means.
+    for _ in range(30):
+        mw, mm, mc = random_gmm2(rng, 3, True)
+        pw, pm, pc = random_gmm2(rng, 2, True)
+        meas = kse.Gmm2(weights=mw, covs=mc, means=mm)
+        pred = kse.Gmm2(weights=pw, covs=pc, means=pm)
+        nu = rng.normal(0, 6, 2)
+        z = nu + pw @ pm + mw @ mm
+        d2 = min(
+            (z - pm[j] - mm[k]) @ np.linalg.solve(pc[j] + mc[k], z - pm[j] - mm[k])
+            for j in range(2)
+            for k in range(3)
+        )
+        r = kse.mixture_chi2_gate(nu, meas, pred, 0.01)
+        assert r.d2 == pytest.approx(d2, rel=1e-11)
+        assert r.threshold == pytest.approx(stats.chi2.ppf(0.99, 2), rel=1e-14)
+        assert r.reject == (d2 > stats.chi2.ppf(0.99, 2))
+    # One pair: exactly the chi2 gate on the summed covariance.
+    g = kse.Gaussian2(cov=np.array([[4.0, 1.0], [1.0, 2.0]]))
+    one = kse.Gmm2(weights=[1.0], covs=[np.diag([1.0, 3.0])])
+    for nu in rng.normal(0, 4, (20, 2)):
+        a = kse.mixture_chi2_gate(nu, one, g, 0.025)
+        b = kse.chi2_gate(nu, np.array([[5.0, 1.0], [1.0, 5.0]]), 0.025)
+        assert a.d2 == pytest.approx(b.d2, rel=1e-13) and a.reject == b.reject
+    assert not kse.mixture_chi2_gate([1e6, 0.0], one, g, 0.0).reject
+    with pytest.raises(ValueError, match="reject_level"):
+        kse.mixture_chi2_gate([1.0, 0.0], one, g, 1.0)
+    with pytest.raises(ValueError, match="innovation"):
+        kse.mixture_chi2_gate([np.nan, 0.0], one, g, 0.01)
+
+
+@pytest.mark.parametrize("level", [0.01, 0.025, 0.1])
+def test_mixture_chi2_gate_never_rejects_more_than_its_level(
+    rng: np.random.Generator, level: float
+) -> None:
+    """Data drawn from the predictive mixture itself (prediction x measurement pairs): the
+    false-rejection rate is at most the level (one-sided binomial bound), unlike eq. (15)."""
+    n = 20000
+    for trial in range(3):
+        mw, mm, mc = random_gmm2(rng, 3, trial > 0)
+        pw, pm, pc = random_gmm2(rng, 2, True)
+        meas = kse.Gmm2(weights=mw, covs=mc, means=mm)
+        pred = kse.Gmm2(weights=pw, covs=pc, means=pm)
+        j = rng.choice(2, size=n, p=pw)
+        k = rng.choice(3, size=n, p=mw)
+        chol = np.linalg.cholesky(pc[j] + mc[k])
+        z = pm[j] + mm[k] + np.einsum("nij,nj->ni", chol, rng.normal(size=(n, 2)))
+        centre = pw @ pm + mw @ mm
+        rejected = sum(kse.mixture_chi2_gate(zi - centre, meas, pred, level).reject for zi in z)
+        hi = stats.binom.ppf(0.999, n, level)
+        assert 0 < rejected <= hi, f"{rejected}/{n} rejected at level {level}"
+
+
 # ---- batched ------------------------------------------------------------------------------------
 
 

@@ -189,8 +189,9 @@ class GaussianSumFilter {
 
 /// Which filter the runner uses.
 enum class FilterKind { kSpf, kGsf };
-/// Measurement gating (Table I): none, chi2 on the NIS (eq. 12), or GM gating (eq. 15).
-enum class GatingMode { kNone, kChi2, kGm };
+/// Measurement gating (Table I): none, chi2 on the NIS (eq. 12), GM gating (eq. 15), or the
+/// mixture chi2 gate (mixture_chi2_gate: a GM gate whose false-rejection rate is <= the level).
+enum class GatingMode { kNone, kChi2, kGm, kMixtureChi2 };
 
 /// Configuration of run_track. Initialisation: with initial_state, the filter starts at t[0]
 /// from N(initial_state, initial_cov) and updates with the fix at step 0. Otherwise it starts at

@@ -139,6 +139,19 @@ struct GmGateResult {
 [[nodiscard]] GmGateResult gm_gate(const Vec2& innovation, const Gmm2& measurement,
                                    const Gaussian2& predicted, double reject_level);
 
+/// Mixture chi2 gate, a GM gate with a guaranteed rate (not in the paper): z = h(s) + v with
+/// h(s) ~ predicted and v ~ measurement has the predictive mixture of the pairs
+/// N(mu_j + m_k, P_j + R_k), weights w_j w_k. Reject when z lies outside the (1 - level) chi2
+/// region of every pair: d2 = min over pairs of the pair's Mahalanobis distance squared. On data
+/// drawn from that mixture the false-rejection rate is at most reject_level (each pair's region
+/// holds 1 - level of its own draws), with equality for a single pair (then it is chi2_gate).
+/// innovation: z minus the centre of the predictive mixture (the predicted mixture's mean plus
+/// the measurement mixture's mean), as for gm_gate. Returns d2 = that minimum.
+[[nodiscard]] Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement,
+                                               const Gmm2& predicted, double reject_level);
+[[nodiscard]] Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement,
+                                               const Gaussian2& predicted, double reject_level);
+
 // ---- Scalar helpers -----------------------------------------------------------------------------
 
 /// Standard normal quantile Phi^-1(p) (scipy.special.ndtri), to ~1 ulp: a rational first guess

@@ -89,7 +89,7 @@ def register_track(subparsers: Any) -> None:
     p.add_argument("input", help="CSV: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y]")
     p.add_argument("output", help="track CSV to write")
     p.add_argument("--filter", choices=["spf", "gsf"], default="spf")
-    p.add_argument("--gating", choices=["none", "chi2", "gm"], default="none")
+    p.add_argument("--gating", choices=["none", "chi2", "gm", "mixture_chi2"], default="none")
     p.add_argument("--level", type=float, default=0.0, help="rejection level 1 - alpha")
     from kse import _core
 
