@@ -291,21 +291,30 @@ bool chol2(const Mat2& a, Mat2& l) {
   return true;
 }
 
-}  // namespace
-
-UpdateInfo SquareRootUkf::innovation(const Vec2& z, const Mat2& R) const {
+// Validates z and R; the innovation z - H x and its covariance H P H^T + R (H S = [S00 0]).
+UpdateInfo innovation_moments(const Vec5& x, const Mat5& s, const Vec2& z, const Mat2& R) {
   check_noise(R);
   KSE_CHECK(z.allFinite(), "z: must be finite");
   UpdateInfo info;
-  const Mat2 s00 = s_.topLeftCorner<2, 2>();
-  info.innovation = z - x_.head<2>();
+  const Mat2 s00 = s.topLeftCorner<2, 2>();
+  info.innovation = z - x.head<2>();
   info.innovation_cov = s00 * s00.transpose() + R;
+  return info;
+}
+
+// A measurement the filter cannot use (numerically): infinite NIS, zero likelihood.
+UpdateInfo& mark_unusable(UpdateInfo& info) {
+  info.nis = std::numeric_limits<double>::infinity();
+  info.log_likelihood = -std::numeric_limits<double>::infinity();
+  return info;
+}
+
+}  // namespace
+
+UpdateInfo SquareRootUkf::innovation(const Vec2& z, const Mat2& R) const {
+  UpdateInfo info = innovation_moments(x_, s_, z, R);
   Mat2 lz;
-  if (!chol2(info.innovation_cov, lz)) {
-    info.nis = std::numeric_limits<double>::infinity();
-    info.log_likelihood = -std::numeric_limits<double>::infinity();
-    return info;
-  }
+  if (!chol2(info.innovation_cov, lz)) return mark_unusable(info);
   const Vec2 w = lz.triangularView<Eigen::Lower>().solve(info.innovation);
   info.nis = w.squaredNorm();
   info.log_likelihood = -kLog2Pi - std::log(lz(0, 0) * lz(1, 1)) - 0.5 * info.nis;
@@ -333,18 +342,12 @@ void givens_cols(M& m, int row, int a, int b) {
 }  // namespace
 
 UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
-  check_noise(R);
-  KSE_CHECK(z.allFinite(), "z: must be finite");
-  UpdateInfo info;
+  UpdateInfo info = innovation_moments(x_, s_, z, R);
   const Mat2 s00 = s_.topLeftCorner<2, 2>();
-  info.innovation = z - x_.head<2>();
-  info.innovation_cov = s00 * s00.transpose() + R;
   Mat2 lr;
   if (!chol2(R, lr)) {
-    info.nis = std::numeric_limits<double>::infinity();
-    info.log_likelihood = -std::numeric_limits<double>::infinity();
     ++counters_.numerical_resets;
-    return info;
+    return mark_unusable(info);
   }
   // Array form with H = [I 0]: the LQ factorisation of the pre-array
   //   [[Lr, H S], [0, S]] = [[Lz, 0], [Kbar, S+]] Q
