@@ -287,19 +287,26 @@ def test_monte_carlo_anees_anis_in_band(rng: np.random.Generator) -> None:
 # ---- gating --------------------------------------------------------------------------------------
 
 
+def model_config(filt: str, gating: str, level: float, start: np.ndarray) -> kse.TrackConfig:
+    """The filter matched to traversal()'s model, started at the truth."""
+    return kse.TrackConfig(
+        filter=filt,
+        gating=gating,
+        reject_level=level,
+        sigma_accel=0.5,
+        sigma_yaw_accel=0.1,
+        max_components=3,
+        initial_state=start,
+        initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
+    )
+
+
 def test_chi2_gating_false_rejection_rate(rng: np.random.Generator) -> None:
     level, n, runs = 0.025, 1500, 4
     rejected = offered = 0
     for _ in range(runs):
         t, truth, fixes, mix = traversal(rng, n, 1)
-        cfg = kse.TrackConfig(
-            gating="chi2",
-            reject_level=level,
-            sigma_accel=0.5,
-            sigma_yaw_accel=0.1,
-            initial_state=truth[0],
-            initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
-        )
+        cfg = model_config("spf", "chi2", level, truth[0])
         res = kse.run_track(t, fixes, mix, cfg)
         assert res.n_fixes == n and res.n_rejected == int(res.rejected.sum())
         rejected += res.n_rejected
@@ -319,16 +326,7 @@ def test_gm_gating_rate_bound(rng: np.random.Generator, filt: str, level: float)
     docs/filters.md). Check the rate stays under that bound and that the gate does reject."""
     n = 3000
     t, truth, fixes, mix = traversal(rng, n, 3)
-    cfg = kse.TrackConfig(
-        filter=filt,
-        gating="gm",
-        reject_level=level,
-        sigma_accel=0.5,
-        max_components=3,
-        sigma_yaw_accel=0.1,
-        initial_state=truth[0],
-        initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
-    )
+    cfg = model_config(filt, "gm", level, truth[0])
     res = kse.run_track(t, fixes, mix, cfg)
     z = stats.norm.isf(level / 2)
     bound = np.exp(-0.5 * z * z)
@@ -347,16 +345,7 @@ def test_mixture_chi2_gating_stays_within_its_level(
     rejected = offered = 0
     for _ in range(3):
         t, truth, fixes, mix = traversal(rng, 2000, 3)
-        cfg = kse.TrackConfig(
-            filter=filt,
-            gating="mixture_chi2",
-            reject_level=level,
-            sigma_accel=0.5,
-            max_components=3,
-            sigma_yaw_accel=0.1,
-            initial_state=truth[0],
-            initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
-        )
+        cfg = model_config(filt, "mixture_chi2", level, truth[0])
         res = kse.run_track(t, fixes, mix, cfg)
         rejected += res.n_rejected
         offered += res.n_fixes
@@ -385,16 +374,7 @@ def test_gating_rejects_gross_outliers(rng: np.random.Generator, filt: str, gati
     bad = np.zeros(n, bool)
     bad[50::20] = True
     fixes[bad] += rng.choice([-1, 1], size=(bad.sum(), 2)) * 200.0
-    cfg = kse.TrackConfig(
-        filter=filt,
-        gating=gating,
-        reject_level=0.01,
-        max_components=3,
-        sigma_accel=0.5,
-        sigma_yaw_accel=0.1,
-        initial_state=truth[0],
-        initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
-    )
+    cfg = model_config(filt, gating, 0.01, truth[0])
     res = kse.run_track(t, fixes, mix, cfg, truth[:, :2])
     assert np.all(res.rejected[bad]), "every 200 m outlier must be rejected"
     ungated = kse.run_track(
