@@ -55,7 +55,12 @@ def _write_csv(path: Path, rng: np.random.Generator, n: int = 120, k: int = 2) -
 
 
 @pytest.mark.parametrize(
-    "args", [["--filter", "spf"], ["--filter", "gsf", "--gating", "gm", "--level", "0.01"]]
+    "args",
+    [
+        ["--filter", "spf"],
+        ["--filter", "gsf", "--gating", "gm", "--level", "0.01"],
+        ["--filter", "gsf", "--gating", "mixture_chi2", "--level", "0.025"],
+    ],
 )
 def test_cpp_program_matches_python_runner(
     tmp_path: Path, rng: np.random.Generator, args: list[str]
