@@ -575,11 +575,16 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   p_.resize(n);
   ld_.resize(n);
   ld2_.resize(n);
-  for (int i = 0; i < n; ++i) {
+  // Covariance and log-dets (5-D and of the position block) of component i, P = S S^T.
+  auto cache = [&](int i, const Mat5& p) {
     const Mat5& s = bank_[i].filter.factor();
-    p_[i].noalias() = s * s.transpose();
+    p_[i] = p;
     ld_[i] = log_det_factor(s);
     ld2_[i] = 2.0 * std::log(s(0, 0) * s(1, 1));
+  };
+  for (int i = 0; i < n; ++i) {
+    const Mat5& s = bank_[i].filter.factor();
+    cache(i, s * s.transpose());
   }
   const bool salmond = options_.merge == MergeCriterion::kSalmond;
   Mat5 l_tot = Mat5::Identity();
@@ -652,16 +657,14 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   const std::vector<double>& c = cost_;
   for (int i = 0; i < n; ++i)
     for (int j = i + 1; j < n; ++j) set_cost(i, j);
-  alive_.assign(n, 1);
-  live_.resize(n);
+  live_.resize(n);  // indices of the components still in the bank, ascending
   for (int i = 0; i < n; ++i) live_[i] = i;
-  int count = n;
-  while (count > cap) {
-    int bi = -1, bj = -1;
+  while (static_cast<int>(live_.size()) > cap) {
+    int bi, bj;
     for (;;) {
       bi = bj = -1;
       double best = std::numeric_limits<double>::infinity();
-      const int nl = static_cast<int>(live_.size());  // alive indices, ascending
+      const int nl = static_cast<int>(live_.size());
       for (int u = 0; u < nl; ++u) {
         const int i = live_[u];
         const double* row = &c[static_cast<size_t>(i) * n];
@@ -712,26 +715,18 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
     a.filter.s_ = s;
     a.weight = w;
     if (parent_[bi] != parent_[bj]) parent_[bi] = -1;
-    alive_[bj] = 0;
     live_.erase(std::find(live_.begin(), live_.end(), bj));
-    --count;
     ++merges_;
-    if (count <= cap) break;  // the last merge needs no new costs
-    p_[bi] = ok && !lifted ? pm : Mat5(s * s.transpose());
-    ld_[bi] = log_det_factor(s);
-    ld2_[bi] = 2.0 * std::log(s(0, 0) * s(1, 1));
-    for (int j = 0; j < n; ++j) {
-      if (!alive_[j] || j == bi) continue;
-      set_cost(std::min(bi, j), std::max(bi, j));
+    if (static_cast<int>(live_.size()) <= cap) break;  // the last merge needs no new costs
+    cache(bi, ok && !lifted ? pm : Mat5(s * s.transpose()));
+    for (const int j : live_) {
+      if (j != bi) set_cost(std::min(bi, j), std::max(bi, j));
     }
   }
-  size_t out = 0;
-  for (int i = 0; i < n; ++i) {
-    if (!alive_[i]) continue;
-    if (static_cast<int>(out) != i) bank_[out] = std::move(bank_[i]);
-    ++out;
+  for (size_t out = 0; out < live_.size(); ++out) {
+    if (static_cast<int>(out) != live_[out]) bank_[out] = std::move(bank_[live_[out]]);
   }
-  bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(out), bank_.end());
+  bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(live_.size()), bank_.end());
 }
 
 Vec5 GaussianSumFilter::mean() const {

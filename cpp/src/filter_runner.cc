@@ -458,13 +458,12 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
         res.nis(i) = nu.dot(s.ldlt().solve(nu));
         if (gating && config.gating == GatingMode::kChi2) {
           reject = res.nis(i) > chi2_thr;
-        } else if (gating && config.gating == GatingMode::kGm) {
-          const Gmm2 meas(noise.w, noise.cov_inertial);
-          reject = gm_gate(nu, meas, bank->predicted_measurement(), config.reject_level).reject;
         } else if (gating) {
           const Gmm2 meas(noise.w, noise.cov_inertial);
-          reject = mixture_chi2_gate(nu, meas, bank->predicted_measurement(), config.reject_level)
-                       .reject;
+          const Gmm2 pred = bank->predicted_measurement();
+          reject = config.gating == GatingMode::kGm
+                       ? gm_gate(nu, meas, pred, config.reject_level).reject
+                       : mixture_chi2_gate(nu, meas, pred, config.reject_level).reject;
         }
         if (!reject) bank->update(z, noise.w, noise.cov_inertial);
       } else {

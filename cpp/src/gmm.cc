@@ -272,6 +272,15 @@ void check_level(double level) {
             "reject_level: must satisfy 0 <= reject_level < 1, got " << level);
 }
 
+// chi2_2 gate threshold at rejection level 1 - alpha (infinite for level 0: never reject).
+double gate_threshold(double level) { return level == 0.0 ? kInf : chi2_quantile(1.0 - level, 2); }
+
+// u^T C^-1 u for a symmetric positive definite 2x2 C (closed form).
+double mahalanobis2(const Vec2& u, const Mat2& c) {
+  const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
+  return (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
+}
+
 }  // namespace
 
 // ---- Gmm1
@@ -615,12 +624,9 @@ Chi2GateResult chi2_gate(const Vec2& innovation, const Mat2& S, double reject_le
   KSE_CHECK(innovation.allFinite(), "innovation: must be finite");
   check_cov(S, "S");
   check_level(reject_level);
-  const Mat2 c = symmetrized(S);
-  const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
-  const Vec2& u = innovation;
   Chi2GateResult r;
-  r.d2 = (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
-  r.threshold = reject_level == 0.0 ? kInf : chi2_quantile(1.0 - reject_level, 2);
+  r.d2 = mahalanobis2(innovation, symmetrized(S));
+  r.threshold = gate_threshold(reject_level);
   r.reject = r.d2 > r.threshold;  // eq. (12)
   return r;
 }
@@ -665,14 +671,11 @@ Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement
       if (!(measurement.weights()[k] > 0.0)) continue;
       // Residual of z about the pair's mean, z = innovation + pbar + mbar.
       const Vec2 u = innovation - (predicted.means()[j] - pbar) - (measurement.means()[k] - mbar);
-      const Mat2 c = predicted.covs()[j] + measurement.covs()[k];  // both SPD (validated)
-      const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
-      const double d2 =
-          (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
-      r.d2 = std::min(r.d2, d2);
+      // Both covariances are SPD and symmetric (validated by Gmm2).
+      r.d2 = std::min(r.d2, mahalanobis2(u, predicted.covs()[j] + measurement.covs()[k]));
     }
   }
-  r.threshold = reject_level == 0.0 ? kInf : chi2_quantile(1.0 - reject_level, 2);
+  r.threshold = gate_threshold(reject_level);
   r.reject = r.d2 > r.threshold;
   return r;
 }

@@ -86,7 +86,7 @@ class SquareRootUkf {
   [[nodiscard]] const FilterCounters& counters() const { return counters_; }
 
   /// Builds a filter from a mean and an existing lower-triangular factor (no validation of SPD
-  /// beyond a positive diagonal); used by the GSF when it merges components.
+  /// beyond a positive diagonal), e.g. a factor kept from another filter.
   [[nodiscard]] static SquareRootUkf from_factor(const Vec5& state, const Mat5& factor,
                                                  const SigmaPointParams& params);
 
@@ -175,11 +175,11 @@ class GaussianSumFilter {
   std::vector<double> logw_, log_noise_w_;
   std::vector<GsfComponent> scratch_;
   // Reduction workspace (kept to avoid allocations per step): covariances, log-dets (5-D and of
-  // the position block), pair costs, liveness, and each candidate's prior component (-1 once
-  // merged across families).
+  // the position block), pair costs and whether each is exact, each candidate's prior component
+  // (-1 once merged across families), and the components still in the bank.
   std::vector<Mat5> p_;
   std::vector<double> ld_, ld2_, cost_;
-  std::vector<char> alive_, exact_;
+  std::vector<char> exact_;
   std::vector<int> parent_, live_;
   SigmaPointParams params_;
   GsfOptions options_;
