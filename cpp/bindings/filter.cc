@@ -80,10 +80,11 @@ py::array_t<bool> flags_to_array(const std::vector<std::uint8_t>& f) {
 
 /// The Python view of a TrackResult: numpy arrays built once.
 struct PyTrackResult {
-  py::object states, covs, has_fix, rejected, initialized, reinit, coasted, nis, error, level,
-      inside;
-  py::object d_err, credibility;
-  std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0;
+  py::object states, covs, has_fix, rejected, initialized, reinit, restarted, coasted, nis, error,
+      level, inside, level_exact, nees;
+  py::object d_err, credibility, credibility_exact, anees;
+  std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0,
+               n_restarts = 0;
   double n_r = 0.0;
   FilterCounters counters;
 };
@@ -103,6 +104,8 @@ PyTrackResult to_python(const TrackResult& r) {
   p.initialized = flags_to_array(r.initialized);
   p.reinit = flags_to_array(r.reinit);
   p.coasted = flags_to_array(r.coasted);
+  p.restarted = flags_to_array(r.restarted);
+  p.n_restarts = r.n_restarts;
   p.n_reinit = r.n_reinit;
   p.n_flips = r.n_flips;
   p.nis = mat_to_array(r.nis).attr("reshape")(n);
@@ -121,8 +124,13 @@ PyTrackResult to_python(const TrackResult& r) {
     p.inside = inside;
     p.d_err = py::float_(r.d_err);
     p.credibility = mat_to_array(r.credibility).attr("reshape")(3);
+    p.level_exact = mat_to_array(r.level_exact).attr("reshape")(n);
+    p.nees = mat_to_array(r.nees).attr("reshape")(n);
+    p.credibility_exact = mat_to_array(r.credibility_exact).attr("reshape")(3);
+    p.anees = py::float_(r.anees);
   } else {
     p.error = p.level = p.inside = p.d_err = p.credibility = py::none();
+    p.level_exact = p.nees = p.credibility_exact = p.anees = py::none();
   }
   return p;
 }
@@ -181,7 +189,9 @@ std::string repr_config(const TrackConfig& c) {
      << ", initial_state=" << (c.initial_state ? "given" : "None (from fixes)")
      << ", init_baseline=" << c.init_baseline << ", init_window=" << c.init_window
      << ", max_predict_dt=" << c.max_predict_dt << ", reinit_gap=" << c.reinit_gap
-     << ", canonical_speed=" << (c.canonical_speed ? "True" : "False") << ")";
+     << ", canonical_speed=" << (c.canonical_speed ? "True" : "False")
+     << ", error_share=" << c.error_share << ", error_tau=" << c.error_tau
+     << ", lost_rejections=" << c.lost_rejections << ", max_speed=" << c.max_speed << ")";
   return os.str();
 }
 
@@ -326,7 +336,8 @@ void bind_filter(py::module_& m) {
                        double sa, double sw, double alpha, double beta, double kappa, int cap,
                        double prune, const std::string& merge, const py::object& s0,
                        const py::object& p0, double sp, double sh, double sv, double sy, double tau,
-                       double baseline, double window, double max_dt, double gap, bool canonical) {
+                       double baseline, double window, double max_dt, double gap, bool canonical,
+                       double share, double etau, int lost, double vmax) {
              TrackConfig c;
              c.filter = parse_filter(filter);
              c.gating = parse_gating(gating);
@@ -345,6 +356,10 @@ void bind_filter(py::module_& m) {
              c.max_predict_dt = max_dt;
              c.reinit_gap = gap;
              c.canonical_speed = canonical;
+             c.error_share = share;
+             c.error_tau = etau;
+             c.lost_rejections = lost;
+             c.max_speed = vmax;
              return c;
            }),
            py::kw_only(), py::arg("filter") = "spf", py::arg("gating") = "none",
@@ -364,7 +379,11 @@ void bind_filter(py::module_& m) {
            py::arg("init_window") = TrackConfig{}.init_window,
            py::arg("max_predict_dt") = TrackConfig{}.max_predict_dt,
            py::arg("reinit_gap") = TrackConfig{}.reinit_gap,
-           py::arg("canonical_speed") = TrackConfig{}.canonical_speed)
+           py::arg("canonical_speed") = TrackConfig{}.canonical_speed,
+           py::arg("error_share") = TrackConfig{}.error_share,
+           py::arg("error_tau") = TrackConfig{}.error_tau,
+           py::arg("lost_rejections") = TrackConfig{}.lost_rejections,
+           py::arg("max_speed") = TrackConfig{}.max_speed)
       .def_property(
           "filter", [](const TrackConfig& c) { return filter_name(c.filter); },
           [](TrackConfig& c, const std::string& s) { c.filter = parse_filter(s); })
@@ -384,6 +403,10 @@ void bind_filter(py::module_& m) {
       .def_readwrite("max_predict_dt", &TrackConfig::max_predict_dt)
       .def_readwrite("reinit_gap", &TrackConfig::reinit_gap)
       .def_readwrite("canonical_speed", &TrackConfig::canonical_speed)
+      .def_readwrite("error_share", &TrackConfig::error_share)
+      .def_readwrite("error_tau", &TrackConfig::error_tau)
+      .def_readwrite("lost_rejections", &TrackConfig::lost_rejections)
+      .def_readwrite("max_speed", &TrackConfig::max_speed)
       .def("__repr__", &repr_config);
 
   py::class_<PyTrackResult>(m, "TrackResult", "Output of run_track, one row per time stamp.")
@@ -394,6 +417,12 @@ void bind_filter(py::module_& m) {
       .def_readonly("initialized", &PyTrackResult::initialized)
       .def_readonly("reinit", &PyTrackResult::reinit)
       .def_readonly("coasted", &PyTrackResult::coasted)
+      .def_readonly("restarted", &PyTrackResult::restarted)
+      .def_readonly("n_restarts", &PyTrackResult::n_restarts)
+      .def_readonly("level_exact", &PyTrackResult::level_exact)
+      .def_readonly("credibility_exact", &PyTrackResult::credibility_exact)
+      .def_readonly("nees", &PyTrackResult::nees)
+      .def_readonly("anees", &PyTrackResult::anees)
       .def_readonly("n_reinit", &PyTrackResult::n_reinit)
       .def_readonly("n_flips", &PyTrackResult::n_flips)
       .def_readonly("nis", &PyTrackResult::nis)
@@ -410,7 +439,7 @@ void bind_filter(py::module_& m) {
       .def("__repr__", [](const PyTrackResult& r) {
         std::ostringstream os;
         os << "TrackResult(N=" << py::len(r.states) << ", n_fixes=" << r.n_fixes
-           << ", n_r=" << r.n_r << ", n_reinit=" << r.n_reinit;
+           << ", n_r=" << r.n_r << ", n_reinit=" << r.n_reinit << ", n_restarts=" << r.n_restarts;
         if (!r.d_err.is_none()) os << ", d_err=" << r.d_err.cast<double>();
         os << ")";
         return os.str();

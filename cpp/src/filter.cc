@@ -17,14 +17,17 @@ namespace kse {
 
 namespace {
 
-constexpr int kN = 5;
 constexpr double kLog2Pi = 1.8378770664093454836;
 
-bool all_finite(const Vec5& x, const Mat5& s) { return x.allFinite() && s.allFinite(); }
+template <int N>
+bool all_finite(const VecN<N>& x, const MatN<N>& s) {
+  return x.allFinite() && s.allFinite();
+}
 
 // Residual a - b with the angle (index 2) wrapped.
-Vec5 residual(const Vec5& a, const Vec5& b) {
-  Vec5 d = a - b;
+template <int N>
+VecN<N> residual(const VecN<N>& a, const VecN<N>& b) {
+  VecN<N> d = a - b;
   d(2) = wrap_angle(d(2));
   return d;
 }
@@ -33,9 +36,9 @@ Vec5 residual(const Vec5& a, const Vec5& b) {
 // fixed row count (Eigen's HouseholderQR works on dynamic blocks, which dominate at this size);
 // Golub & Van Loan, Matrix Computations, alg. 5.1.1 and 5.2.1. Non-finite input falls back to
 // Eigen's implementation.
-template <int Rows>
-Mat5 lower_from_qr_fixed(const Eigen::Matrix<double, Rows, 5>& rows) {
-  Eigen::Matrix<double, Rows, 5> a = rows;
+template <int Rows, int kN>
+MatN<kN> lower_from_qr_fixed(const Eigen::Matrix<double, Rows, kN>& rows) {
+  Eigen::Matrix<double, Rows, kN> a = rows;
   for (int k = 0; k < kN; ++k) {
     double sigma = 0.0;
     for (int i = k + 1; i < Rows; ++i) sigma += a(i, k) * a(i, k);
@@ -43,8 +46,8 @@ Mat5 lower_from_qr_fixed(const Eigen::Matrix<double, Rows, 5>& rows) {
     if (sigma == 0.0) continue;  // column already reduced (its sign is fixed below)
     const double norm = std::sqrt(x0 * x0 + sigma);
     if (!std::isfinite(norm)) {
-      Eigen::HouseholderQR<Eigen::Matrix<double, Rows, 5>> qr(rows);
-      Mat5 r = qr.matrixQR().template topRows<5>().template triangularView<Eigen::Upper>();
+      Eigen::HouseholderQR<Eigen::Matrix<double, Rows, kN>> qr(rows);
+      MatN<kN> r = qr.matrixQR().template topRows<kN>().template triangularView<Eigen::Upper>();
       for (int j = 0; j < kN; ++j) {
         if (r(j, j) < 0.0) r.row(j) = -r.row(j);
       }
@@ -64,7 +67,7 @@ Mat5 lower_from_qr_fixed(const Eigen::Matrix<double, Rows, 5>& rows) {
     }
     a(k, k) = beta;
   }
-  Mat5 r = a.template topRows<5>().template triangularView<Eigen::Upper>();
+  MatN<kN> r = a.template topRows<kN>().template triangularView<Eigen::Upper>();
   for (int k = 0; k < kN; ++k) {
     if (r(k, k) < 0.0) r.row(k) = -r.row(k);
   }
@@ -75,19 +78,8 @@ Mat5 lower_from_qr_fixed(const Eigen::Matrix<double, Rows, 5>& rows) {
 
 namespace detail {
 
-bool rank1_inplace(Mat5& out, Vec5& x, double sign);
-
-bool chol_rank1(Mat5& L, Vec5 x, double sign) {
-  // Classic rank-one Cholesky modification, column by column. A downdate works on a copy so that
-  // a failure leaves L unchanged; an update can only fail on non-finite input.
-  if (sign > 0.0) return rank1_inplace(L, x, 1.0);
-  Mat5 out = L;
-  if (!rank1_inplace(out, x, -1.0)) return false;
-  L = out;
-  return true;
-}
-
-bool rank1_inplace(Mat5& out, Vec5& x, double sign) {
+template <int kN>
+bool rank1_inplace(MatN<kN>& out, VecN<kN>& x, double sign) {
   for (int k = 0; k < kN; ++k) {
     const double lkk = out(k, k);
     const double r2 = lkk * lkk + sign * x(k) * x(k);
@@ -105,30 +97,51 @@ bool rank1_inplace(Mat5& out, Vec5& x, double sign) {
   return out.allFinite();
 }
 
-Mat5 lower_from_qr(const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 5>>& rows) {
-  // rows (m x 5), m >= 5: returns lower-triangular L with L L^T = rows^T rows, diag >= 0.
-  Eigen::HouseholderQR<Eigen::Matrix<double, Eigen::Dynamic, 5, 0, 32, 5>> qr(rows);
-  Mat5 r = qr.matrixQR().topRows<5>().triangularView<Eigen::Upper>();
+template <int kN>
+bool chol_rank1_n(MatN<kN>& L, VecN<kN> x, double sign) {
+  // Classic rank-one Cholesky modification, column by column. A downdate works on a copy so that
+  // a failure leaves L unchanged; an update can only fail on non-finite input.
+  if (sign > 0.0) return rank1_inplace<kN>(L, x, 1.0);
+  MatN<kN> out = L;
+  if (!rank1_inplace<kN>(out, x, -1.0)) return false;
+  L = out;
+  return true;
+}
+
+bool chol_rank1(Mat5& L, Vec5 x, double sign) { return chol_rank1_n<5>(L, x, sign); }
+
+template <int kN>
+MatN<kN> lower_from_qr_n(const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, kN>>& rows) {
+  // rows (m x N), m >= N: returns lower-triangular L with L L^T = rows^T rows, diag >= 0.
+  Eigen::HouseholderQR<Eigen::Matrix<double, Eigen::Dynamic, kN, 0, 32, kN>> qr(rows);
+  MatN<kN> r = qr.matrixQR().template topRows<kN>().template triangularView<Eigen::Upper>();
   for (int k = 0; k < kN; ++k) {
     if (r(k, k) < 0.0) r.row(k) = -r.row(k);
   }
   return r.transpose();
 }
 
-Mat5 factor_psd(const Mat5& p) {
+Mat5 lower_from_qr(const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 5>>& rows) {
+  return lower_from_qr_n<5>(rows);
+}
+
+template <int kN>
+MatN<kN> factor_psd_n(const MatN<kN>& p) {
   // Cholesky when possible; otherwise eigenvalues clamped to a small positive floor.
-  const Mat5 sym = 0.5 * (p + p.transpose());
-  Eigen::LLT<Mat5> llt(sym);
+  const MatN<kN> sym = 0.5 * (p + p.transpose());
+  Eigen::LLT<MatN<kN>> llt(sym);
   if (llt.info() == Eigen::Success && llt.matrixL().toDenseMatrix().diagonal().minCoeff() > 0.0) {
     return llt.matrixL();
   }
-  Eigen::SelfAdjointEigenSolver<Mat5> es(sym);
-  Vec5 ev = es.eigenvalues();
+  Eigen::SelfAdjointEigenSolver<MatN<kN>> es(sym);
+  VecN<kN> ev = es.eigenvalues();
   const double floor = std::max(ev.cwiseAbs().maxCoeff(), 1e-300) * 1e-14;
   for (int i = 0; i < kN; ++i) ev(i) = std::max(ev(i), floor);
-  const Mat5 a = es.eigenvectors() * ev.cwiseSqrt().asDiagonal();  // A A^T = repaired P
-  return lower_from_qr(a.transpose());
+  const MatN<kN> a = es.eigenvectors() * ev.cwiseSqrt().asDiagonal();  // A A^T = repaired P
+  return lower_from_qr_n<kN>(a.transpose());
 }
+
+Mat5 factor_psd(const Mat5& p) { return factor_psd_n<5>(p); }
 
 }  // namespace detail
 
@@ -141,13 +154,15 @@ FilterCounters& FilterCounters::operator+=(const FilterCounters& o) {
 
 // ---- SquareRootUkf ----------------------------------------------------------------------------
 
-void SquareRootUkf::set_weights() {
+template <int N>
+void BasicSquareRootUkf<N>::set_weights() {
+  constexpr int kN = N;
   const auto& p = params_;
   KSE_CHECK(std::isfinite(p.alpha) && p.alpha > 0.0,
             "sigma_points.alpha: must be > 0, got " << p.alpha);
   KSE_CHECK(std::isfinite(p.beta), "sigma_points.beta: must be finite, got " << p.beta);
   KSE_CHECK(std::isfinite(p.kappa) && kN + p.kappa > 0.0,
-            "sigma_points.kappa: n + kappa must be > 0 (n = 5), got kappa = " << p.kappa);
+            "sigma_points.kappa: n + kappa must be > 0 (n = " << kN << "), got kappa = " << p.kappa);
   const double lambda = p.alpha * p.alpha * (kN + p.kappa) - kN;
   gamma_ = std::sqrt(kN + lambda);
   w0m_ = lambda / (kN + lambda);
@@ -155,7 +170,9 @@ void SquareRootUkf::set_weights() {
   w0c_extra_ = p.beta - p.alpha * p.alpha;
 }
 
-SquareRootUkf::SquareRootUkf(const Vec5& state, const Mat5& cov, const SigmaPointParams& params)
+template <int N>
+BasicSquareRootUkf<N>::BasicSquareRootUkf(const Vec& state, const Mat& cov,
+                                          const SigmaPointParams& params)
     : params_(params) {
   set_weights();
   KSE_CHECK(state.allFinite(), "state: must be finite");
@@ -163,7 +180,7 @@ SquareRootUkf::SquareRootUkf(const Vec5& state, const Mat5& cov, const SigmaPoin
   KSE_CHECK((cov - cov.transpose()).cwiseAbs().maxCoeff() <=
                 1e-9 * std::max(1.0, cov.cwiseAbs().maxCoeff()),
             "cov: must be symmetric");
-  Eigen::LLT<Mat5> llt(cov);
+  Eigen::LLT<Mat> llt(cov);
   KSE_CHECK(llt.info() == Eigen::Success, "cov: must be positive definite");
   s_ = llt.matrixL();
   KSE_CHECK(s_.diagonal().minCoeff() > 0.0 && s_.allFinite(), "cov: must be positive definite");
@@ -171,55 +188,59 @@ SquareRootUkf::SquareRootUkf(const Vec5& state, const Mat5& cov, const SigmaPoin
   x_(2) = wrap_angle(x_(2));
 }
 
-SquareRootUkf SquareRootUkf::from_factor(const Vec5& state, const Mat5& factor,
-                                         const SigmaPointParams& params) {
-  SquareRootUkf f;
+template <int N>
+BasicSquareRootUkf<N> BasicSquareRootUkf<N>::from_factor(const Vec& state, const Mat& factor,
+                                                         const SigmaPointParams& params) {
+  BasicSquareRootUkf f;
   f.params_ = params;
   f.set_weights();
   f.x_ = state;
   f.x_(2) = wrap_angle(f.x_(2));
-  f.s_ = factor.triangularView<Eigen::Lower>();
+  f.s_ = factor.template triangularView<Eigen::Lower>();
   return f;
 }
 
+template <int N>
 template <class F>
-void SquareRootUkf::predict_impl(const F& f, const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q) {
+void BasicSquareRootUkf<N>::predict_impl(const F& f,
+                                         const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q) {
+  constexpr int kN = N;
   const int m = static_cast<int>(sqrt_q.cols());
   // Sigma points chi_0 = x, chi_{i} = x + gamma S_i, chi_{i+n} = x - gamma S_i; propagate.
-  const Vec5 y0 = f(x_);
-  Eigen::Matrix<double, 5, 2 * kN> d;  // residuals Y_i - Y_0, i >= 1
+  const Vec y0 = f(x_);
+  Eigen::Matrix<double, kN, 2 * kN> d;  // residuals Y_i - Y_0, i >= 1
   for (int i = 0; i < kN; ++i) {
-    d.col(i) = residual(f(x_ + gamma_ * s_.col(i)), y0);
-    d.col(i + kN) = residual(f(x_ - gamma_ * s_.col(i)), y0);
+    d.col(i) = residual<kN>(f(Vec(x_ + gamma_ * s_.col(i))), y0);
+    d.col(i + kN) = residual<kN>(f(Vec(x_ - gamma_ * s_.col(i))), y0);
   }
   // Mean: ybar = Y_0 + sum_{i>=1} W_i (Y_i - Y_0) (sum of weights is 1).
-  const Vec5 delta = wi_ * d.rowwise().sum();
+  const Vec delta = wi_ * d.rowwise().sum();
   // Non-negative form (DESIGN.md): P = sum_{i>=1} W_i D_i D_i^T + (beta - alpha^2) delta delta^T
   // + Q, exact for any beta; QR of the positive part, then a rank-one update or downdate.
-  Mat5 s_new;
+  Mat s_new;
   if (m == 2) {  // CTRV: fixed-size QR
-    Eigen::Matrix<double, 2 * kN + 2, 5> rows;
-    rows.topRows<2 * kN>() = std::sqrt(wi_) * d.transpose();
-    rows.bottomRows<2>() = sqrt_q.transpose();
-    s_new = lower_from_qr_fixed(rows);
+    Eigen::Matrix<double, 2 * kN + 2, kN> rows;
+    rows.template topRows<2 * kN>() = std::sqrt(wi_) * d.transpose();
+    rows.template bottomRows<2>() = sqrt_q.transpose();
+    s_new = lower_from_qr_fixed<2 * kN + 2, kN>(rows);
   } else {
-    Eigen::Matrix<double, Eigen::Dynamic, 5, 0, 32, 5> rows(2 * kN + m, 5);
+    Eigen::Matrix<double, Eigen::Dynamic, kN, 0, 32, kN> rows(2 * kN + m, kN);
     rows.topRows(2 * kN) = std::sqrt(wi_) * d.transpose();
     rows.bottomRows(m) = sqrt_q.transpose();
-    s_new = detail::lower_from_qr(rows);
+    s_new = detail::lower_from_qr_n<kN>(rows);
   }
   if (w0c_extra_ != 0.0) {
-    const Vec5 u = std::sqrt(std::abs(w0c_extra_)) * delta;
-    if (!detail::chol_rank1(s_new, u, w0c_extra_ > 0.0 ? 1.0 : -1.0)) {
+    const Vec u = std::sqrt(std::abs(w0c_extra_)) * delta;
+    if (!detail::chol_rank1_n<kN>(s_new, u, w0c_extra_ > 0.0 ? 1.0 : -1.0)) {
       // Recovery: form P explicitly, clamp its spectrum and refactor (counted).
       ++counters_.predict_recoveries;
-      s_new =
-          detail::factor_psd(s_new * s_new.transpose() + w0c_extra_ * delta * delta.transpose());
+      s_new = detail::factor_psd_n<kN>(s_new * s_new.transpose() +
+                                       w0c_extra_ * delta * delta.transpose());
     }
   }
-  Vec5 x_new = y0 + delta;
+  Vec x_new = y0 + delta;
   x_new(2) = wrap_angle(x_new(2));
-  if (!all_finite(x_new, s_new)) {
+  if (!all_finite<kN>(x_new, s_new)) {
     ++counters_.numerical_resets;
     return;
   }
@@ -227,15 +248,72 @@ void SquareRootUkf::predict_impl(const F& f, const Eigen::Ref<const Eigen::Matri
   s_ = s_new;
 }
 
-void SquareRootUkf::predict(double dt, const CtrvNoise& noise) {
+template <int N>
+void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise) {
   KSE_CHECK(std::isfinite(dt) && dt > 0.0, "dt: must be > 0, got " << dt);
   const Eigen::Matrix<double, 5, 2> g = ctrv_noise_factor(x_(2), dt, noise);
   const double tau = noise.yaw_rate_tau;
-  predict_impl([dt, tau](const Vec5& s) { return ctrv_transition(s, dt, tau); }, g);
+  if constexpr (N == 5) {
+    predict_impl([dt, tau](const Vec5& s) { return ctrv_transition(s, dt, tau); }, g);
+  } else {
+    // s = [m, theta, v, theta_dot, b]: the vehicle p = m - b moves, b is held, m' = p' + b. The
+    // process noise drives p (so m) and (theta, v, theta_dot), not b.
+    Eigen::Matrix<double, N, 2> g7 = Eigen::Matrix<double, N, 2>::Zero();
+    g7.template topRows<5>() = g;
+    predict_impl(
+        [dt, tau](const Vec& s) {
+          Vec5 v = s.template head<5>();
+          v.template head<2>() -= s.template tail<2>();
+          const Vec5 v1 = ctrv_transition(v, dt, tau);
+          Vec out;
+          out.template head<5>() = v1;
+          out.template head<2>() += s.template tail<2>();
+          out.template tail<2>() = s.template tail<2>();
+          return out;
+        },
+        g7);
+  }
 }
 
-bool SquareRootUkf::canonicalize_speed() {
-  if (!(x_(3) < 0.0)) return false;
+template <int N>
+void BasicSquareRootUkf<N>::predict_fix_error(double phi, const Mat2& b_cov) {
+  if constexpr (N != 7) {
+    KSE_CHECK(false, "predict_fix_error: the filter has no fix-error state");
+  } else {
+    KSE_CHECK(std::isfinite(phi) && phi >= 0.0 && phi <= 1.0,
+              "phi: must lie in [0, 1], got " << phi);
+    KSE_CHECK(b_cov.allFinite() && b_cov(0, 0) > 0.0 && b_cov(1, 1) > 0.0 &&
+                  b_cov(0, 0) * b_cov(1, 1) - b_cov(0, 1) * b_cov(1, 0) > 0.0,
+              "b_cov: must be symmetric positive definite");
+    // x' = A x + G w: m' = m - (1 - phi) b + w, b' = phi b + w, Var(w) = (1 - phi^2) B.
+    Mat a = Mat::Identity();
+    a(0, 5) = a(1, 6) = -(1.0 - phi);
+    a(5, 5) = a(6, 6) = phi;
+    const double l00 = std::sqrt(b_cov(0, 0));
+    const double l10 = 0.5 * (b_cov(1, 0) + b_cov(0, 1)) / l00;
+    const double l11 = std::sqrt(std::max(b_cov(1, 1) - l10 * l10, 0.0));
+    const double q = std::sqrt(std::max(0.0, 1.0 - phi * phi));
+    Eigen::Matrix<double, N, 2> g = Eigen::Matrix<double, N, 2>::Zero();
+    g(0, 0) = g(5, 0) = q * l00;
+    g(1, 0) = g(6, 0) = q * l10;
+    g(1, 1) = g(6, 1) = q * l11;
+    Eigen::Matrix<double, N + 2, N> rows;
+    rows.template topRows<N>() = (a * s_).transpose();
+    rows.template bottomRows<2>() = g.transpose();
+    const Mat s_new = lower_from_qr_fixed<N + 2, N>(rows);
+    const Vec x_new = a * x_;
+    if (!all_finite<N>(x_new, s_new)) {
+      ++counters_.numerical_resets;
+      return;
+    }
+    x_ = x_new;
+    s_ = s_new;
+  }
+}
+
+template <int N>
+bool BasicSquareRootUkf<N>::canonicalize_speed(bool force) {
+  if (!force && !(x_(3) < 0.0)) return false;
   constexpr double kPi = 3.14159265358979323846;
   x_(3) = -x_(3);
   x_(2) = wrap_angle(x_(2) + kPi);
@@ -245,26 +323,29 @@ bool SquareRootUkf::canonicalize_speed() {
   return true;
 }
 
-void SquareRootUkf::predict(const std::function<Vec5(const Vec5&)>& f,
-                            const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q) {
-  KSE_CHECK(
-      sqrt_q.rows() == kN && sqrt_q.cols() >= 1 && sqrt_q.cols() <= kN,
-      "sqrt_q: must be 5 x m with 1 <= m <= 5, got " << sqrt_q.rows() << " x " << sqrt_q.cols());
+template <int N>
+void BasicSquareRootUkf<N>::predict(const std::function<Vec(const Vec&)>& f,
+                                    const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q) {
+  KSE_CHECK(sqrt_q.rows() == N && sqrt_q.cols() >= 1 && sqrt_q.cols() <= N,
+            "sqrt_q: must be " << N << " x m with 1 <= m <= " << N << ", got " << sqrt_q.rows()
+                               << " x " << sqrt_q.cols());
   KSE_CHECK(sqrt_q.allFinite(), "sqrt_q: must be finite");
   predict_impl(f, sqrt_q);
 }
 
-Mat5 SquareRootUkf::cov() const {
-  const Mat5 p = s_ * s_.transpose();
+template <int N>
+typename BasicSquareRootUkf<N>::Mat BasicSquareRootUkf<N>::cov() const {
+  const Mat p = s_ * s_.transpose();
   return 0.5 * (p + p.transpose());
 }
 
-MeasurementPrediction SquareRootUkf::predict_measurement() const {
+template <int N>
+MeasurementPrediction BasicSquareRootUkf<N>::predict_measurement() const {
   // h(s) = (x, y) is linear: the sigma-point statistics (points redrawn from the predicted
   // factor) equal H x and H S S^T H^T exactly, and H S = [S_00 0] for lower-triangular S.
   MeasurementPrediction mp;
-  mp.mean = x_.head<2>();
-  const Mat2 s00 = s_.topLeftCorner<2, 2>();
+  mp.mean = x_.template head<2>();
+  const Mat2 s00 = s_.template topLeftCorner<2, 2>();
   mp.cov = s00 * s00.transpose();
   mp.cov(0, 1) = mp.cov(1, 0);
   return mp;
@@ -292,12 +373,13 @@ bool chol2(const Mat2& a, Mat2& l) {
 }
 
 // Validates z and R; the innovation z - H x and its covariance H P H^T + R (H S = [S00 0]).
-UpdateInfo innovation_moments(const Vec5& x, const Mat5& s, const Vec2& z, const Mat2& R) {
+template <int N>
+UpdateInfo innovation_moments(const VecN<N>& x, const MatN<N>& s, const Vec2& z, const Mat2& R) {
   check_noise(R);
   KSE_CHECK(z.allFinite(), "z: must be finite");
   UpdateInfo info;
-  const Mat2 s00 = s.topLeftCorner<2, 2>();
-  info.innovation = z - x.head<2>();
+  const Mat2 s00 = s.template topLeftCorner<2, 2>();
+  info.innovation = z - x.template head<2>();
   info.innovation_cov = s00 * s00.transpose() + R;
   return info;
 }
@@ -311,8 +393,9 @@ UpdateInfo& mark_unusable(UpdateInfo& info) {
 
 }  // namespace
 
-UpdateInfo SquareRootUkf::innovation(const Vec2& z, const Mat2& R) const {
-  UpdateInfo info = innovation_moments(x_, s_, z, R);
+template <int N>
+UpdateInfo BasicSquareRootUkf<N>::innovation(const Vec2& z, const Mat2& R) const {
+  UpdateInfo info = innovation_moments<N>(x_, s_, z, R);
   Mat2 lz;
   if (!chol2(info.innovation_cov, lz)) return mark_unusable(info);
   const Vec2 w = lz.triangularView<Eigen::Lower>().solve(info.innovation);
@@ -341,9 +424,10 @@ void givens_cols(M& m, int row, int a, int b) {
 
 }  // namespace
 
-UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
-  UpdateInfo info = innovation_moments(x_, s_, z, R);
-  const Mat2 s00 = s_.topLeftCorner<2, 2>();
+template <int N>
+UpdateInfo BasicSquareRootUkf<N>::update(const Vec2& z, const Mat2& R) {
+  UpdateInfo info = innovation_moments<N>(x_, s_, z, R);
+  const Mat2 s00 = s_.template topLeftCorner<2, 2>();
   Mat2 lr;
   if (!chol2(R, lr)) {
     ++counters_.numerical_resets;
@@ -356,10 +440,10 @@ UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
   // other three columns of S are [0; S11] and are untouched, i.e. the posterior keeps the
   // conditional factor of (theta, v, theta_dot) given (x, y). Four plane rotations of 7-vectors
   // replace two rank-one downdates and cannot lose positivity (no subtraction of squares).
-  Eigen::Matrix<double, 7, 4> m = Eigen::Matrix<double, 7, 4>::Zero();
-  m.block<2, 2>(0, 0) = lr;
-  m.block<2, 2>(0, 2) = s00;
-  m.block<5, 2>(2, 2) = s_.leftCols<2>();
+  Eigen::Matrix<double, N + 2, 4> m = Eigen::Matrix<double, N + 2, 4>::Zero();
+  m.template block<2, 2>(0, 0) = lr;
+  m.template block<2, 2>(0, 2) = s00;
+  m.template block<N, 2>(2, 2) = s_.template leftCols<2>();
   givens_cols(m, 0, 0, 2);  // row 0 -> [Lz00 0 0 0]
   givens_cols(m, 1, 1, 2);  // row 1 -> [Lz10 Lz11 0 0]
   givens_cols(m, 1, 1, 3);
@@ -370,10 +454,10 @@ UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
                (info.innovation(1) - l10 * info.innovation(0) / l00) / l11);
   info.nis = w.squaredNorm();
   info.log_likelihood = -kLog2Pi - std::log(l00 * l11) - 0.5 * info.nis;
-  Vec5 x_new = x_ + m.block<5, 2>(2, 0) * w;
+  Vec x_new = x_ + m.template block<N, 2>(2, 0) * w;
   x_new(2) = wrap_angle(x_new(2));
-  Mat5 s_new = s_;
-  s_new.leftCols<2>() = m.block<5, 2>(2, 2);
+  Mat s_new = s_;
+  s_new.template leftCols<2>() = m.template block<N, 2>(2, 2);
   if (s_new(1, 1) < 0.0) s_new.col(1) = -s_new.col(1);
   // A zero pivot (an exactly singular posterior, e.g. a prior with no spread in x) is lifted to
   // keep the factor SPD (counted).
@@ -383,7 +467,7 @@ UpdateInfo SquareRootUkf::update(const Vec2& z, const Mat2& R) {
     s_new(0, 0) = std::max(s_new(0, 0), floor);
     s_new(1, 1) = std::max(s_new(1, 1), floor);
   }
-  if (!(l00 > 0.0 && l11 > 0.0) || !all_finite(x_new, s_new) || !std::isfinite(info.nis)) {
+  if (!(l00 > 0.0 && l11 > 0.0) || !all_finite<N>(x_new, s_new) || !std::isfinite(info.nis)) {
     ++counters_.numerical_resets;
     return info;
   }
@@ -410,7 +494,8 @@ void add_delta(FilterCounters& acc, const FilterCounters& after, const FilterCou
 
 // log det(S S^T) = 2 log prod diag(S): one log instead of five (the product of five pivots of a
 // factor stays far inside double range except in degenerate cases, handled by the fallback).
-double log_det_factor(const Mat5& s) {
+template <int N>
+double log_det_factor(const MatN<N>& s) {
   const double prod = s.diagonal().prod();
   if (prod > 1e-280 && prod < 1e280) return 2.0 * std::log(prod);
   return 2.0 * s.diagonal().array().log().sum();
@@ -418,14 +503,17 @@ double log_det_factor(const Mat5& s) {
 
 }  // namespace
 
-GaussianSumFilter::GaussianSumFilter(const Vec5& state, const Mat5& cov,
-                                     const SigmaPointParams& params, const GsfOptions& options)
+template <int N>
+BasicGaussianSumFilter<N>::BasicGaussianSumFilter(const Vec& state, const Mat& cov,
+                                                  const SigmaPointParams& params,
+                                                  const GsfOptions& options)
     : params_(params), options_(options) {
   check_gsf_options(options);
-  bank_.push_back(GsfComponent{1.0, SquareRootUkf(state, cov, params)});
+  bank_.push_back(Component{1.0, BasicSquareRootUkf<N>(state, cov, params)});
 }
 
-void GaussianSumFilter::predict(double dt, const CtrvNoise& noise) {
+template <int N>
+void BasicGaussianSumFilter<N>::predict(double dt, const CtrvNoise& noise) {
   for (auto& c : bank_) {
     const FilterCounters before = c.filter.counters();
     c.filter.predict(dt, noise);
@@ -433,13 +521,24 @@ void GaussianSumFilter::predict(double dt, const CtrvNoise& noise) {
   }
 }
 
-int GaussianSumFilter::canonicalize_speed() {
-  int flipped = 0;
-  for (auto& c : bank_) flipped += c.filter.canonicalize_speed() ? 1 : 0;
-  return flipped;
+template <int N>
+void BasicGaussianSumFilter<N>::predict_fix_error(double phi, const Mat2& b_cov) {
+  for (auto& c : bank_) {
+    const FilterCounters before = c.filter.counters();
+    c.filter.predict_fix_error(phi, b_cov);
+    add_delta(retired_, c.filter.counters(), before);
+  }
 }
 
-Gmm2 GaussianSumFilter::predicted_measurement() const {
+template <int N>
+bool BasicGaussianSumFilter<N>::canonicalize_speed() {
+  if (!(mean()(3) < 0.0)) return false;
+  for (auto& c : bank_) c.filter.canonicalize_speed(true);
+  return true;
+}
+
+template <int N>
+Gmm2 BasicGaussianSumFilter<N>::predicted_measurement() const {
   std::vector<double> w;
   std::vector<Vec2> means;
   std::vector<Mat2> covs;
@@ -455,18 +554,21 @@ Gmm2 GaussianSumFilter::predicted_measurement() const {
   return Gmm2(std::move(w), std::move(means), std::move(covs));
 }
 
-double GaussianSumFilter::update(const Vec2& z, const Gmm2& noise) {
+template <int N>
+double BasicGaussianSumFilter<N>::update(const Vec2& z, const Gmm2& noise) {
   return update_impl(z, noise.weights(), &noise.means(), noise.covs());
 }
 
-double GaussianSumFilter::update(const Vec2& z, const std::vector<double>& weights,
+template <int N>
+double BasicGaussianSumFilter<N>::update(const Vec2& z, const std::vector<double>& weights,
                                  const std::vector<Mat2>& covs) {
   KSE_CHECK(weights.size() == covs.size() && !weights.empty(),
             "noise: weights and covs must be non-empty and of equal size");
   return update_impl(z, weights, nullptr, covs);
 }
 
-double GaussianSumFilter::update_impl(const Vec2& z, const std::vector<double>& weights,
+template <int N>
+double BasicGaussianSumFilter<N>::update_impl(const Vec2& z, const std::vector<double>& weights,
                                       const std::vector<Vec2>* means,
                                       const std::vector<Mat2>& covs) {
   KSE_CHECK(z.allFinite(), "z: must be finite");
@@ -478,12 +580,12 @@ double GaussianSumFilter::update_impl(const Vec2& z, const std::vector<double>& 
   log_noise_w_.resize(kn);
   for (int k = 0; k < kn; ++k) log_noise_w_[k] = weights[k] > 0.0 ? std::log(weights[k]) : 0.0;
   for (int ci = 0; ci < static_cast<int>(bank_.size()); ++ci) {
-    const GsfComponent& c = bank_[ci];
+    const Component& c = bank_[ci];
     const double log_wc = std::log(c.weight);
     for (int k = 0; k < kn; ++k) {
       const double wk = weights[k];
       if (!(wk > 0.0)) continue;
-      GsfComponent cand = c;
+      Component cand = c;
       const FilterCounters before = cand.filter.counters();
       const UpdateInfo info = cand.filter.update(means ? Vec2(z - (*means)[k]) : z, covs[k]);
       add_delta(retired_, cand.filter.counters(), before);
@@ -513,6 +615,7 @@ namespace {
 // log det of a (symmetric positive definite) 5x5 given by its lower triangle, by symmetric
 // elimination (the product of the LDL^T pivots: no square roots); NaN when a pivot is not
 // positive or the product leaves the safe range.
+template <int kN>
 double log_det_spd_lower(double a[kN][kN]) {
   double prod = 1.0;
   for (int k = 0; k < kN; ++k) {
@@ -531,11 +634,12 @@ double log_det_spd_lower(double a[kN][kN]) {
 
 }  // namespace
 
-void GaussianSumFilter::reduce() {
+template <int N>
+void BasicGaussianSumFilter<N>::reduce() {
   // 1. Prune: drop normalised weights below prune_weight (the heaviest always survives).
   const auto heaviest = std::max_element(
       bank_.begin(), bank_.end(),
-      [](const GsfComponent& a, const GsfComponent& b) { return a.weight < b.weight; });
+      [](const Component& a, const Component& b) { return a.weight < b.weight; });
   const double wmax = heaviest->weight;
   size_t kept = 0;
   for (size_t i = 0; i < bank_.size(); ++i) {
@@ -558,7 +662,8 @@ void GaussianSumFilter::reduce() {
   for (auto& comp : bank_) comp.weight /= total;
 }
 
-void GaussianSumFilter::merge_to_cap(int n, int cap) {
+template <int N>
+void BasicGaussianSumFilter<N>::merge_to_cap(int n, int cap) {
   // Greedy pairwise merging: the cheapest pair by the dissimilarity below is replaced by its
   // moment-matched merge until the cap holds; only the costs of the merged component are
   // recomputed after a merge.
@@ -576,20 +681,20 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   ld_.resize(n);
   ld2_.resize(n);
   // Covariance and log-dets (5-D and of the position block) of component i, P = S S^T.
-  auto cache = [&](int i, const Mat5& p) {
-    const Mat5& s = bank_[i].filter.factor();
+  auto cache = [&](int i, const Mat& p) {
+    const Mat& s = bank_[i].filter.factor();
     p_[i] = p;
     ld_[i] = log_det_factor(s);
     ld2_[i] = 2.0 * std::log(s(0, 0) * s(1, 1));
   };
   for (int i = 0; i < n; ++i) {
-    const Mat5& s = bank_[i].filter.factor();
+    const Mat& s = bank_[i].filter.factor();
     cache(i, s * s.transpose());
   }
   const bool salmond = options_.merge == MergeCriterion::kSalmond;
-  Mat5 l_tot = Mat5::Identity();
+  Mat l_tot = Mat::Identity();
   if (salmond) {  // the bank covariance is invariant under moment-matching merges
-    Eigen::LLT<Mat5> llt(cov());
+    Eigen::LLT<Mat> llt(cov());
     if (llt.info() == Eigen::Success) l_tot = llt.matrixL();
   }
   constexpr double kPi = 3.14159265358979323846;
@@ -597,19 +702,19 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   // Exact cost of the pair (5-D Runnalls, or Salmond).
   auto full_cost = [&](int i, int j) {
     const double wi = bank_[i].weight, wj = bank_[j].weight, w = wi + wj;
-    const Vec5 d = residual(bank_[i].filter.state(), bank_[j].filter.state());
+    const Vec d = residual<N>(bank_[i].filter.state(), bank_[j].filter.state());
     if (salmond) {
-      return (wi * wj / w) * l_tot.triangularView<Eigen::Lower>().solve(d).squaredNorm();
+      return (wi * wj / w) * l_tot.template triangularView<Eigen::Lower>().solve(d).squaredNorm();
     }
     const double a = wi / w, b = wj / w, ab = a * b;
-    const Mat5& pi = p_[i];
-    const Mat5& pj = p_[j];
-    double m[kN][kN];
-    for (int col = 0; col < kN; ++col) {
-      for (int r = col; r < kN; ++r)
+    const Mat& pi = p_[i];
+    const Mat& pj = p_[j];
+    double m[N][N];
+    for (int col = 0; col < N; ++col) {
+      for (int r = col; r < N; ++r)
         m[r][col] = a * pi(r, col) + b * pj(r, col) + ab * d(r) * d(col);
     }
-    const double ldij = log_det_spd_lower(m);
+    const double ldij = log_det_spd_lower<N>(m);
     if (!std::isfinite(ldij)) return 0.0;  // degenerate pair: merge it first
     return 0.5 * (w * ldij - wi * ld_[i] - wj * ld_[j]);
   };
@@ -620,11 +725,11 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   auto position_cost = [&](int i, int j, double& out) {
     const double wi = bank_[i].weight, wj = bank_[j].weight, w = wi + wj;
     const double a = wi / w, b = wj / w, ab = a * b;
-    const Vec5& xi = bank_[i].filter.state();
-    const Vec5& xj = bank_[j].filter.state();
+    const Vec& xi = bank_[i].filter.state();
+    const Vec& xj = bank_[j].filter.state();
     const double dx = xi(0) - xj(0), dy = xi(1) - xj(1);
-    const Mat5& pi = p_[i];
-    const Mat5& pj = p_[j];
+    const Mat& pi = p_[i];
+    const Mat& pj = p_[j];
     const double m00 = a * pi(0, 0) + b * pj(0, 0) + ab * dx * dx;
     const double m10 = a * pi(1, 0) + b * pj(1, 0) + ab * dy * dx;
     const double m11 = a * pi(1, 1) + b * pj(1, 1) + ab * dy * dy;
@@ -683,42 +788,41 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
       exact_[at] = 1;
     }
     // Merge bj into bi by moment matching.
-    GsfComponent& a = bank_[bi];
-    const GsfComponent& b = bank_[bj];
+    Component& a = bank_[bi];
+    const Component& b = bank_[bj];
     const double wi = a.weight, wj = b.weight, w = wi + wj;
-    const Vec5 d = residual(a.filter.state(), b.filter.state());
-    Vec5 mean = a.filter.state() - (wj / w) * d;
+    const Vec d = residual<N>(a.filter.state(), b.filter.state());
+    Vec mean = a.filter.state() - (wj / w) * d;
     mean(2) = wrap_angle(mean(2));
     // The merged component is new: its factor is the Cholesky factor of its moment-matched
     // covariance (wi P_i + wj P_j) / w + (wi wj / w^2) d d^T; if that fails numerically, a QR
     // of the stacked factors [sqrt(wi/w) S_i, sqrt(wj/w) S_j, sqrt(wi wj)/w d].
-    const Mat5 pm = (wi / w) * p_[bi] + (wj / w) * p_[bj] + (wi * wj / (w * w)) * d * d.transpose();
-    Eigen::LLT<Mat5> llt(pm);
-    Mat5 s = llt.matrixL();
+    const Mat pm = (wi / w) * p_[bi] + (wj / w) * p_[bj] + (wi * wj / (w * w)) * d * d.transpose();
+    Eigen::LLT<Mat> llt(pm);
+    Mat s = llt.matrixL();
     const bool ok = llt.info() == Eigen::Success && s.allFinite() && s.diagonal().minCoeff() > 0;
     if (!ok) {
-      Eigen::Matrix<double, 11, 5> rows;
-      rows.topRows<5>() = std::sqrt(wi / w) * a.filter.factor().transpose();
-      rows.middleRows<5>(5) = std::sqrt(wj / w) * b.filter.factor().transpose();
-      rows.row(10) = (std::sqrt(wi * wj) / w) * d.transpose();
-      s = lower_from_qr_fixed(rows);
+      Eigen::Matrix<double, 2 * N + 1, N> rows;
+      rows.template topRows<N>() = std::sqrt(wi / w) * a.filter.factor().transpose();
+      rows.template middleRows<N>(N) = std::sqrt(wj / w) * b.filter.factor().transpose();
+      rows.row(2 * N) = (std::sqrt(wi * wj) / w) * d.transpose();
+      s = lower_from_qr_fixed<2 * N + 1, N>(rows);
     }
     const double floor = std::max(s.cwiseAbs().maxCoeff(), 1e-300) * 1e-15;
     bool lifted = false;
-    for (int k = 0; k < kN; ++k) {
+    for (int k = 0; k < N; ++k) {
       if (s(k, k) < floor) {
         s(k, k) = floor;
         lifted = true;
       }
     }
-    a.filter.x_ = mean;
-    a.filter.s_ = s;
+    a.filter = BasicSquareRootUkf<N>::from_factor(mean, s, params_);
     a.weight = w;
     if (parent_[bi] != parent_[bj]) parent_[bi] = -1;
     live_.erase(std::find(live_.begin(), live_.end(), bj));
     ++merges_;
     if (static_cast<int>(live_.size()) <= cap) break;  // the last merge needs no new costs
-    cache(bi, ok && !lifted ? pm : Mat5(s * s.transpose()));
+    cache(bi, ok && !lifted ? pm : Mat(s * s.transpose()));
     for (const int j : live_) {
       if (j != bi) set_cost(std::min(bi, j), std::max(bi, j));
     }
@@ -729,49 +833,53 @@ void GaussianSumFilter::merge_to_cap(int n, int cap) {
   bank_.erase(bank_.begin() + static_cast<std::ptrdiff_t>(live_.size()), bank_.end());
 }
 
-Vec5 GaussianSumFilter::mean() const {
+template <int N>
+typename BasicGaussianSumFilter<N>::Vec BasicGaussianSumFilter<N>::mean() const {
   if (bank_.size() == 1) return bank_[0].filter.state();
   const auto ref = std::max_element(
       bank_.begin(), bank_.end(),
-      [](const GsfComponent& a, const GsfComponent& b) { return a.weight < b.weight; });
-  const Vec5& x0 = ref->filter.state();
-  Vec5 acc = Vec5::Zero();
-  for (const auto& c : bank_) acc += c.weight * residual(c.filter.state(), x0);
-  Vec5 m = x0 + acc;
+      [](const Component& a, const Component& b) { return a.weight < b.weight; });
+  const Vec& x0 = ref->filter.state();
+  Vec acc = Vec::Zero();
+  for (const auto& c : bank_) acc += c.weight * residual<N>(c.filter.state(), x0);
+  Vec m = x0 + acc;
   m(2) = wrap_angle(m(2));
   return m;
 }
 
-Mat5 GaussianSumFilter::cov() const {
-  Vec5 m;
-  Mat5 p;
+template <int N>
+typename BasicGaussianSumFilter<N>::Mat BasicGaussianSumFilter<N>::cov() const {
+  Vec m;
+  Mat p;
   moments(m, p);
   return p;
 }
 
-void GaussianSumFilter::moments(Vec5& mean_out, Mat5& cov_out) const {
+template <int N>
+void BasicGaussianSumFilter<N>::moments(Vec& mean_out, Mat& cov_out) const {
   mean_out = mean();
   if (bank_.size() == 1) {
     cov_out = bank_[0].filter.cov();
     return;
   }
-  Mat5 p = Mat5::Zero();
+  Mat p = Mat::Zero();
   for (const auto& c : bank_) {
-    const Vec5 d = residual(c.filter.state(), mean_out);
-    const Mat5& s = c.filter.factor();
+    const Vec d = residual<N>(c.filter.state(), mean_out);
+    const Mat& s = c.filter.factor();
     p.noalias() += c.weight * (s * s.transpose());
     p.noalias() += c.weight * (d * d.transpose());
   }
   cov_out = 0.5 * (p + p.transpose());
 }
 
-Gaussian2 GaussianSumFilter::position_condensed() const {
+template <int N>
+Gaussian2 BasicGaussianSumFilter<N>::position_condensed() const {
   Gaussian2 g;
   g.mean.setZero();
-  for (const auto& c : bank_) g.mean += c.weight * c.filter.state().head<2>();
+  for (const auto& c : bank_) g.mean += c.weight * c.filter.state().template head<2>();
   double a = 0.0, b = 0.0, e = 0.0;
   for (const auto& c : bank_) {
-    const Mat5& s = c.filter.factor();  // H P H^T = S00 S00^T
+    const Mat& s = c.filter.factor();  // H P H^T = S00 S00^T
     const double dx = c.filter.state()(0) - g.mean(0), dy = c.filter.state()(1) - g.mean(1);
     a += c.weight * (s(0, 0) * s(0, 0) + dx * dx);
     b += c.weight * (s(1, 0) * s(0, 0) + dx * dy);
@@ -781,6 +889,12 @@ Gaussian2 GaussianSumFilter::position_condensed() const {
   return g;
 }
 
-FilterCounters GaussianSumFilter::counters() const { return retired_; }
+template <int N>
+FilterCounters BasicGaussianSumFilter<N>::counters() const { return retired_; }
+
+template class BasicSquareRootUkf<5>;
+template class BasicSquareRootUkf<7>;
+template class BasicGaussianSumFilter<5>;
+template class BasicGaussianSumFilter<7>;
 
 }  // namespace kse

@@ -1,15 +1,16 @@
 // SPDX-License-Identifier: Apache-2.0
-// Whole-traversal runner: SPF or GSF over fixes and car-frame noise mixtures, with gating
-// (eqs. 12, 15) and the evaluation of Table I (d_err, cov-credibility, n_r).
+// Whole-traversal runner: SPF or GSF (through the TrackFilter seam, track_filter.h) over fixes
+// and car-frame noise mixtures, with gating (eqs. 12, 15), time-correlated fix errors, lost-track
+// restarts and the evaluation of Table I (d_err, cov-credibility, exact levels, NEES, n_r).
 #include <Eigen/Cholesky>
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
 #include <limits>
-#include <variant>
 
 #include "kse/errors.h"
 #include "kse/filter.h"
+#include "track_filter.h"
 
 namespace kse {
 
@@ -17,6 +18,8 @@ namespace {
 
 using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
 using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
+using detail::StepNoise;
+using detail::TrackFilter;
 
 void check_config(const TrackConfig& c) {
   KSE_CHECK(std::isfinite(c.reject_level) && c.reject_level >= 0.0 && c.reject_level < 1.0,
@@ -42,17 +45,17 @@ void check_config(const TrackConfig& c) {
   KSE_CHECK(c.reinit_gap > 0.0, "reinit_gap: must be > 0 (inf = never), got " << c.reinit_gap);
   KSE_CHECK(c.gsf.max_components >= 1,
             "gsf.max_components: must be >= 1, got " << c.gsf.max_components);
+  KSE_CHECK(std::isfinite(c.error_share) && c.error_share >= 0.0 && c.error_share < 1.0,
+            "error_share: must lie in [0, 1), got " << c.error_share);
+  KSE_CHECK(c.error_tau > 0.0, "error_tau: must be > 0 (inf = a constant bias), got "
+                                   << c.error_tau);
+  KSE_CHECK(c.lost_rejections >= 0,
+            "lost_rejections: must be >= 0 (0 = never restart), got " << c.lost_rejections);
+  KSE_CHECK(c.max_speed > 0.0, "max_speed: must be > 0 (inf = no bound), got " << c.max_speed);
   KSE_CHECK(!c.initial_cov || c.initial_state, "initial_cov: given without initial_state");
   if (c.initial_state) KSE_CHECK(c.initial_state->allFinite(), "initial_state: must be finite");
   if (c.initial_cov) KSE_CHECK(c.initial_cov->allFinite(), "initial_cov: must be finite");
 }
-
-// The noise mixture of step i, validated and renormalised, rotated to inertial with heading.
-struct StepNoise {
-  std::vector<double> w;
-  std::vector<Mat2> cov_inertial;
-  Mat2 condensed = Mat2::Zero();  // eq. (9): sum_k w_k R_k (zero means)
-};
 
 void check_mixture(const Eigen::Ref<const RowsX4>& mix, int i, int k_count) {
   double sum = 0.0;
@@ -71,12 +74,14 @@ void check_mixture(const Eigen::Ref<const RowsX4>& mix, int i, int k_count) {
             "mixtures[" << i << "]: weights must sum to 1 (1e-6), got " << sum);
 }
 
+// The noise mixture of step i, renormalised and rotated to inertial with heading; share of the
+// dominant component's covariance goes to the correlated part, the rest stays white.
 void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double heading,
-                StepNoise& out) {
+                double share, StepNoise& out) {
   out.w.clear();
   out.cov_inertial.clear();
   out.condensed.setZero();
-  double sum = 0.0;
+  double sum = 0.0, w_dom = -1.0;
   for (int k = 0; k < k_count; ++k) sum += mix(static_cast<Eigen::Index>(i) * k_count + k, 0);
   const Mat2 m = inertial_from_car(heading);
   for (int k = 0; k < k_count; ++k) {
@@ -88,10 +93,15 @@ void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double 
     Mat2 ri = m * rc * m.transpose();
     ri(0, 1) = ri(1, 0) = 0.5 * (ri(0, 1) + ri(1, 0));
     const double w = row(0) / sum;
+    if (w > w_dom) {
+      w_dom = w;
+      out.dominant = ri;
+    }
     out.w.push_back(w);
-    out.cov_inertial.push_back(ri);
-    out.condensed += w * ri;
+    out.cov_inertial.push_back((1.0 - share) * ri);
+    out.condensed += w * (1.0 - share) * ri;
   }
+  out.correlated = share * out.dominant;
 }
 
 Mat5 default_cov(const TrackConfig& c) {
@@ -101,12 +111,29 @@ Mat5 default_cov(const TrackConfig& c) {
   return d.array().square().matrix().asDiagonal();
 }
 
-// Car-frame condensed covariance of step i (rotation invariant quantities only are used).
-Mat2 car_condensed(const Eigen::Ref<const RowsX4>& mix, Eigen::Index i, int k_count) {
+// Car-frame covariance of step i's dominant component (only its trace is used).
+Mat2 car_dominant(const Eigen::Ref<const RowsX4>& mix, Eigen::Index i, int k_count) {
   StepNoise nz;
-  fill_noise(mix, static_cast<int>(i), k_count, 0.0, nz);
-  return nz.condensed;
+  fill_noise(mix, static_cast<int>(i), k_count, 0.0, 0.0, nz);
+  return nz.dominant;
 }
+
+// Weighted sums of a constant-velocity line fit z = icpt + tau slope (per axis).
+struct LineSums {
+  double sw = 0.0, swt = 0.0, swtt = 0.0, swzz = 0.0;
+  Vec2 swz = Vec2::Zero(), swtz = Vec2::Zero();
+  void add(double w, double tau, const Vec2& z) {
+    sw += w;
+    swt += w * tau;
+    swtt += w * tau * tau;
+    swz += w * z;
+    swtz += w * tau * z;
+    swzz += w * z.squaredNorm();
+  }
+  [[nodiscard]] double det() const { return sw * swtt - swt * swt; }
+  [[nodiscard]] Vec2 slope() const { return (sw * swtz - swt * swz) / det(); }
+  [[nodiscard]] Vec2 intercept() const { return (swtt * swz - swt * swtz) / det(); }
+};
 
 struct Start {
   Eigen::Index index = -1;  // -1: no fix at or after the search start
@@ -145,6 +172,7 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
                  const TrackConfig& c) {
   const Eigen::Index n = t.size();
   Eigen::Index a = -1, b = -1, first = -1;
+  bool used_fit = false;
   for (Eigen::Index i = from; i < n && b < 0; ++i) {
     if (!has_fix[i]) continue;
     if (first < 0) first = i;
@@ -159,35 +187,40 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
     // this anchor when the line
     // no longer fits (residual chi2 above its 99.9 % quantile: the car stopped, turned or
     // changed speed) or the window ends.
-    double sw = 0.0, swt = 0.0, swtt = 0.0, swzz = 0.0;
-    Vec2 swz = Vec2::Zero(), swtz = Vec2::Zero();
-    int count = 0;
+    // Robust to outliers: a fix that makes the residual exceed the 99.9 % quantile is left out
+    // of the fit; three such fixes in a row end this anchor (the anchor itself may be the
+    // outlier). Weights come from the dominant (heaviest) noise component, not the condensed
+    // mixture, whose outlier component would make every fix look uninformative.
+    LineSums ls;
+    int count = 0, misses = 0;
     for (Eigen::Index j = i; j < n && t(j) - t(i) <= c.init_window; ++j) {
       if (!has_fix[j]) continue;
-      const double w = 2.0 / car_condensed(mix, j, k_count).trace();
+      const double w = 2.0 / car_dominant(mix, j, k_count).trace();
       const double tau = t(j) - t(i);
       const Vec2 z = fixes.row(j).transpose() - fixes.row(i).transpose();
-      sw += w;
-      swt += w * tau;
-      swtt += w * tau * tau;
-      swz += w * z;
-      swtz += w * tau * z;
-      swzz += w * z.squaredNorm();
+      const LineSums before = ls;
+      ls.add(w, tau, z);
       if (++count < 2) continue;
-      const double det = sw * swtt - swt * swt;
+      const double det = ls.det();
       if (!(det > 0.0)) continue;
-      const Vec2 slope = (sw * swtz - swt * swz) / det;
-      const Vec2 icpt = (swtt * swz - swt * swtz) / det;
+      const Vec2 slope = ls.slope(), icpt = ls.intercept();
       if (count >= 3) {
-        const double rss = swzz - icpt.dot(swz) - slope.dot(swtz);
-        if (rss > chi2_quantile(0.999, 2 * (count - 2))) break;
+        const double rss = ls.swzz - icpt.dot(ls.swz) - slope.dot(ls.swtz);
+        if (rss > chi2_quantile(0.999, 2 * (count - 2))) {
+          ls = before;
+          --count;
+          if (++misses >= 3) break;
+          continue;
+        }
       }
-      const double sd_slope = std::sqrt(sw / det);  // per axis, independent of the fixes
+      misses = 0;
+      const double sd_slope = std::sqrt(ls.sw / det);  // per axis, independent of the fixes
       const double speed = slope.norm();
       if (speed * tau >= c.init_baseline && sd_slope <= c.init_sigma_speed &&
-          sd_slope <= c.init_sigma_heading * speed) {
+          sd_slope <= c.init_sigma_heading * speed && speed <= c.max_speed) {
         a = i;
         b = j;
+        used_fit = true;
         break;
       }
     }
@@ -195,10 +228,12 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
   Start st;
   if (first < 0) return st;
   const bool fallback = b < 0;
-  if (fallback) {
+  if (fallback) {  // the first fix and the next one that implies a possible speed
     a = first;
-    for (Eigen::Index j = a + 1; j < n && b < 0; ++j) {
-      if (has_fix[j]) b = j;
+    const Vec2 z0 = fixes.row(a).transpose();
+    for (Eigen::Index j = a + 1; j < n && b < 0 && t(j) - t(a) <= c.init_window; ++j) {
+      if (!has_fix[j]) continue;
+      if ((fixes.row(j).transpose() - z0).norm() <= c.max_speed * (t(j) - t(a))) b = j;
     }
   }
   const Vec2 za = fixes.row(a).transpose();
@@ -206,7 +241,7 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
   const double sy = c.init_sigma_yaw_rate;
   if (b < 0) {  // a single fix: nothing but the prior for heading and speed
     st.index = a;
-    fill_noise(mix, static_cast<int>(a), k_count, 0.0, na);
+    fill_noise(mix, static_cast<int>(a), k_count, 0.0, 0.0, na);
     st.state << za(0), za(1), 0.0, 0.0, 0.0;
     st.cov.setZero();
     st.cov.topLeftCorner<2, 2>() = na.condensed;
@@ -228,18 +263,27 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
   std::vector<Eigen::Index> used;
   std::vector<double> wts;
   std::vector<Mat2> rs;
+  const Vec2 zb = fixes.row(b).transpose();
   for (Eigen::Index j = a; j <= b; ++j) {
     if (!has_fix[j]) continue;
     StepNoise nj;
-    fill_noise(mix, static_cast<int>(j), k_count, heading0, nj);
-    const double w = 2.0 / nj.condensed.trace();
+    fill_noise(mix, static_cast<int>(j), k_count, heading0, 0.0, nj);
+    // With the line fit, the fixes the fit left out stay out (off the chord by more than the
+    // 99.9 % radius of the dominant component plus the speed bound's slack).
+    const Vec2 zj = fixes.row(j).transpose();
+    if (used_fit && j != a && j != b) {
+      const double tau_ab = (t(j) - t(a)) / (t(b) - t(a));
+      const Vec2 on_chord = za + tau_ab * (zb - za);
+      if ((zj - on_chord).squaredNorm() > chi2_quantile(0.999, 2) * nj.dominant.trace()) continue;
+    }
+    const double w = 2.0 / (used_fit ? nj.dominant.trace() : nj.condensed.trace());
     const double tau = t(j) - t(ref);
     m(0, 0) += w;
     m(0, 1) += w * tau;
     m(1, 1) += w * tau * tau;
     used.push_back(j);
     wts.push_back(w);
-    rs.push_back(nj.condensed);
+    rs.push_back(used_fit ? nj.dominant : nj.condensed);
   }
   m(1, 0) = m(0, 1);
   const Eigen::Matrix2d mi = m.inverse();
@@ -307,12 +351,13 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
   return st;
 }
 
-}  // namespace
 
-TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
-                      const Eigen::Ref<const RowsX2>& fixes,
-                      const Eigen::Ref<const RowsX4>& mixtures, const TrackConfig& config,
-                      const Eigen::Ref<const RowsX2>& ground_truth) {
+// Validates the inputs of run_track; returns which steps carry a fix and sets k_count.
+std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& t,
+                                       const Eigen::Ref<const RowsX2>& fixes,
+                                       const Eigen::Ref<const RowsX4>& mixtures,
+                                       const Eigen::Ref<const RowsX2>& ground_truth,
+                                       const TrackConfig& config, int& k_count) {
   const Eigen::Index n = t.size();
   KSE_CHECK(n >= 1, "t: must have at least one time stamp");
   KSE_CHECK(t.allFinite(), "t: must be finite");
@@ -325,7 +370,7 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
                                    << n << ", got " << fixes.rows() << " rows");
   KSE_CHECK(mixtures.rows() >= n && mixtures.rows() % n == 0,
             "mixtures: must have N*K rows (N = " << n << "), got " << mixtures.rows());
-  const int k_count = static_cast<int>(mixtures.rows() / n);
+  k_count = static_cast<int>(mixtures.rows() / n);
   KSE_CHECK(ground_truth.rows() == 0 || ground_truth.rows() == n,
             "ground_truth: must have shape (N, 2) with N = " << n << ", got " << ground_truth.rows()
                                                              << " rows");
@@ -341,202 +386,249 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
     check_mixture(mixtures, static_cast<int>(i), k_count);
     has_fix[i] = 1;
   }
+  return has_fix;
+}
 
-  // Start: given state at t[0], or the first fix(es).
-  Start first_start;
-  Eigen::Index start = 0;
-  Vec5 s0;
-  Mat5 p0;
-  bool update_at_start = true;
-  StepNoise noise;
-  if (config.initial_state) {
-    s0 = *config.initial_state;
-    p0 = config.initial_cov ? *config.initial_cov : default_cov(config);
-  } else {
-    first_start = initialise(t, fixes, mixtures, k_count, has_fix, 0, config);
-    KSE_CHECK(first_start.index >= 0,
-              "fixes: at least one fix is needed when no initial_state is given");
-    start = first_start.index;
-    update_at_start = false;
-    s0 = first_start.state;
-    p0 = first_start.cov;
-  }
-  KSE_CHECK((p0 - p0.transpose()).cwiseAbs().maxCoeff() <= 1e-9 * p0.cwiseAbs().maxCoeff(),
-            "initial_cov: must be symmetric");
+// chi2_2 quantile at 0.999: -2 ln(0.001).
+constexpr double kLostNis = 13.815510557964274;
 
-  TrackResult res;
-  res.states.resize(n, 5);
-  res.covs.assign(n, Mat5::Zero());
-  res.has_fix = has_fix;
-  res.rejected.assign(n, 0);
-  res.initialized.assign(n, 0);
-  res.reinit.assign(n, 0);
-  res.coasted.assign(n, 0);
-  res.nis = Eigen::VectorXd::Constant(n, std::numeric_limits<double>::quiet_NaN());
-  const bool gsf = config.filter == FilterKind::kGsf;
-  const bool gt = ground_truth.rows() == n;
-  res.has_ground_truth = gt;
-  if (gt) {
-    res.error = Eigen::VectorXd::Zero(n);
-    res.level = Eigen::VectorXd::Zero(n);
-    res.inside = Eigen::Matrix<bool, Eigen::Dynamic, 3>::Constant(n, 3, false);
+// One run of run_track: the filter behind the seam, the pending (re)start, the result.
+class TrackRun {
+ public:
+  TrackRun(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<const RowsX2>& fixes,
+           const Eigen::Ref<const RowsX4>& mix, const Eigen::Ref<const RowsX2>& gt,
+           const TrackConfig& c, std::vector<std::uint8_t> has_fix, int k_count)
+      : t_(t), fixes_(fixes), mix_(mix), gt_(gt), c_(c), k_(k_count), n_(t.size()) {
+    res_.has_fix = std::move(has_fix);
+    res_.states.resize(n_, 5);
+    res_.covs.assign(n_, Mat5::Zero());
+    res_.rejected.assign(n_, 0);
+    res_.initialized.assign(n_, 0);
+    res_.reinit.assign(n_, 0);
+    res_.restarted.assign(n_, 0);
+    res_.coasted.assign(n_, 0);
+    res_.nis = Eigen::VectorXd::Constant(n_, std::numeric_limits<double>::quiet_NaN());
+    res_.has_ground_truth = gt.rows() == n_;
+    if (res_.has_ground_truth) {
+      res_.error = Eigen::VectorXd::Zero(n_);
+      res_.level = Eigen::VectorXd::Zero(n_);
+      res_.level_exact = Eigen::VectorXd::Zero(n_);
+      res_.nees = Eigen::VectorXd::Zero(n_);
+      res_.inside = Eigen::Matrix<bool, Eigen::Dynamic, 3>::Constant(n_, 3, false);
+    }
   }
 
-  std::optional<SquareRootUkf> spf;
-  std::optional<GaussianSumFilter> bank;
-  try {
-    if (gsf) {
-      bank.emplace(s0, p0, config.sigma_points, config.gsf);
+  TrackResult run() {
+    start();
+    for (Eigen::Index i = start_; i < n_; ++i) {
+      bool init_step = i == start_ && !update_at_start_;
+      if (i > start_) init_step = advance(i);
+      if (reinit_at_ >= 0) res_.coasted[i] = 1;
+      if (res_.has_fix[i] && !init_step && reinit_at_ < 0) use_fix(i);
+      record(i);
+    }
+    return finish();
+  }
+
+ private:
+  // The correlated part's covariance of the first fix at or after `from`, rotated with heading.
+  Mat2 error_cov_at(Eigen::Index from, double heading) const {
+    if (!(c_.error_share > 0.0)) return Mat2::Zero();
+    for (Eigen::Index i = from; i < n_; ++i) {
+      if (!res_.has_fix[i]) continue;
+      StepNoise nz;
+      fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, nz);
+      return nz.correlated;
+    }
+    return c_.error_share * Mat2::Identity();
+  }
+
+  void make_filter(const Vec5& s0, const Mat5& p0, Eigen::Index at) {
+    last_b_ = error_cov_at(at, s0(2));
+    try {
+      filter_ = detail::make_track_filter(c_, s0, p0, last_b_);
+    } catch (const InvalidArgument& e) {
+      throw InvalidArgument(std::string(c_.initial_state ? "initial_cov/config: " : "") +
+                            e.what());
+    }
+    if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
+    rejections_ = 0;
+  }
+
+  // Start: the given state at t[0], or the first fix(es).
+  void start() {
+    Vec5 s0;
+    Mat5 p0;
+    if (c_.initial_state) {
+      s0 = *c_.initial_state;
+      p0 = c_.initial_cov ? *c_.initial_cov : default_cov(c_);
     } else {
-      spf.emplace(s0, p0, config.sigma_points);
+      first_ = initialise(t_, fixes_, mix_, k_, res_.has_fix, 0, c_);
+      KSE_CHECK(first_.index >= 0,
+                "fixes: at least one fix is needed when no initial_state is given");
+      start_ = first_.index;
+      update_at_start_ = false;
+      s0 = first_.state;
+      p0 = first_.cov;
     }
-  } catch (const InvalidArgument& e) {
-    throw InvalidArgument(std::string(config.initial_state ? "initial_cov/config: " : "") +
-                          e.what());
+    KSE_CHECK((p0 - p0.transpose()).cwiseAbs().maxCoeff() <= 1e-9 * p0.cwiseAbs().maxCoeff(),
+              "initial_cov: must be symmetric");
+    make_filter(s0, p0, start_);
   }
-  const bool gating = config.gating != GatingMode::kNone && config.reject_level > 0.0;
-  const double chi2_thr = gating ? chi2_quantile(1.0 - config.reject_level, 2) : 0.0;
 
-  const bool flip = config.canonical_speed;
-  auto canonicalize = [&]() {
-    if (!flip) return;
-    res.n_flips += gsf ? bank->canonicalize_speed() : (spf->canonicalize_speed() ? 1 : 0);
-  };
-  canonicalize();
-  Eigen::Index reinit_at = -1;  // >= 0: restart pending at this step (coast until then)
-  Start pending;
-  FilterCounters retired;  // counters of filters replaced by a re-initialisation
-  std::int64_t retired_merges = 0;
-  for (Eigen::Index i = start; i < n; ++i) {
-    bool init_step = i == start && !update_at_start;
-    if (i > start) {
-      const double dt = t(i) - t(i - 1);
-      if (dt > config.reinit_gap && reinit_at < 0) {
-        pending = initialise(t, fixes, mixtures, k_count, has_fix, i, config);
-        reinit_at = pending.index;  // -1 when no fix follows: coast to the end
-        if (reinit_at < 0) reinit_at = n;
-      }
-      if (i == reinit_at) {
-        retired += gsf ? bank->counters() : spf->counters();
-        retired_merges += gsf ? bank->merges() : 0;
-        if (gsf) {
-          bank.emplace(pending.state, pending.cov, config.sigma_points, config.gsf);
-        } else {
-          spf.emplace(pending.state, pending.cov, config.sigma_points);
-        }
-        canonicalize();
-        res.reinit[i] = 1;
-        ++res.n_reinit;
-        reinit_at = -1;
-        init_step = true;
-      } else {
-        // Equal sub-steps of at most max_predict_dt (at most 100000 per interval)
-        // (a relative 1e-9 slack: dt = 0.1 from rounded time stamps is one step of 0.1).
-        const double steps = std::min(1e5, std::ceil(dt / config.max_predict_dt * (1.0 - 1e-9)));
-        const int m = std::max(1, static_cast<int>(steps));
-        const double h = dt / m;
-        for (int q = 0; q < m; ++q) {
-          if (gsf) {
-            bank->predict(h, config.process_noise);
-          } else {
-            spf->predict(h, config.process_noise);
-          }
-        }
-      }
+  // A (re)start from the fixes at or after `from`; the filter coasts until it happens.
+  void schedule(Eigen::Index from, bool lost) {
+    pending_ = initialise(t_, fixes_, mix_, k_, res_.has_fix, from, c_);
+    reinit_at_ = pending_.index >= 0 ? pending_.index : n_;  // none: coast to the end
+    pending_lost_ = lost;
+  }
+
+  // Moves the filter to step i: a pending restart, or the prediction over dt. Returns whether
+  // the filter (re)started here (then the fix at i is already in its state).
+  bool advance(Eigen::Index i) {
+    const double dt = t_(i) - t_(i - 1);
+    if (dt > c_.reinit_gap && reinit_at_ < 0) schedule(i, false);
+    if (i == reinit_at_) {
+      retired_ += filter_->counters();
+      retired_merges_ += filter_->merges();
+      make_filter(pending_.state, pending_.cov, i);
+      (pending_lost_ ? res_.restarted : res_.reinit)[i] = 1;
+      ++(pending_lost_ ? res_.n_restarts : res_.n_reinit);
+      reinit_at_ = -1;
+      return true;
     }
-    if (reinit_at >= 0) res.coasted[i] = 1;
-    if (has_fix[i] && !init_step && reinit_at < 0) {
-      ++res.n_fixes;
-      const Vec2 z = fixes.row(i).transpose();
-      const Vec5 prior_mean = gsf ? bank->mean() : spf->state();
-      fill_noise(mixtures, static_cast<int>(i), k_count, prior_mean(2), noise);
-      bool reject = false;
-      if (gsf) {
-        const Gaussian2 pc = bank->position_condensed();
-        const Vec2 nu = z - pc.mean;
-        const Mat2 s = pc.cov + noise.condensed;
-        res.nis(i) = nu.dot(s.ldlt().solve(nu));
-        if (gating && config.gating == GatingMode::kChi2) {
-          reject = res.nis(i) > chi2_thr;
-        } else if (gating) {
-          const Gmm2 meas(noise.w, noise.cov_inertial);
-          const Gmm2 pred = bank->predicted_measurement();
-          reject = config.gating == GatingMode::kGm
-                       ? gm_gate(nu, meas, pred, config.reject_level).reject
-                       : mixture_chi2_gate(nu, meas, pred, config.reject_level).reject;
-        }
-        if (!reject) bank->update(z, noise.w, noise.cov_inertial);
-      } else {
-        const UpdateInfo info = spf->innovation(z, noise.condensed);
-        res.nis(i) = info.nis;
-        if (gating && config.gating == GatingMode::kChi2) {
-          reject = info.nis > chi2_thr;
-        } else if (gating) {
-          const MeasurementPrediction mp = spf->predict_measurement();
-          const Gmm2 meas(noise.w, noise.cov_inertial);
-          const Gaussian2 pred{mp.mean, mp.cov};
-          reject = config.gating == GatingMode::kGm
-                       ? gm_gate(info.innovation, meas, pred, config.reject_level).reject
-                       : mixture_chi2_gate(info.innovation, meas, pred, config.reject_level).reject;
-        }
-        if (!reject) spf->update(z, noise.condensed);
-      }
-      if (reject) {
-        res.rejected[i] = 1;
-        ++res.n_rejected;
-      } else {
-        canonicalize();
-      }
+    // Equal sub-steps of at most max_predict_dt (at most 100000 per interval)
+    // (a relative 1e-9 slack: dt = 0.1 from rounded time stamps is one step of 0.1).
+    const double steps = std::min(1e5, std::ceil(dt / c_.max_predict_dt * (1.0 - 1e-9)));
+    const int m = std::max(1, static_cast<int>(steps));
+    const double h = dt / m;
+    for (int q = 0; q < m; ++q) filter_->predict(h, c_.process_noise);
+    phi_ = std::exp(-dt / c_.error_tau);
+    if (!res_.has_fix[i] && c_.error_share > 0.0) filter_->predict_fix_error(phi_, last_b_);
+    return false;
+  }
+
+  void use_fix(Eigen::Index i) {
+    ++res_.n_fixes;
+    const Vec2 z = fixes_.row(i).transpose();
+    fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share, noise_);
+    if (c_.error_share > 0.0) {
+      last_b_ = noise_.correlated;
+      filter_->predict_fix_error(phi_, last_b_);
     }
-    res.initialized[i] = 1;
-    const bool bridged = reinit_at >= 0 && pending.fit_from >= 0 && i >= pending.fit_from;
-    if (bridged) {
-      Vec5 sb;
-      pending.bridge(t(i), sb, res.covs[i]);
-      res.states.row(i) = sb.transpose();
-    } else if (gsf) {
+    res_.nis(i) = filter_->nis(z, noise_.condensed);
+    bool reject = detail::gate_rejects(c_, res_.nis(i), z - filter_->measurement_mean(), noise_,
+                                       *filter_);
+    if (!reject) {  // the speed gate: an update that implies more than max_speed is undone
+      filter_->save();
+      filter_->update(z, noise_);
       Vec5 m;
-      bank->moments(m, res.covs[i]);
-      res.states.row(i) = m.transpose();
-    } else {
-      res.states.row(i) = spf->state().transpose();
-      res.covs[i] = spf->cov();
+      Mat5 p;
+      filter_->vehicle_moments(m, p);
+      reject = !(std::abs(m(3)) <= c_.max_speed);
+      if (reject) filter_->restore();
     }
-    if (gt) {
-      const Vec2 g = ground_truth.row(i).transpose();
-      const Vec2 est = res.states.row(i).head<2>().transpose();
-      res.error(i) = (g - est).norm();
-      if (gsf && !bridged) {
-        res.level(i) = probability_level(bank->position_mixture(), g);
+    // Lost track: lost_rejections fixes in a row rejected, or far outside the prediction under
+    // their dominant component alone (NIS above its 99.9 % quantile: a mixture's wide component
+    // can keep every fix "plausible" while the filter sits far from all of them).
+    const double nis_dom = filter_->nis(z, (1.0 - c_.error_share) * noise_.dominant);
+    const bool suspect = reject || !(nis_dom <= kLostNis);
+    rejections_ = suspect ? rejections_ + 1 : 0;
+    if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
+    if (reject) {
+      res_.rejected[i] = 1;
+      ++res_.n_rejected;
+      return;
+    }
+    if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
+  }
+
+  void record(Eigen::Index i) {
+    res_.initialized[i] = 1;
+    const bool bridged = reinit_at_ >= 0 && pending_.fit_from >= 0 && i >= pending_.fit_from;
+    Vec5 s;
+    if (bridged) {
+      pending_.bridge(t_(i), s, res_.covs[i]);
+    } else {
+      filter_->vehicle_moments(s, res_.covs[i]);
+    }
+    res_.states.row(i) = s.transpose();
+    if (!res_.has_ground_truth) return;
+    const Vec2 g = gt_.row(i).transpose();
+    const Vec2 est = s.head<2>();
+    const Mat2 pc = res_.covs[i].topLeftCorner<2, 2>();
+    res_.error(i) = (g - est).norm();
+    if (bridged) {
+      res_.level(i) = res_.level_exact(i) = probability_level(Gaussian2{est, pc}, g);
+    } else {
+      res_.level(i) = filter_->level(g);
+      res_.level_exact(i) = filter_->level_exact(g);
+    }
+    const Vec2 e = g - est;
+    res_.nees(i) = e.dot(pc.ldlt().solve(e));
+    for (int k = 0; k < 3; ++k) res_.inside(i, k) = res_.level(i) <= kCredibilityLevels[k];
+  }
+
+  TrackResult finish() {
+    for (Eigen::Index i = 0; i < start_; ++i) {
+      if (first_.fit_from >= 0 && i >= first_.fit_from) {
+        Vec5 sb;
+        first_.bridge(t_(i), sb, res_.covs[i]);
+        res_.states.row(i) = sb.transpose();
       } else {
-        const Mat2 pc = res.covs[i].topLeftCorner<2, 2>();
-        res.level(i) = probability_level(Gaussian2{est, pc}, g);
+        res_.states.row(i) = res_.states.row(start_);
+        res_.covs[i] = res_.covs[start_];
       }
-      for (int k = 0; k < 3; ++k) res.inside(i, k) = res.level(i) <= kCredibilityLevels[k];
     }
-  }
-  for (Eigen::Index i = 0; i < start; ++i) {
-    if (first_start.fit_from >= 0 && i >= first_start.fit_from) {
-      Vec5 sb;
-      first_start.bridge(t(i), sb, res.covs[i]);
-      res.states.row(i) = sb.transpose();
-    } else {
-      res.states.row(i) = res.states.row(start);
-      res.covs[i] = res.covs[start];
+    res_.n_r = res_.n_fixes > 0 ? static_cast<double>(res_.n_rejected) / res_.n_fixes : 0.0;
+    res_.counters = retired_;
+    res_.counters += filter_->counters();
+    res_.merges = retired_merges_ + filter_->merges();
+    if (res_.has_ground_truth) {
+      const Eigen::Index m = n_ - start_;
+      res_.d_err = res_.error.tail(m).mean();
+      res_.anees = res_.nees.tail(m).mean();
+      for (int k = 0; k < 3; ++k) {
+        res_.credibility(k) = static_cast<double>(res_.inside.col(k).tail(m).count()) / m;
+        res_.credibility_exact(k) =
+            static_cast<double>(
+                (res_.level_exact.tail(m).array() <= kCredibilityLevels[k]).count()) /
+            m;
+      }
     }
+    return std::move(res_);
   }
-  res.n_r = res.n_fixes > 0 ? static_cast<double>(res.n_rejected) / res.n_fixes : 0.0;
-  res.counters = retired;
-  res.counters += gsf ? bank->counters() : spf->counters();
-  res.merges = retired_merges + (gsf ? bank->merges() : 0);
-  if (gt) {
-    const Eigen::Index m = n - start;
-    res.d_err = res.error.tail(m).mean();
-    for (int k = 0; k < 3; ++k) {
-      res.credibility(k) = static_cast<double>(res.inside.col(k).tail(m).count()) / m;
-    }
-  }
-  return res;
+
+  const Eigen::Ref<const Eigen::VectorXd>& t_;
+  const Eigen::Ref<const RowsX2>& fixes_;
+  const Eigen::Ref<const RowsX4>& mix_;
+  const Eigen::Ref<const RowsX2>& gt_;
+  const TrackConfig& c_;
+  const int k_;
+  const Eigen::Index n_;
+  TrackResult res_;
+  std::unique_ptr<TrackFilter> filter_;
+  Start first_, pending_;
+  Eigen::Index start_ = 0, reinit_at_ = -1;  // reinit_at_ >= 0: restart pending (coasting)
+  bool update_at_start_ = true, pending_lost_ = false;
+  int rejections_ = 0;  // consecutive rejected fixes
+  double phi_ = 1.0;    // the fix error's correlation over the last step
+  Mat2 last_b_ = Mat2::Zero();
+  StepNoise noise_;
+  FilterCounters retired_;  // counters of filters replaced by a restart
+  std::int64_t retired_merges_ = 0;
+};
+
+}  // namespace
+
+TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
+                      const Eigen::Ref<const RowsX2>& fixes,
+                      const Eigen::Ref<const RowsX4>& mixtures, const TrackConfig& config,
+                      const Eigen::Ref<const RowsX2>& ground_truth) {
+  int k_count = 0;
+  std::vector<std::uint8_t> has_fix =
+      check_inputs(t, fixes, mixtures, ground_truth, config, k_count);
+  return TrackRun(t, fixes, mixtures, ground_truth, config, std::move(has_fix), k_count).run();
 }
 
 }  // namespace kse

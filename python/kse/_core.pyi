@@ -226,6 +226,10 @@ class TrackConfig:
     max_predict_dt: float
     reinit_gap: float
     canonical_speed: bool
+    error_share: float
+    error_tau: float
+    lost_rejections: int
+    max_speed: float
     def __init__(
         self,
         *,
@@ -252,6 +256,10 @@ class TrackConfig:
         max_predict_dt: float = 0.2,
         reinit_gap: float = 5.0,
         canonical_speed: bool = True,
+        error_share: float = 0.0,
+        error_tau: float = 10.0,
+        lost_rejections: int = 10,
+        max_speed: float = 60.0,
     ) -> None: ...
 
 class TrackResult:
@@ -269,6 +277,18 @@ class TrackResult:
     def reinit(self) -> _FilterBool: ...
     @property
     def coasted(self) -> _FilterBool: ...
+    @property
+    def restarted(self) -> _FilterBool: ...
+    @property
+    def n_restarts(self) -> int: ...
+    @property
+    def level_exact(self) -> _FilterF64 | None: ...
+    @property
+    def credibility_exact(self) -> _FilterF64 | None: ...
+    @property
+    def nees(self) -> _FilterF64 | None: ...
+    @property
+    def anees(self) -> float | None: ...
     @property
     def n_reinit(self) -> int: ...
     @property

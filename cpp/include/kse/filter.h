@@ -48,22 +48,43 @@ struct UpdateInfo {
   double log_likelihood = 0.0;
 };
 
-/// Square-root UKF on the 5-state: keeps x and a lower-triangular factor S with P = S S^T and
-/// positive diagonal (the Cholesky factor). Predict: sigma points through f, then QR of the
-/// weighted deviations and the process-noise factor, plus a rank-one update; measurement update:
-/// the array form (four plane rotations; no downdate, so it cannot lose positivity).
-class SquareRootUkf {
+/// State vectors and matrices of the filters: N = 5 is the CTRV state; N = 7 appends a
+/// time-correlated fix error (see BasicSquareRootUkf).
+template <int N>
+using VecN = Eigen::Matrix<double, N, 1>;
+template <int N>
+using MatN = Eigen::Matrix<double, N, N>;
+
+/// Square-root UKF: keeps x and a lower-triangular factor S with P = S S^T and positive diagonal
+/// (the Cholesky factor). Predict: sigma points through f, then QR of the weighted deviations
+/// and the process-noise factor, plus a rank-one update; measurement update: the array form
+/// (four plane rotations; no downdate, so it cannot lose positivity). H = [I2 0] always.
+///
+/// N = 5: s = [x, y, theta, v, theta_dot] (eq. 11). N = 7: s = [m_x, m_y, theta, v, theta_dot,
+/// b_x, b_y] with b a first-order Gauss-Markov fix error (inertial frame) and m = (x, y) + b the
+/// position the fixes measure, so that the fixes still observe the first two states (H = [I 0])
+/// and the whole update and reduction machinery carries over; the vehicle position is m - b.
+template <int N>
+class BasicSquareRootUkf {
+  static_assert(N == 5 || N == 7, "kse filters have 5 (CTRV) or 7 (CTRV + fix error) states");
+
  public:
+  using Vec = VecN<N>;
+  using Mat = MatN<N>;
   /// Starts from N(state, cov); cov is factored once here. Throws InvalidArgument unless the
   /// input is finite, cov is SPD and params are valid.
-  SquareRootUkf(const Vec5& state, const Mat5& cov, const SigmaPointParams& params = {});
+  BasicSquareRootUkf(const Vec& state, const Mat& cov, const SigmaPointParams& params = {});
 
-  /// CTRV predict over dt > 0 with process noise Q = ctrv_process_noise(theta, dt, noise).
+  /// CTRV predict over dt > 0 with process noise Q = ctrv_process_noise(theta, dt, noise). With
+  /// N = 7 the fix error b is held (its own dynamics are predict_fix_error) and m = p + b.
   void predict(double dt, const CtrvNoise& noise);
-  /// Generic predict: sigma points through f, additive noise with factor sqrt_q (5 x m, m <= 5,
+  /// Generic predict: sigma points through f, additive noise with factor sqrt_q (N x m, m <= N,
   /// Q = sqrt_q sqrt_q^T). Index 2 is treated as an angle (wrapped) in every residual.
-  void predict(const std::function<Vec5(const Vec5&)>& f,
+  void predict(const std::function<Vec(const Vec&)>& f,
                const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q);
+  /// N = 7 only: the fix error's Gauss-Markov step b' = phi b + w, w ~ N(0, (1 - phi^2) B), and
+  /// m' = m - (1 - phi) b + w (exact: linear, square-root form by one QR). phi in [0, 1], B SPD.
+  void predict_fix_error(double phi, const Mat2& b_cov);
 
   /// Predicted measurement distribution N(H x, H P H^T) with H = [I2 0].
   [[nodiscard]] MeasurementPrediction predict_measurement() const;
@@ -73,36 +94,41 @@ class SquareRootUkf {
   UpdateInfo update(const Vec2& z, const Mat2& R);
 
   /// If v < 0, re-parametrises to the equivalent (-v, theta + pi) (same motion, same position
-  /// distribution): x' = J x + pi e_theta, P' = J P J^T with J = diag(1, 1, 1, -1, 1); the factor
-  /// stays lower-triangular with positive diagonal (row and column 3 negated). Returns whether.
-  bool canonicalize_speed();
+  /// distribution): x' = J x + pi e_theta, P' = J P J^T with J = diag(1, 1, 1, -1, 1, ...); the
+  /// factor stays lower-triangular with positive diagonal (row and column 3 negated). `force`
+  /// flips whatever the sign of v. Returns whether it flipped.
+  bool canonicalize_speed(bool force = false);
 
-  [[nodiscard]] const Vec5& state() const { return x_; }
+  [[nodiscard]] const Vec& state() const { return x_; }
   /// Lower-triangular factor S (P = S S^T), positive diagonal.
-  [[nodiscard]] const Mat5& factor() const { return s_; }
+  [[nodiscard]] const Mat& factor() const { return s_; }
   /// P = S S^T, exactly symmetric.
-  [[nodiscard]] Mat5 cov() const;
+  [[nodiscard]] Mat cov() const;
   [[nodiscard]] const SigmaPointParams& params() const { return params_; }
   [[nodiscard]] const FilterCounters& counters() const { return counters_; }
 
   /// Builds a filter from a mean and an existing lower-triangular factor (no validation of SPD
-  /// beyond a positive diagonal), e.g. a factor kept from another filter.
-  [[nodiscard]] static SquareRootUkf from_factor(const Vec5& state, const Mat5& factor,
-                                                 const SigmaPointParams& params);
+  /// beyond a positive diagonal), e.g. a factor kept from another filter or a merge.
+  [[nodiscard]] static BasicSquareRootUkf from_factor(const Vec& state, const Mat& factor,
+                                                      const SigmaPointParams& params);
 
  private:
-  friend class GaussianSumFilter;  // merges write a component's mean and factor in place
-  SquareRootUkf() = default;
+  BasicSquareRootUkf() = default;
   void set_weights();
   template <class F>
   void predict_impl(const F& f, const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q);
 
-  Vec5 x_ = Vec5::Zero();
-  Mat5 s_ = Mat5::Identity();
+  Vec x_ = Vec::Zero();
+  Mat s_ = Mat::Identity();
   SigmaPointParams params_;
   double gamma_ = 1.0, w0m_ = 0.0, wi_ = 0.0, w0c_extra_ = 0.0;  // extra = beta - alpha^2
   FilterCounters counters_;
 };
+
+/// The paper's SPF on the CTRV state.
+using SquareRootUkf = BasicSquareRootUkf<5>;
+/// SPF on the CTRV state plus a time-correlated fix error (see BasicSquareRootUkf).
+using CorrelatedSquareRootUkf = BasicSquareRootUkf<7>;
 
 /// Options of the Gaussian-sum filter's mixture reduction, applied after every update: drop
 /// components with weight < prune_weight, then merge (moment matching) the pair with the
@@ -120,22 +146,30 @@ struct GsfOptions {
 };
 
 /// One weighted component of the GSF bank.
-struct GsfComponent {
+template <int N>
+struct BasicGsfComponent {
   double weight = 1.0;
-  SquareRootUkf filter;
+  BasicSquareRootUkf<N> filter;
 };
+using GsfComponent = BasicGsfComponent<5>;
 
-/// Gaussian-sum filter: a weighted bank of SquareRootUkf components. An update with a
+/// Gaussian-sum filter: a weighted bank of square-root UKF components. An update with a
 /// K-component noise mixture forms every (component x noise component) pair, weighted by
 /// prior weight x mixture weight x predictive likelihood, then reduces the bank.
-class GaussianSumFilter {
+template <int N>
+class BasicGaussianSumFilter {
  public:
+  using Vec = VecN<N>;
+  using Mat = MatN<N>;
+  using Component = BasicGsfComponent<N>;
   /// Starts with one component N(state, cov). Throws InvalidArgument on invalid input/options.
-  GaussianSumFilter(const Vec5& state, const Mat5& cov, const SigmaPointParams& params = {},
-                    const GsfOptions& options = {});
+  BasicGaussianSumFilter(const Vec& state, const Mat& cov, const SigmaPointParams& params = {},
+                         const GsfOptions& options = {});
 
   /// CTRV predict of every component.
   void predict(double dt, const CtrvNoise& noise);
+  /// N = 7 only: BasicSquareRootUkf::predict_fix_error of every component.
+  void predict_fix_error(double phi, const Mat2& b_cov);
   /// The predicted measurement mixture sum_j w_j N(H x_j, H P_j H^T).
   [[nodiscard]] Gmm2 predicted_measurement() const;
   /// Update with z = H s + v, v ~ noise (an inertial-frame mixture; its means are used).
@@ -145,21 +179,25 @@ class GaussianSumFilter {
   /// covariances, without building a Gmm2 (the runner's hot path).
   double update(const Vec2& z, const std::vector<double>& weights, const std::vector<Mat2>& covs);
 
-  /// SquareRootUkf::canonicalize_speed on every component; returns how many were flipped.
-  int canonicalize_speed();
+  /// Flips the whole bank, (v, theta) -> (-v, theta + pi) in every component, when the bank's
+  /// moment-matched speed is negative. Each component's flip is an exact re-parametrisation and
+  /// the bank's moment-matched heading moves by exactly pi, so the car-frame noise rotated with
+  /// it is unchanged (R(theta + pi) = -R(theta)): the flip changes no later result. Returns
+  /// whether it flipped.
+  bool canonicalize_speed();
 
   /// Moment-matched mean and covariance over the bank (eq. 9); theta averaged as residuals
   /// about the heaviest component and wrapped.
-  [[nodiscard]] Vec5 mean() const;
-  [[nodiscard]] Mat5 cov() const;
+  [[nodiscard]] Vec mean() const;
+  [[nodiscard]] Mat cov() const;
   /// mean() and cov() in one pass.
-  void moments(Vec5& mean, Mat5& cov) const;
-  /// Moment-matched (x, y) mean and covariance of the bank: eq. (9) applied to
-  /// position_mixture(), without building the mixture.
+  void moments(Vec& mean, Mat& cov) const;
+  /// Moment-matched (x, y) mean and covariance of the bank (the measured position H s):
+  /// eq. (9) applied to position_mixture(), without building the mixture.
   [[nodiscard]] Gaussian2 position_condensed() const;
   /// The bank's position mixture sum_j w_j N(H x_j, H P_j H^T) (same as predicted_measurement).
   [[nodiscard]] Gmm2 position_mixture() const { return predicted_measurement(); }
-  [[nodiscard]] const std::vector<GsfComponent>& components() const { return bank_; }
+  [[nodiscard]] const std::vector<Component>& components() const { return bank_; }
   [[nodiscard]] int size() const { return static_cast<int>(bank_.size()); }
   /// Repairs summed over all components, plus merges and prunes done by the reduction.
   [[nodiscard]] FilterCounters counters() const;
@@ -171,13 +209,13 @@ class GaussianSumFilter {
   void merge_to_cap(int n, int cap);
   double update_impl(const Vec2& z, const std::vector<double>& weights,
                      const std::vector<Vec2>* means, const std::vector<Mat2>& covs);
-  std::vector<GsfComponent> bank_;
+  std::vector<Component> bank_;
   std::vector<double> logw_, log_noise_w_;
-  std::vector<GsfComponent> scratch_;
-  // Reduction workspace (kept to avoid allocations per step): covariances, log-dets (5-D and of
+  std::vector<Component> scratch_;
+  // Reduction workspace (kept to avoid allocations per step): covariances, log-dets (N-D and of
   // the position block), pair costs and whether each is exact, each candidate's prior component
   // (-1 once merged across families), and the components still in the bank.
-  std::vector<Mat5> p_;
+  std::vector<Mat> p_;
   std::vector<double> ld_, ld2_, cost_;
   std::vector<char> exact_;
   std::vector<int> parent_, live_;
@@ -186,6 +224,16 @@ class GaussianSumFilter {
   FilterCounters retired_;  // counters of components that were merged away
   std::int64_t merges_ = 0, prunes_ = 0;
 };
+
+/// The paper's GSF on the CTRV state.
+using GaussianSumFilter = BasicGaussianSumFilter<5>;
+/// GSF on the CTRV state plus a time-correlated fix error.
+using CorrelatedGaussianSumFilter = BasicGaussianSumFilter<7>;
+
+extern template class BasicSquareRootUkf<5>;
+extern template class BasicSquareRootUkf<7>;
+extern template class BasicGaussianSumFilter<5>;
+extern template class BasicGaussianSumFilter<7>;
 
 /// Which filter the runner uses.
 enum class FilterKind { kSpf, kGsf };
@@ -221,6 +269,17 @@ struct TrackConfig {
   double max_predict_dt = 0.2;        ///< s, longer predictions are cut into equal sub-steps
   double reinit_gap = 5.0;            ///< s, a longer gap restarts the filter; inf = never
   bool canonical_speed = true;        ///< flip (v, theta) -> (-v, theta + pi) when v < 0
+  /// Time-correlated fix errors (docs/filters.md): each fix's error is b + w, with b a
+  /// first-order Gauss-Markov process of covariance error_share * R_dom (R_dom: the heaviest
+  /// noise component, inertial) and correlation exp(-dt / error_tau) between steps, and w white
+  /// with the mixture's covariances times (1 - error_share). 0 = the paper's white-noise filter.
+  double error_share = 0.0;  ///< in [0, 1)
+  double error_tau = 10.0;   ///< s, > 0 (inf: a constant bias)
+  /// Lost-track detection and restart (docs/filters.md): the filter restarts from the fixes
+  /// after lost_rejections consecutive rejected fixes (0 = never), or when |v| exceeds
+  /// max_speed; the initialisation rejects fix pairs that imply more than max_speed.
+  int lost_rejections = 10;
+  double max_speed = 60.0;  ///< m/s, > 0
 };
 
 /// Output of run_track, one row per time stamp.
@@ -239,7 +298,9 @@ struct TrackResult {
   FilterCounters counters;
   std::int64_t merges = 0;    ///< GSF reduction merges
   std::int64_t n_reinit = 0;  ///< restarts after a gap longer than reinit_gap
-  std::int64_t n_flips = 0;   ///< canonical (v, theta) flips (GSF: components flipped)
+  std::int64_t n_flips = 0;   ///< canonical (v, theta) flips (GSF: whole-bank flips)
+  std::vector<std::uint8_t> restarted;  ///< the filter restarted here after losing the track
+  std::int64_t n_restarts = 0;          ///< restarts after lost_rejections or a speed above max
   // With ground truth (empty otherwise); statistics over initialised steps only:
   bool has_ground_truth = false;
   Eigen::VectorXd error;                                  ///< (N) |gt - estimate|
@@ -247,6 +308,14 @@ struct TrackResult {
   Eigen::Matrix<bool, Eigen::Dynamic, 3> inside;          ///< level <= 0.683 / 0.954 / 0.997
   double d_err = 0.0;                                     ///< mean error
   Eigen::Vector3d credibility = Eigen::Vector3d::Zero();  ///< fractions inside
+  /// Exact level: the mass of the filter's own position distribution that is denser than the
+  /// truth (SPF: chi2_2 cdf of the Mahalanobis distance; GSF: the highest-density region of the
+  /// position mixture, hpd_level), its fractions inside, the position NEES e^T P^-1 e of the
+  /// moment-matched covariance and its mean over initialised steps (ANEES, 2 when consistent).
+  Eigen::VectorXd level_exact;
+  Eigen::Vector3d credibility_exact = Eigen::Vector3d::Zero();
+  Eigen::VectorXd nees;
+  double anees = 0.0;
 };
 
 /// The credibility levels of Table I.

@@ -1,0 +1,189 @@
+// SPDX-License-Identifier: Apache-2.0
+// Adapters of the SPF and the GSF (5 states, or 7 with the time-correlated fix error) to the
+// runner's TrackFilter seam, and the gates of Table I.
+#include "track_filter.h"
+
+#include <Eigen/Cholesky>
+#include <cmath>
+
+#include "kse/errors.h"
+
+namespace kse::detail {
+
+namespace {
+
+// The vehicle part of a filter state: identity for N = 5; for N = 7 ([m, theta, v, theta_dot,
+// b], m = p + b) T = [[I2 0 -I2], [0 I3 0]], so p = m - b.
+template <int N>
+Eigen::Matrix<double, 5, N> vehicle_map() {
+  Eigen::Matrix<double, 5, N> t = Eigen::Matrix<double, 5, N>::Zero();
+  t.template leftCols<5>().setIdentity();
+  if constexpr (N == 7) t(0, 5) = t(1, 6) = -1.0;
+  return t;
+}
+
+template <int N>
+Gaussian2 vehicle_position(const VecN<N>& x, const MatN<N>& s) {
+  const Eigen::Matrix<double, 2, N> t = vehicle_map<N>().template topRows<2>();
+  const Eigen::Matrix<double, 2, N> ts = t * s;
+  Gaussian2 g{t * x, ts * ts.transpose()};
+  g.cov(0, 1) = g.cov(1, 0) = 0.5 * (g.cov(0, 1) + g.cov(1, 0));
+  return g;
+}
+
+double nis_of(const Vec2& nu, const Mat2& s) { return nu.dot(s.ldlt().solve(nu)); }
+
+template <int N>
+class SpfAdapter final : public TrackFilter {
+ public:
+  SpfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp) : f_(s0, p0, sp) {}
+  void predict(double dt, const CtrvNoise& noise) override { f_.predict(dt, noise); }
+  void predict_fix_error(double phi, const Mat2& b_cov) override {
+    if constexpr (N == 7) f_.predict_fix_error(phi, b_cov);
+  }
+  [[nodiscard]] double heading() const override { return f_.state()(2); }
+  [[nodiscard]] double nis(const Vec2& z, const Mat2& r) const override {
+    return f_.innovation(z, r).nis;
+  }
+  [[nodiscard]] Vec2 measurement_mean() const override {
+    return f_.state().template head<2>();
+  }
+  [[nodiscard]] MeasurementPrior measurement_prior() const override {
+    const MeasurementPrediction mp = f_.predict_measurement();
+    return Gaussian2{mp.mean, mp.cov};
+  }
+  void update(const Vec2& z, const StepNoise& noise) override { f_.update(z, noise.condensed); }
+  void save() override { saved_ = f_; }
+  void restore() override { f_ = saved_; }
+  bool canonicalize() override { return f_.canonicalize_speed(); }
+  void vehicle_moments(Vec5& mean, Mat5& cov) const override {
+    if constexpr (N == 5) {
+      mean = f_.state();
+      cov = f_.cov();
+    } else {
+      const Eigen::Matrix<double, 5, N> t = vehicle_map<N>();
+      mean = t * f_.state();
+      const Eigen::Matrix<double, 5, N> ts = t * f_.factor();
+      cov = ts * ts.transpose();
+      cov = 0.5 * (cov + cov.transpose()).eval();
+    }
+  }
+  [[nodiscard]] double level(const Vec2& truth) const override {
+    return probability_level(vehicle_position<N>(f_.state(), f_.factor()), truth);
+  }
+  [[nodiscard]] double level_exact(const Vec2& truth) const override {
+    return level(truth);  // one Gaussian: the chi2_2 level is exact
+  }
+  [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
+  [[nodiscard]] std::int64_t merges() const override { return 0; }
+
+ private:
+  BasicSquareRootUkf<N> f_, saved_ = f_;
+};
+
+template <int N>
+class GsfAdapter final : public TrackFilter {
+ public:
+  GsfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp,
+             const GsfOptions& o)
+      : f_(s0, p0, sp, o) {}
+  void predict(double dt, const CtrvNoise& noise) override { f_.predict(dt, noise); }
+  void predict_fix_error(double phi, const Mat2& b_cov) override {
+    if constexpr (N == 7) f_.predict_fix_error(phi, b_cov);
+  }
+  [[nodiscard]] double heading() const override { return f_.mean()(2); }
+  [[nodiscard]] double nis(const Vec2& z, const Mat2& r) const override {
+    const Gaussian2 pc = f_.position_condensed();
+    return nis_of(z - pc.mean, pc.cov + r);
+  }
+  [[nodiscard]] Vec2 measurement_mean() const override { return f_.position_condensed().mean; }
+  [[nodiscard]] MeasurementPrior measurement_prior() const override {
+    return f_.predicted_measurement();
+  }
+  void update(const Vec2& z, const StepNoise& noise) override {
+    f_.update(z, noise.w, noise.cov_inertial);
+  }
+  void save() override { saved_ = f_; }
+  void restore() override { f_ = saved_; }
+  bool canonicalize() override { return f_.canonicalize_speed(); }
+  void vehicle_moments(Vec5& mean, Mat5& cov) const override {
+    VecN<N> m;
+    MatN<N> p;
+    f_.moments(m, p);
+    const Eigen::Matrix<double, 5, N> t = vehicle_map<N>();
+    mean = t * m;
+    cov = t * p * t.transpose();
+    cov = 0.5 * (cov + cov.transpose()).eval();
+  }
+  [[nodiscard]] double level(const Vec2& truth) const override {
+    return probability_level(position_mixture(), truth);
+  }
+  [[nodiscard]] double level_exact(const Vec2& truth) const override {
+    return probability_level(position_mixture(), truth);  // TEMP until hpd_level lands
+  }
+  [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
+  [[nodiscard]] std::int64_t merges() const override { return f_.merges(); }
+
+ private:
+  // The mixture of the vehicle position over the bank (the measured position for N = 5).
+  [[nodiscard]] Gmm2 position_mixture() const {
+    if constexpr (N == 5) {
+      return f_.position_mixture();
+    } else {
+      std::vector<double> w;
+      std::vector<Vec2> means;
+      std::vector<Mat2> covs;
+      for (const auto& c : f_.components()) {
+        const Gaussian2 g = vehicle_position<N>(c.filter.state(), c.filter.factor());
+        w.push_back(c.weight);
+        means.push_back(g.mean);
+        covs.push_back(g.cov);
+      }
+      return Gmm2(std::move(w), std::move(means), std::move(covs));
+    }
+  }
+  BasicGaussianSumFilter<N> f_, saved_ = f_;
+};
+
+}  // namespace
+
+std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5& s0,
+                                               const Mat5& p0, const Mat2& b0) {
+  const bool gsf = c.filter == FilterKind::kGsf;
+  if (!(c.error_share > 0.0)) {
+    if (gsf) return std::make_unique<GsfAdapter<5>>(s0, p0, c.sigma_points, c.gsf);
+    return std::make_unique<SpfAdapter<5>>(s0, p0, c.sigma_points);
+  }
+  // m = p + b with b ~ N(0, b0) independent of the vehicle state.
+  VecN<7> x = VecN<7>::Zero();
+  x.head<5>() = s0;
+  MatN<7> p = MatN<7>::Zero();
+  p.topLeftCorner<5, 5>() = p0;
+  p.topLeftCorner<2, 2>() += b0;
+  p.block<2, 2>(0, 5) = b0;
+  p.block<2, 2>(5, 0) = b0;
+  p.block<2, 2>(5, 5) = b0;
+  if (gsf) return std::make_unique<GsfAdapter<7>>(x, p, c.sigma_points, c.gsf);
+  return std::make_unique<SpfAdapter<7>>(x, p, c.sigma_points);
+}
+
+bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNoise& noise,
+                  const TrackFilter& filter) {
+  if (c.gating == GatingMode::kNone || !(c.reject_level > 0.0)) return false;
+  if (c.gating == GatingMode::kChi2) {
+    // A non-finite NIS (an absurd fix) is rejected, never accepted.
+    return !(nis <= chi2_quantile(1.0 - c.reject_level, 2));
+  }
+  if (!nu.allFinite() || !(nu.squaredNorm() < 1e300)) return true;
+  const Gmm2 meas(noise.w, noise.cov_inertial);
+  const MeasurementPrior prior = filter.measurement_prior();
+  return std::visit(
+      [&](const auto& pred) {
+        return c.gating == GatingMode::kGm ? gm_gate(nu, meas, pred, c.reject_level).reject
+                                           : mixture_chi2_gate(nu, meas, pred, c.reject_level)
+                                                 .reject;
+      },
+      prior);
+}
+
+}  // namespace kse::detail

@@ -1,0 +1,70 @@
+// SPDX-License-Identifier: Apache-2.0
+#pragma once
+// The runner's filter seam (private to libkse): one small interface that the SPF and the GSF,
+// each with or without the time-correlated fix-error state, implement. run_track talks only to
+// this interface, so a new filter is one new adapter here.
+#include <memory>
+#include <variant>
+#include <vector>
+
+#include "kse/filter.h"
+#include "kse/gmm.h"
+
+namespace kse::detail {
+
+// The noise of one step's fix, in the inertial frame: the white part's mixture (weights and
+// covariances, (1 - share) R_k), its condensed covariance (eq. 9), and the covariance of the
+// correlated part (share * R_dom, R_dom the heaviest component; zero when share = 0).
+struct StepNoise {
+  std::vector<double> w;
+  std::vector<Mat2> cov_inertial;
+  Mat2 condensed = Mat2::Zero();
+  Mat2 correlated = Mat2::Zero();
+  Mat2 dominant = Mat2::Zero();  // R_dom itself (before the share is split off)
+};
+
+// The predicted measurement a gate compares the fix with: one Gaussian (SPF) or a mixture (GSF).
+using MeasurementPrior = std::variant<Gaussian2, Gmm2>;
+
+class TrackFilter {
+ public:
+  virtual ~TrackFilter() = default;
+  // CTRV predict over dt (the fix error, if any, is held).
+  virtual void predict(double dt, const CtrvNoise& noise) = 0;
+  // The fix error's Gauss-Markov step (no-op without the fix-error state).
+  virtual void predict_fix_error(double phi, const Mat2& b_cov) = 0;
+  // Moment-matched heading of the prior (the car-to-inertial rotation of the noise).
+  [[nodiscard]] virtual double heading() const = 0;
+  // NIS of z under the condensed prediction plus the measurement noise r.
+  [[nodiscard]] virtual double nis(const Vec2& z, const Mat2& r) const = 0;
+  // The centre of the predicted measurement and the prediction the GM gates use.
+  [[nodiscard]] virtual Vec2 measurement_mean() const = 0;
+  [[nodiscard]] virtual MeasurementPrior measurement_prior() const = 0;
+  virtual void update(const Vec2& z, const StepNoise& noise) = 0;
+  // Keeps a copy of the filter's state / goes back to it (an update that is undone).
+  virtual void save() = 0;
+  virtual void restore() = 0;
+  // The canonical (v, theta) flip; returns whether it flipped.
+  virtual bool canonicalize() = 0;
+  // Moments of the vehicle state [x, y, theta, v, theta_dot] (the fix error marginalised out).
+  virtual void vehicle_moments(Vec5& mean, Mat5& cov) const = 0;
+  // The paper's level of the true position (SPF: chi2_2; GSF: the 1-D mixture level) and the
+  // exact level (the mass of the position distribution that is denser than the truth).
+  [[nodiscard]] virtual double level(const Vec2& truth) const = 0;
+  [[nodiscard]] virtual double level_exact(const Vec2& truth) const = 0;
+  [[nodiscard]] virtual FilterCounters counters() const = 0;
+  [[nodiscard]] virtual std::int64_t merges() const = 0;
+};
+
+// The filter TrackConfig asks for, started at N(s0, p0); with config.error_share > 0 the fix
+// error b ~ N(0, b0) is appended (independent of the vehicle state), m = p + b.
+[[nodiscard]] std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& config,
+                                                             const Vec5& s0, const Mat5& p0,
+                                                             const Mat2& b0);
+
+// The gate of TrackConfig::gating at reject_level: true = reject the fix. nis is the
+// filter's NIS of z (chi2 gate); nu is z minus the predicted measurement's centre.
+[[nodiscard]] bool gate_rejects(const TrackConfig& config, double nis, const Vec2& nu,
+                                const StepNoise& noise, const TrackFilter& filter);
+
+}  // namespace kse::detail

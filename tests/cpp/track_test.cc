@@ -1,0 +1,150 @@
+// SPDX-License-Identifier: Apache-2.0
+// run_track end to end (so that the sanitizer build covers the runner, its filter seam and the
+// gates): outliers at the start and mid-drive, every filter x gating x fix-error model.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+#include <vector>
+
+#include "kse/errors.h"
+#include "kse/filter.h"
+
+namespace {
+
+using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
+using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
+
+struct Drive {
+  Eigen::VectorXd t;
+  RowsX2 fixes, truth;
+  RowsX4 mix;
+};
+
+// 10 m/s along x at 10 Hz, 1.5 m fix noise, the given fixes moved 500 m off, K = 3 rows.
+Drive straight_drive(int n, const std::vector<int>& outliers, std::uint32_t seed) {
+  Drive d;
+  d.t.resize(n);
+  d.fixes.resize(n, 2);
+  d.truth.resize(n, 2);
+  d.mix.resize(3 * n, 4);
+  std::mt19937 gen(seed);
+  std::normal_distribution<double> nd(0.0, 1.5);
+  for (int i = 0; i < n; ++i) {
+    d.t(i) = 0.1 * i;
+    d.truth.row(i) << 1.0 * i, 0.0;
+    d.fixes.row(i) << d.truth(i, 0) + nd(gen), nd(gen);
+    d.mix.row(3 * i) << 0.7, 1.0, 2.0, 0.0;
+    d.mix.row(3 * i + 1) << 0.25, 3.0, 5.0, 0.0;
+    d.mix.row(3 * i + 2) << 0.05, 400.0, 400.0, 0.0;
+  }
+  for (int i : outliers) d.fixes.row(i) += Eigen::RowVector2d(300.0, -400.0);
+  return d;
+}
+
+TEST(TrackRun, NoCombinationEndsLostAfterOutliers) {
+  const std::vector<std::vector<int>> cases = {{0}, {1}, {200, 201, 202, 203, 204, 205}};
+  for (const auto& outliers : cases) {
+    const Drive d = straight_drive(400, outliers, 3);
+    for (auto filter : {kse::FilterKind::kSpf, kse::FilterKind::kGsf}) {
+      for (auto gating : {kse::GatingMode::kNone, kse::GatingMode::kChi2, kse::GatingMode::kGm,
+                          kse::GatingMode::kMixtureChi2}) {
+        for (double share : {0.0, 0.5}) {
+          kse::TrackConfig c;
+          c.filter = filter;
+          c.gating = gating;
+          c.reject_level = gating == kse::GatingMode::kNone ? 0.0 : 0.01;
+          c.error_share = share;
+          const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+          ASSERT_TRUE(r.states.allFinite());
+          EXPECT_LT(r.error(r.error.size() - 1), 5.0) << "outliers at " << outliers[0];
+          EXPECT_LT(r.states.col(3).cwiseAbs().maxCoeff(), 60.0);
+          EXPECT_LT(r.n_r, 0.1);
+          for (int k = 0; k < 3; ++k) {
+            EXPECT_GE(r.credibility_exact(k), 0.0);
+            EXPECT_LE(r.credibility_exact(k), 1.0);
+          }
+        }
+      }
+    }
+  }
+}
+
+TEST(TrackRun, AbsurdFixIsRejectedNotFatal) {
+  Drive d = straight_drive(100, {}, 5);
+  d.fixes.row(50) << 1e154, -1e154;
+  for (auto gating : {kse::GatingMode::kChi2, kse::GatingMode::kGm,
+                      kse::GatingMode::kMixtureChi2}) {
+    kse::TrackConfig c;
+    c.filter = kse::FilterKind::kGsf;
+    c.gating = gating;
+    c.reject_level = 0.01;
+    const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+    EXPECT_TRUE(r.rejected[50]);
+    EXPECT_TRUE(r.states.allFinite());
+  }
+}
+
+TEST(TrackRun, LongRejectionRunRestartsFromTheFixes) {
+  // The filter is told it starts 2 km away with a tight covariance: chi2 gating rejects every
+  // fix, so only the lost-track restart can bring it back.
+  const Drive d = straight_drive(300, {}, 9);
+  kse::TrackConfig c;
+  c.gating = kse::GatingMode::kChi2;
+  c.reject_level = 0.01;
+  kse::Vec5 s0;
+  s0 << 2000.0, 0.0, 0.0, 10.0, 0.0;
+  c.initial_state = s0;
+  c.initial_cov = kse::Mat5::Identity();
+  const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+  EXPECT_EQ(r.n_restarts, 1);
+  EXPECT_LT(r.error(r.error.size() - 1), 5.0);
+  c.lost_rejections = 0;  // never restart: the track stays lost
+  const kse::TrackResult lost = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+  EXPECT_EQ(lost.n_restarts, 0);
+  EXPECT_GT(lost.error(lost.error.size() - 1), 1000.0);
+}
+
+TEST(TrackRun, BadCorrelationSettingsThrow) {
+  const Drive d = straight_drive(20, {}, 1);
+  kse::TrackConfig c;
+  c.error_share = 1.0;
+  EXPECT_THROW((void)kse::run_track(d.t, d.fixes, d.mix, c), kse::InvalidArgument);
+  c.error_share = 0.5;
+  c.error_tau = 0.0;
+  EXPECT_THROW((void)kse::run_track(d.t, d.fixes, d.mix, c), kse::InvalidArgument);
+  c.error_tau = 1.0;
+  c.max_speed = -1.0;
+  EXPECT_THROW((void)kse::run_track(d.t, d.fixes, d.mix, c), kse::InvalidArgument);
+}
+
+TEST(FilterCorrelated, FixErrorStepIsTheExactLinearPrediction) {
+  std::mt19937 gen(11);
+  std::normal_distribution<double> nd;
+  Eigen::Matrix<double, 7, 7> a;
+  for (int i = 0; i < 7; ++i)
+    for (int j = 0; j < 7; ++j) a(i, j) = nd(gen);
+  const Eigen::Matrix<double, 7, 7> p = a * a.transpose() + Eigen::Matrix<double, 7, 7>::Identity();
+  Eigen::Matrix<double, 7, 1> x;
+  for (int i = 0; i < 7; ++i) x(i) = nd(gen);
+  x(2) = 0.3;
+  kse::CorrelatedSquareRootUkf f(x, p);
+  kse::Mat2 b;
+  b << 2.0, 0.3, 0.3, 1.0;
+  const double phi = 0.8;
+  f.predict_fix_error(phi, b);
+  Eigen::Matrix<double, 7, 7> t = Eigen::Matrix<double, 7, 7>::Identity();
+  t(0, 5) = t(1, 6) = -(1.0 - phi);
+  t(5, 5) = t(6, 6) = phi;
+  Eigen::Matrix<double, 7, 2> g = Eigen::Matrix<double, 7, 2>::Zero();
+  g.topRows<2>().setIdentity();
+  g.bottomRows<2>().setIdentity();
+  const Eigen::Matrix<double, 7, 7> ref =
+      t * p * t.transpose() + (1.0 - phi * phi) * g * b * g.transpose();
+  EXPECT_LT((f.cov() - ref).cwiseAbs().maxCoeff(), 1e-10);
+  EXPECT_LT((f.state() - t * x).cwiseAbs().maxCoeff(), 1e-12);
+  kse::SquareRootUkf white(x.head<5>(), p.topLeftCorner<5, 5>());
+  EXPECT_THROW(white.predict_fix_error(phi, b), kse::InvalidArgument);
+}
+
+}  // namespace
