@@ -284,7 +284,7 @@ def run_experiment(
         arrays: dict[str, np.ndarray] = {}
         for k, path in models.items():
             pred = load_model(path)
-            for q in eval_q:
+            for q in eval_q + train_q:  # training traversals: for the error correlation
                 arrays[f"{q.tr.name}/k{k}"] = pred.predict(q.dkpm, q.mask)
         _save_npz(pred_path, **arrays)
         state.mark("predict", time.time() - t0)
@@ -303,6 +303,9 @@ def run_experiment(
         if method == "const":
             return np.repeat(ev.params_from_covs(cov_const), len(q.tr), axis=0)
         return preds[f"{q.tr.name}/{method}"].astype(np.float64)
+
+    # 4b. time correlation of the fix errors, per uncertainty model, from training data only --
+    corr = _error_correlations(train_q, mixtures, cfg, out)
 
     # 5. Fig. 3 -------------------------------------------------------------------------------
     kfig = max(cfg.components)
@@ -357,7 +360,7 @@ def run_experiment(
         table = json.loads(table_path.read_text())
     else:
         t0 = time.time()
-        table = _run_table(rows_spec, eval_q, mixtures, cfg, progress)
+        table = _run_table(rows_spec, eval_q, mixtures, corr, cfg, progress)
         write_json_atomic(table_path, table)
         state.mark("table1", time.time() - t0)
     md = format_table(table, conditions, eval_q, cov_const)
@@ -365,19 +368,26 @@ def run_experiment(
     _write_text(out / "table1.csv", _table_csv(table, conditions))
 
     # 7. trajectories + report ----------------------------------------------------------------
-    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out)
+    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr)
+    consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out)
     summary = {
         "config": asdict(cfg),
         "conditions": conditions,
         "table1": table,
         "calibration": calib_rows,
-        "figures": {"fig3": "fig3_calibration.png", "trajectories": traj},
+        "error_correlation": {m: c.to_json() for m, c in corr.items()},
+        "recommended_row": _recommended_row(table),
+        "figures": {
+            "fig3": "fig3_calibration.png",
+            "trajectories": traj,
+            "consistency": consistency,
+        },
         "timings": state.d["timings"],
         "wall_s": round(time.time() - t_start, 1),
         "dataset": str(ds_dir),
     }
     write_json_atomic(out / "summary.json", summary)
-    _write_text(out / "report.md", _report(cfg, md, calib_rows, traj, state, ds))
+    _write_text(out / "report.md", _report(cfg, md, calib_rows, traj, consistency, state, ds))
     return summary
 
 
@@ -450,13 +460,61 @@ def _table_rows(cfg: ExperimentConfig) -> list[dict[str, Any]]:
                         "level": lv,
                     }
                 )
+    # Beyond the paper: the same uncertainty models with the time-correlated fix-error state
+    # (docs/filters.md), SPF with chi2 gating and GSF with the mixture chi2 gate.
+    methods = [("baseline [chen2023]", "nkpm")] + [(f"KSE-Net K={k}", f"k{k}") for k in cfg.components]
+    for group, mix in methods:
+        for filt in ("spf", "gsf"):
+            if mix == "nkpm" and filt == "gsf":
+                continue  # one Gaussian: the GSF is the SPF
+            for lv in cfg.levels:
+                gating = "none" if lv == 0 else ("chi2" if filt == "spf" else "mixture_chi2")
+                rows.append(
+                    {
+                        "group": f"{group}, correlated fix errors",
+                        "mixture": mix,
+                        "label": f"{filt.upper()} + corr.",
+                        "filter": filt,
+                        "gating": gating,
+                        "level": lv,
+                        "error_model": "correlated",
+                    }
+                )
     return rows
 
 
-def _track_config(spec: dict[str, Any], cfg: ExperimentConfig) -> Any:
+def _error_correlations(
+    train_q: list[_Query], mixtures: Any, cfg: ExperimentConfig, out: Path
+) -> dict[str, Any]:
+    """(share, tau) of each uncertainty model's fix errors, estimated on the training traversals
+    (never the evaluation ones) and written to error_correlation.json."""
+    from kse.error_correlation import ErrorCorrelation, estimate_error_correlation
+
+    path = out / "error_correlation.json"
+    if path.is_file():
+        raw = json.loads(path.read_text())
+        return {m: ErrorCorrelation.from_json(v) for m, v in raw.items()}
+    result = {}
+    for method in ["nkpm"] + [f"k{k}" for k in cfg.components]:
+        segments = [(q.tr.t, q.err, mixtures(q, method)) for q in train_q]
+        result[method] = estimate_error_correlation(segments)
+        _log(
+            f"fix-error correlation ({method}): share {result[method].share:.2f}, "
+            f"tau {result[method].tau:.1f} s"
+        )
+    write_json_atomic(path, {m: c.to_json() for m, c in result.items()})
+    for k in cfg.components:  # beside each model, where `kse localize` looks for it
+        write_json_atomic(out / "models" / f"k{k}" / "error_correlation.json", result[f"k{k}"].to_json())
+    return result
+
+
+def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None) -> Any:
     import kse
 
     tc = kse.TrackConfig(filter=spec["filter"], gating=spec["gating"], reject_level=spec["level"])
+    if spec.get("error_model") == "correlated" and corr is not None:
+        c = corr[spec["mixture"]]
+        tc.error_share, tc.error_tau = c.share, c.tau
     for key, value in cfg.track.items():
         if key == "process_noise":
             for pk, pv in value.items():
@@ -473,6 +531,7 @@ def _run_table(
     rows_spec: list[dict[str, Any]],
     eval_q: list[_Query],
     mixtures: Any,
+    corr: dict[str, Any],
     cfg: ExperimentConfig,
     progress: bool,
 ) -> list[dict[str, Any]]:
@@ -495,19 +554,89 @@ def _run_table(
                 q.tr.t,
                 q.tr.fix_xy,
                 mixtures(q, spec["mixture"]),
-                _track_config(spec, cfg),
+                _track_config(spec, cfg, corr),
                 ground_truth=q.tr.gt_xy,
             )
             assert res.d_err is not None and res.credibility is not None
+            assert res.credibility_exact is not None and res.anees is not None
             row["results"][q.tr.condition] = {
                 "d_err": float(res.d_err),
                 "credibility": [round(float(c) * 100, 1) for c in res.credibility],
+                "credibility_exact": [round(float(c) * 100, 1) for c in res.credibility_exact],
+                "anees": round(float(res.anees), 2),
                 "n_r": round(float(res.n_r) * 100, 1),
+                "n_restarts": int(res.n_restarts),
             }
             bar.update(1)
         table.append(row)
     bar.close()
     return table
+
+
+# The recommended configuration, fixed before any evaluation (docs/experiment.md): the largest
+# KSE-Net mixture in the GSF with the correlated fix-error state and the mixture chi2 gate at 1 %
+# (a gate whose false-rejection rate is at most its level, plus the lost-track restart).
+RECOMMENDED = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01, "error_model": "correlated"}
+
+
+def _recommended_row(table: list[dict[str, Any]]) -> int | None:
+    kmax = max((int(r["mixture"][1:]) for r in table if r["mixture"].startswith("k")), default=0)
+    for r in table:
+        if r["mixture"] == f"k{kmax}" and all(r.get(k) == v for k, v in RECOMMENDED.items()):
+            return int(r["row"])
+    return None
+
+
+def _plot_consistency(
+    table: list[dict[str, Any]],
+    eval_q: list[_Query],
+    mixtures: Any,
+    corr: dict[str, Any],
+    cfg: ExperimentConfig,
+    out: Path,
+) -> list[str]:
+    """Per condition: error over time against the filter's 68.3 / 95.4 / 99.7 % radius and the
+    windowed NEES with its band, for the baseline (row 1), the paper's K=max row with the lowest
+    mean d_err, and the recommended row."""
+    import kse
+    from kse.consistency import ConsistencyPanel, plot_consistency
+
+    kmax = max(cfg.components)
+    paper = [r for r in table if r["mixture"] == f"k{kmax}" and "error_model" not in r]
+    best = min(paper, key=lambda r: np.mean([v["d_err"] for v in r["results"].values()]))
+    picks = [table[0], best]
+    rec = _recommended_row(table)
+    if rec is not None:
+        picks.append(table[rec - 1])
+    files = []
+    for q in eval_q:
+        assert q.tr.fix_xy is not None and q.tr.gt_xy is not None
+        panels = []
+        for r in picks:
+            res = kse.run_track(
+                q.tr.t,
+                q.tr.fix_xy,
+                mixtures(q, r["mixture"]),
+                _track_config(r, cfg, corr),
+                ground_truth=q.tr.gt_xy,
+            )
+            on = np.asarray(res.initialized)
+            gate = "" if r["level"] == 0 else f", {r['gating']} {r['level'] * 100:g}%"
+            panels.append(
+                ConsistencyPanel(
+                    label=f"row {r['row']}: {r['group']} {r['label']}{gate}",
+                    condition=q.tr.condition,
+                    t=q.tr.t[on],
+                    covs=np.asarray(res.covs)[on, :2, :2],
+                    error_xy=(q.tr.gt_xy - np.asarray(res.states)[:, :2])[on],
+                    rejected=np.asarray(res.rejected)[on],
+                    restarts=np.asarray(res.restarted)[on],
+                )
+            )
+        name = f"consistency_{q.tr.condition}.png"
+        plot_consistency(panels, out / name, title=f"{q.tr.condition}: filter consistency")
+        files.append(name)
+    return files
 
 
 def _mean_fix_error(q: _Query) -> float:
@@ -523,21 +652,25 @@ def format_table(
 ) -> str:
     """Table I as Markdown: one line per row, per condition d_err / credibility / n_r."""
     head = "| Row | Method | Gating (1-α) | " + " | ".join(
-        f"{c} d_err (m) | {c} Cov-cred. 68.3/95.4/99.7 (%) | {c} n_r (%)" for c in conditions
+        f"{c} d_err (m) | {c} Cov-cred. 68.3/95.4/99.7 (%) | {c} exact cred. (%) | {c} ANEES | "
+        f"{c} n_r (%)"
+        for c in conditions
     )
-    sep = "|" + "---|" * (3 + 3 * len(conditions))
+    sep = "|" + "---|" * (3 + 5 * len(conditions))
     errs = " / ".join(f"{q.tr.condition} {_mean_fix_error(q):.3f} m" for q in eval_q)
     lines = [f"Average measurement error: {errs}.", "", head, sep]
     group = None
     for r in table:
         if r["group"] != group:
             group = r["group"]
-            lines.append(f"| | **{group}** |" + " |" * (1 + 3 * len(conditions)))
+            lines.append(f"| | **{group}** |" + " |" * (1 + 5 * len(conditions)))
         cells = []
         for c in conditions:
             res = r["results"][c]
             cred = "/".join(f"{x:.1f}" for x in res["credibility"])
-            cells += [f"{res['d_err']:.3f}", cred, f"{res['n_r']:.1f}"]
+            exact = "/".join(f"{x:.1f}" for x in res.get("credibility_exact", [np.nan] * 3))
+            anees = f"{res.get('anees', np.nan):.2f}"
+            cells += [f"{res['d_err']:.3f}", cred, exact, anees, f"{res['n_r']:.1f}"]
         gate = "0" if r["level"] == 0 else f"{r['level'] * 100:g}%"
         lines.append(f"| {r['row']} | {r['label']} | {gate} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -564,32 +697,43 @@ def _table_csv(table: list[dict[str, Any]], conditions: list[str]) -> str:
                     "filter": r["filter"],
                     "gating": r["gating"],
                     "level": r["level"],
+                    "error_model": r.get("error_model", "white"),
                     "condition": c,
                     "d_err_m": round(res["d_err"], 4),
                     "cred_68.3": res["credibility"][0],
                     "cred_95.4": res["credibility"][1],
                     "cred_99.7": res["credibility"][2],
+                    "exact_68.3": res["credibility_exact"][0],
+                    "exact_95.4": res["credibility_exact"][1],
+                    "exact_99.7": res["credibility_exact"][2],
+                    "anees": res["anees"],
                     "n_r_pct": res["n_r"],
+                    "n_restarts": res["n_restarts"],
                 }
             )
     return _csv(rows)
 
 
 def _plot_trajectories(
-    eval_q: list[_Query], mixtures: Any, method: str, cfg: ExperimentConfig, out: Path
+    eval_q: list[_Query],
+    mixtures: Any,
+    method: str,
+    cfg: ExperimentConfig,
+    out: Path,
+    corr: dict[str, Any],
 ) -> list[str]:
     import kse
     from kse.plotting import plot_track
 
     files = []
     for q in eval_q:
-        spec = {"filter": "gsf", "gating": "none", "level": 0.0}
+        spec = {**RECOMMENDED, "mixture": method}
         assert q.tr.fix_xy is not None
         res = kse.run_track(
             q.tr.t,
             q.tr.fix_xy,
             mixtures(q, method),
-            _track_config(spec, cfg),
+            _track_config(spec, cfg, corr),
             ground_truth=q.tr.gt_xy,
         )
         name = f"trajectory_{q.tr.condition}.png"
@@ -602,7 +746,8 @@ def _plot_trajectories(
             fixes=q.tr.fix_xy,
             rejected=np.asarray(res.rejected),
             every=cfg.plot_every,
-            title=f"{q.tr.condition}: GSF with KSE-Net {method.upper()} (d_err {res.d_err:.2f} m)",
+            title=f"{q.tr.condition}: recommended GSF + corr. with KSE-Net {method.upper()} "
+            f"(d_err {res.d_err:.2f} m)",
         )
         files.append(name)
     return files
@@ -613,6 +758,7 @@ def _report(
     table_md: str,
     calib: list[dict[str, Any]],
     traj: list[str],
+    consistency: list[str],
     state: _State,
     ds: Dataset,
 ) -> str:
@@ -640,6 +786,9 @@ Observed coverage of the 68.3 / 95.4 / 99.7 % regions (ideal: 68.3 / 95.4 / 99.7
 ## Trajectories
 
 {"".join(f"![{t}]({t})" + chr(10) for t in traj)}
+## Filter consistency
+
+{"".join(f"![{c}]({c})" + chr(10) for c in consistency)}
 Raw fix errors of the dataset: ![raw fix errors](raw_fix_errors.png)
 
 ## Config

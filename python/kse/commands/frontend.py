@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from kse.commands.track import add_error_args, apply_error_args
+
 _IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
@@ -332,6 +334,7 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
     p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
     p.add_argument("--restart", action="store_true", help="ignore partial results")
+    add_error_args(p)
     _add_common(p)
     p.set_defaults(func=_run_localize)
 
@@ -411,6 +414,7 @@ def _run_localize(args: argparse.Namespace) -> int:
     )
     mix = model.predict(rows, mask)  # (N, K, 4) car frame
     cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
+    print(f"kse localize: {apply_error_args(cfg, args, args.model)}")
     track = kse.run_track(t, res.fix_xy, mix, cfg, gps)
     states = np.asarray(track.states)
     covs = np.asarray(track.covs)

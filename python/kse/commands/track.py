@@ -5,6 +5,7 @@ the C++ program apps/kse_track), write the track CSV and optionally a PNG plot."
 from __future__ import annotations
 
 import argparse
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,45 @@ def read_track_csv(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
+def add_error_args(p: argparse.ArgumentParser) -> None:
+    """The time-correlated fix-error options shared by `kse track` and `kse localize`."""
+    g = p.add_argument_group("time-correlated fix errors (docs/filters.md)")
+    g.add_argument(
+        "--error-correlation",
+        default=None,
+        help="JSON {share, tau} from `kse experiment` (error_correlation.json); "
+        "`kse localize` reads the one beside the model when this is not given",
+    )
+    g.add_argument("--error-share", type=float, default=None, help="correlated share in [0, 1)")
+    g.add_argument("--error-tau", type=float, default=None, help="correlation time, s")
+
+
+def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = None) -> str:
+    """Sets cfg.error_share / error_tau from the options (explicit values win over the file);
+    returns a note saying where they came from."""
+    from kse.error_correlation import ErrorCorrelation
+
+    path = args.error_correlation
+    if path is None and model is not None:
+        beside = Path(model).with_name("error_correlation.json")
+        path = str(beside) if beside.is_file() else None
+    note = "white fix errors"
+    if path is not None:
+        try:
+            raw = json.loads(Path(path).read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"--error-correlation: cannot read {path}: {e}") from e
+        c = ErrorCorrelation.from_json(raw)
+        cfg.error_share, cfg.error_tau = c.share, c.tau
+        note = f"fix-error correlation from {path}"
+    if args.error_share is not None:
+        cfg.error_share = args.error_share
+        note = "fix-error correlation from the options"
+    if args.error_tau is not None:
+        cfg.error_tau = args.error_tau
+    return f"{note} (share {cfg.error_share:g}, tau {cfg.error_tau:g} s)"
+
+
 def _run(args: argparse.Namespace) -> int:
     import kse
     from kse.dataset import atomic_path
@@ -50,6 +90,7 @@ def _run(args: argparse.Namespace) -> int:
         kappa=args.kappa,
         max_components=args.max_components,
     )
+    apply_error_args(cfg, args)
     res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     cols = [d["t"][:, None], res.states, res.covs[:, 0, 0:2], res.covs[:, 1, 1:2]]
     cols += [res.rejected[:, None].astype(float), res.initialized[:, None].astype(float)]
@@ -65,6 +106,11 @@ def _run(args: argparse.Namespace) -> int:
     c = res.credibility
     if res.d_err is not None and c is not None:
         msg += f", d_err = {res.d_err:.3f} m, credibility = {c[0]:.3f}/{c[1]:.3f}/{c[2]:.3f}"
+    ce = res.credibility_exact
+    if ce is not None:
+        msg += f", exact credibility = {ce[0]:.3f}/{ce[1]:.3f}/{ce[2]:.3f}, ANEES {res.anees:.2f}"
+    if res.n_restarts:
+        msg += f", {res.n_restarts} lost-track restarts"
     print(msg)
     if args.plot:
         from kse.plotting import plot_track
@@ -100,6 +146,7 @@ def register_track(subparsers: Any) -> None:
     p.add_argument("--beta", type=float, default=2.0)
     p.add_argument("--kappa", type=float, default=0.0)
     p.add_argument("--max-components", type=int, default=6)
+    add_error_args(p)
     p.add_argument("--plot", default=None, help="write a PNG of the track with ellipses")
     p.add_argument("--every", type=int, default=10, help="an ellipse every N steps")
     p.set_defaults(func=_run)
