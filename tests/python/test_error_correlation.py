@@ -5,8 +5,8 @@ The oracle is the simulation's truth: e_k = L_k (sqrt(c) u_k + sqrt(1 - c) v_k) 
 unit-variance OU process sampled at the fix times (AR(1), phi = exp(-dt / tau)), v_k white, L_k
 the Cholesky factor of the fix's dominant component, and 5 % gross outliers drawn from the wide
 second component. The statistical error of the estimate is set by the record length in units of
-tau (measured: sd(tau_hat / tau) ~ sqrt(2.8 tau / T_total)), so the traversals are 2,000 tau long
-each (at least 3,000 steps): sd ~ 2.8 %, against the 10 % tolerance.
+tau (measured: sd(tau_hat / tau) ~ sqrt(2.7 tau / T_total)), so the traversals are 2,000 tau long
+each (at least 3,000 steps): sd ~ 2 % (30 seeds), against the 10 % tolerance.
 """
 
 import math
