@@ -83,8 +83,7 @@ struct PyTrackResult {
   py::object states, covs, has_fix, rejected, initialized, reinit, restarted, coasted, nis, error,
       level, inside, level_exact, nees;
   py::object d_err, credibility, credibility_exact, anees;
-  std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0,
-               n_restarts = 0;
+  std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0, n_restarts = 0;
   double n_r = 0.0;
   FilterCounters counters;
 };
@@ -191,7 +190,8 @@ std::string repr_config(const TrackConfig& c) {
      << ", max_predict_dt=" << c.max_predict_dt << ", reinit_gap=" << c.reinit_gap
      << ", canonical_speed=" << (c.canonical_speed ? "True" : "False")
      << ", error_share=" << c.error_share << ", error_tau=" << c.error_tau
-     << ", lost_rejections=" << c.lost_rejections << ", max_speed=" << c.max_speed << ")";
+     << ", error_max_sigma=" << c.error_max_sigma << ", lost_rejections=" << c.lost_rejections
+     << ", max_speed=" << c.max_speed << ")";
   return os.str();
 }
 
@@ -337,7 +337,7 @@ void bind_filter(py::module_& m) {
                        double prune, const std::string& merge, const py::object& s0,
                        const py::object& p0, double sp, double sh, double sv, double sy, double tau,
                        double baseline, double window, double max_dt, double gap, bool canonical,
-                       double share, double etau, int lost, double vmax) {
+                       double share, double etau, double esig, int lost, double vmax) {
              TrackConfig c;
              c.filter = parse_filter(filter);
              c.gating = parse_gating(gating);
@@ -358,6 +358,7 @@ void bind_filter(py::module_& m) {
              c.canonical_speed = canonical;
              c.error_share = share;
              c.error_tau = etau;
+             c.error_max_sigma = esig;
              c.lost_rejections = lost;
              c.max_speed = vmax;
              return c;
@@ -382,6 +383,7 @@ void bind_filter(py::module_& m) {
            py::arg("canonical_speed") = TrackConfig{}.canonical_speed,
            py::arg("error_share") = TrackConfig{}.error_share,
            py::arg("error_tau") = TrackConfig{}.error_tau,
+           py::arg("error_max_sigma") = TrackConfig{}.error_max_sigma,
            py::arg("lost_rejections") = TrackConfig{}.lost_rejections,
            py::arg("max_speed") = TrackConfig{}.max_speed)
       .def_property(
@@ -405,6 +407,7 @@ void bind_filter(py::module_& m) {
       .def_readwrite("canonical_speed", &TrackConfig::canonical_speed)
       .def_readwrite("error_share", &TrackConfig::error_share)
       .def_readwrite("error_tau", &TrackConfig::error_tau)
+      .def_readwrite("error_max_sigma", &TrackConfig::error_max_sigma)
       .def_readwrite("lost_rejections", &TrackConfig::lost_rejections)
       .def_readwrite("max_speed", &TrackConfig::max_speed)
       .def("__repr__", &repr_config);

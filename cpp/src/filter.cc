@@ -161,8 +161,9 @@ void BasicSquareRootUkf<N>::set_weights() {
   KSE_CHECK(std::isfinite(p.alpha) && p.alpha > 0.0,
             "sigma_points.alpha: must be > 0, got " << p.alpha);
   KSE_CHECK(std::isfinite(p.beta), "sigma_points.beta: must be finite, got " << p.beta);
-  KSE_CHECK(std::isfinite(p.kappa) && kN + p.kappa > 0.0,
-            "sigma_points.kappa: n + kappa must be > 0 (n = " << kN << "), got kappa = " << p.kappa);
+  KSE_CHECK(
+      std::isfinite(p.kappa) && kN + p.kappa > 0.0,
+      "sigma_points.kappa: n + kappa must be > 0 (n = " << kN << "), got kappa = " << p.kappa);
   const double lambda = p.alpha * p.alpha * (kN + p.kappa) - kN;
   gamma_ = std::sqrt(kN + lambda);
   w0m_ = lambda / (kN + lambda);
@@ -561,7 +562,7 @@ double BasicGaussianSumFilter<N>::update(const Vec2& z, const Gmm2& noise) {
 
 template <int N>
 double BasicGaussianSumFilter<N>::update(const Vec2& z, const std::vector<double>& weights,
-                                 const std::vector<Mat2>& covs) {
+                                         const std::vector<Mat2>& covs) {
   KSE_CHECK(weights.size() == covs.size() && !weights.empty(),
             "noise: weights and covs must be non-empty and of equal size");
   return update_impl(z, weights, nullptr, covs);
@@ -569,8 +570,8 @@ double BasicGaussianSumFilter<N>::update(const Vec2& z, const std::vector<double
 
 template <int N>
 double BasicGaussianSumFilter<N>::update_impl(const Vec2& z, const std::vector<double>& weights,
-                                      const std::vector<Vec2>* means,
-                                      const std::vector<Mat2>& covs) {
+                                              const std::vector<Vec2>* means,
+                                              const std::vector<Mat2>& covs) {
   KSE_CHECK(z.allFinite(), "z: must be finite");
   scratch_.clear();
   logw_.clear();
@@ -637,9 +638,9 @@ double log_det_spd_lower(double a[kN][kN]) {
 template <int N>
 void BasicGaussianSumFilter<N>::reduce() {
   // 1. Prune: drop normalised weights below prune_weight (the heaviest always survives).
-  const auto heaviest = std::max_element(
-      bank_.begin(), bank_.end(),
-      [](const Component& a, const Component& b) { return a.weight < b.weight; });
+  const auto heaviest =
+      std::max_element(bank_.begin(), bank_.end(),
+                       [](const Component& a, const Component& b) { return a.weight < b.weight; });
   const double wmax = heaviest->weight;
   size_t kept = 0;
   for (size_t i = 0; i < bank_.size(); ++i) {
@@ -836,9 +837,9 @@ void BasicGaussianSumFilter<N>::merge_to_cap(int n, int cap) {
 template <int N>
 typename BasicGaussianSumFilter<N>::Vec BasicGaussianSumFilter<N>::mean() const {
   if (bank_.size() == 1) return bank_[0].filter.state();
-  const auto ref = std::max_element(
-      bank_.begin(), bank_.end(),
-      [](const Component& a, const Component& b) { return a.weight < b.weight; });
+  const auto ref =
+      std::max_element(bank_.begin(), bank_.end(),
+                       [](const Component& a, const Component& b) { return a.weight < b.weight; });
   const Vec& x0 = ref->filter.state();
   Vec acc = Vec::Zero();
   for (const auto& c : bank_) acc += c.weight * residual<N>(c.filter.state(), x0);
@@ -890,7 +891,9 @@ Gaussian2 BasicGaussianSumFilter<N>::position_condensed() const {
 }
 
 template <int N>
-FilterCounters BasicGaussianSumFilter<N>::counters() const { return retired_; }
+FilterCounters BasicGaussianSumFilter<N>::counters() const {
+  return retired_;
+}
 
 template class BasicSquareRootUkf<5>;
 template class BasicSquareRootUkf<7>;

@@ -47,8 +47,10 @@ void check_config(const TrackConfig& c) {
             "gsf.max_components: must be >= 1, got " << c.gsf.max_components);
   KSE_CHECK(std::isfinite(c.error_share) && c.error_share >= 0.0 && c.error_share < 1.0,
             "error_share: must lie in [0, 1), got " << c.error_share);
-  KSE_CHECK(c.error_tau > 0.0, "error_tau: must be > 0 (inf = a constant bias), got "
-                                   << c.error_tau);
+  KSE_CHECK(c.error_tau > 0.0,
+            "error_tau: must be > 0 (inf = a constant bias), got " << c.error_tau);
+  KSE_CHECK(c.error_max_sigma > 0.0,
+            "error_max_sigma: must be > 0 (inf = no bound), got " << c.error_max_sigma);
   KSE_CHECK(c.lost_rejections >= 0,
             "lost_rejections: must be >= 0 (0 = never restart), got " << c.lost_rejections);
   KSE_CHECK(c.max_speed > 0.0, "max_speed: must be > 0 (inf = no bound), got " << c.max_speed);
@@ -102,6 +104,14 @@ void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double 
     out.condensed += w * (1.0 - share) * ri;
   }
   out.correlated = share * out.dominant;
+}
+
+// fill_noise with the correlated part's size bounded by max_sigma (per axis, m).
+void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double heading,
+                double share, double max_sigma, StepNoise& out) {
+  fill_noise(mix, i, k_count, heading, share, out);
+  const double var = 0.5 * out.correlated.trace();
+  if (var > max_sigma * max_sigma) out.correlated *= max_sigma * max_sigma / var;
 }
 
 Mat5 default_cov(const TrackConfig& c) {
@@ -351,7 +361,6 @@ Start initialise(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<co
   return st;
 }
 
-
 // Validates the inputs of run_track; returns which steps carry a fix and sets k_count.
 std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& t,
                                        const Eigen::Ref<const RowsX2>& fixes,
@@ -437,7 +446,7 @@ class TrackRun {
     for (Eigen::Index i = from; i < n_; ++i) {
       if (!res_.has_fix[i]) continue;
       StepNoise nz;
-      fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, nz);
+      fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, c_.error_max_sigma, nz);
       return nz.correlated;
     }
     return c_.error_share * Mat2::Identity();
@@ -448,8 +457,7 @@ class TrackRun {
     try {
       filter_ = detail::make_track_filter(c_, s0, p0, last_b_);
     } catch (const InvalidArgument& e) {
-      throw InvalidArgument(std::string(c_.initial_state ? "initial_cov/config: " : "") +
-                            e.what());
+      throw InvalidArgument(std::string(c_.initial_state ? "initial_cov/config: " : "") + e.what());
     }
     if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
     rejections_ = 0;
@@ -511,14 +519,15 @@ class TrackRun {
   void use_fix(Eigen::Index i) {
     ++res_.n_fixes;
     const Vec2 z = fixes_.row(i).transpose();
-    fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share, noise_);
+    fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
+               c_.error_max_sigma, noise_);
     if (c_.error_share > 0.0) {
       last_b_ = noise_.correlated;
       filter_->predict_fix_error(phi_, last_b_);
     }
     res_.nis(i) = filter_->nis(z, noise_.condensed);
-    bool reject = detail::gate_rejects(c_, res_.nis(i), z - filter_->measurement_mean(), noise_,
-                                       *filter_);
+    bool reject =
+        detail::gate_rejects(c_, res_.nis(i), z - filter_->measurement_mean(), noise_, *filter_);
     if (!reject) {  // the speed gate: an update that implies more than max_speed is undone
       filter_->save();
       filter_->update(z, noise_);

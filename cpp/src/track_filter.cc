@@ -45,9 +45,7 @@ class SpfAdapter final : public TrackFilter {
   [[nodiscard]] double nis(const Vec2& z, const Mat2& r) const override {
     return f_.innovation(z, r).nis;
   }
-  [[nodiscard]] Vec2 measurement_mean() const override {
-    return f_.state().template head<2>();
-  }
+  [[nodiscard]] Vec2 measurement_mean() const override { return f_.state().template head<2>(); }
   [[nodiscard]] MeasurementPrior measurement_prior() const override {
     const MeasurementPrediction mp = f_.predict_measurement();
     return Gaussian2{mp.mean, mp.cov};
@@ -84,8 +82,7 @@ class SpfAdapter final : public TrackFilter {
 template <int N>
 class GsfAdapter final : public TrackFilter {
  public:
-  GsfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp,
-             const GsfOptions& o)
+  GsfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp, const GsfOptions& o)
       : f_(s0, p0, sp, o) {}
   void predict(double dt, const CtrvNoise& noise) override { f_.predict(dt, noise); }
   void predict_fix_error(double phi, const Mat2& b_cov) override {
@@ -147,8 +144,8 @@ class GsfAdapter final : public TrackFilter {
 
 }  // namespace
 
-std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5& s0,
-                                               const Mat5& p0, const Mat2& b0) {
+std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5& s0, const Mat5& p0,
+                                               const Mat2& b0) {
   const bool gsf = c.filter == FilterKind::kGsf;
   if (!(c.error_share > 0.0)) {
     if (gsf) return std::make_unique<GsfAdapter<5>>(s0, p0, c.sigma_points, c.gsf);
@@ -179,9 +176,9 @@ bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNo
   const MeasurementPrior prior = filter.measurement_prior();
   return std::visit(
       [&](const auto& pred) {
-        return c.gating == GatingMode::kGm ? gm_gate(nu, meas, pred, c.reject_level).reject
-                                           : mixture_chi2_gate(nu, meas, pred, c.reject_level)
-                                                 .reject;
+        return c.gating == GatingMode::kGm
+                   ? gm_gate(nu, meas, pred, c.reject_level).reject
+                   : mixture_chi2_gate(nu, meas, pred, c.reject_level).reject;
       },
       prior);
 }

@@ -228,6 +228,7 @@ class TrackConfig:
     canonical_speed: bool
     error_share: float
     error_tau: float
+    error_max_sigma: float
     lost_rejections: int
     max_speed: float
     def __init__(
@@ -258,6 +259,7 @@ class TrackConfig:
         canonical_speed: bool = True,
         error_share: float = 0.0,
         error_tau: float = 10.0,
+        error_max_sigma: float = ...,
         lost_rejections: int = 10,
         max_speed: float = 60.0,
     ) -> None: ...

@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from kse import _core
 from kse import evaluation as ev
 from kse.dataset import Dataset, Traversal, atomic_path, write_json_atomic
 
@@ -195,7 +196,6 @@ def run_experiment(
     out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time)."""
     import torch
 
-    from kse import _core
     from kse.model import ModelConfig
     from kse.predictor import export_model, load_model
     from kse.train import TrainConfig, TrainData, train
@@ -375,7 +375,7 @@ def run_experiment(
         "conditions": conditions,
         "table1": table,
         "calibration": calib_rows,
-        "error_correlation": {m: c.to_json() for m, c in corr.items()},
+        "error_correlation": corr,
         "recommended_row": _recommended_row(table),
         "figures": {
             "fig3": "fig3_calibration.png",
@@ -462,7 +462,9 @@ def _table_rows(cfg: ExperimentConfig) -> list[dict[str, Any]]:
                 )
     # Beyond the paper: the same uncertainty models with the time-correlated fix-error state
     # (docs/filters.md), SPF with chi2 gating and GSF with the mixture chi2 gate.
-    methods = [("baseline [chen2023]", "nkpm")] + [(f"KSE-Net K={k}", f"k{k}") for k in cfg.components]
+    methods = [("baseline [chen2023]", "nkpm")] + [
+        (f"KSE-Net K={k}", f"k{k}") for k in cfg.components
+    ]
     for group, mix in methods:
         for filt in ("spf", "gsf"):
             if mix == "nkpm" and filt == "gsf":
@@ -485,26 +487,38 @@ def _table_rows(cfg: ExperimentConfig) -> list[dict[str, Any]]:
 
 def _error_correlations(
     train_q: list[_Query], mixtures: Any, cfg: ExperimentConfig, out: Path
-) -> dict[str, Any]:
-    """(share, tau) of each uncertainty model's fix errors, estimated on the training traversals
-    (never the evaluation ones) and written to error_correlation.json."""
-    from kse.error_correlation import ErrorCorrelation, estimate_error_correlation
+) -> dict[str, dict[str, Any]]:
+    """(share, tau, max_sigma) of each uncertainty model's fix errors, estimated on the training
+    traversals (never the evaluation ones), written to error_correlation.json and beside each
+    model. max_sigma bounds the correlated part's size: sqrt(share * the 90th percentile of
+    tr(R_dom) / 2 over the training inlier fixes)."""
+    from kse.error_correlation import INLIER_D2_99, estimate_error_correlation
 
     path = out / "error_correlation.json"
     if path.is_file():
-        raw = json.loads(path.read_text())
-        return {m: ErrorCorrelation.from_json(v) for m, v in raw.items()}
-    result = {}
+        return dict(json.loads(path.read_text()))
+    result: dict[str, dict[str, Any]] = {}
     for method in ["nkpm"] + [f"k{k}" for k in cfg.components]:
         segments = [(q.tr.t, q.err, mixtures(q, method)) for q in train_q]
-        result[method] = estimate_error_correlation(segments)
+        c = estimate_error_correlation(segments)
+        var, d2 = [], []
+        for _, err, par in segments:
+            ok = np.all(np.isfinite(err), axis=1)
+            dom = par[ok, np.argmax(par[ok, :, 0], axis=1)].copy()  # (n, 4) heaviest component
+            dom[:, 0] = 1.0
+            cov = np.asarray(_core.covs_from_params_batch(dom[:, None, :]))[:, 0]
+            d2.append(np.einsum("ni,nij,nj->n", err[ok], np.linalg.inv(cov), err[ok]))
+            var.append(0.5 * np.trace(cov, axis1=1, axis2=2))
+        inl = np.concatenate(d2) < INLIER_D2_99
+        max_sigma = float(np.sqrt(c.share * np.quantile(np.concatenate(var)[inl], 0.9)))
+        result[method] = {**c.to_json(), "max_sigma": max_sigma if c.share > 0 else None}
         _log(
-            f"fix-error correlation ({method}): share {result[method].share:.2f}, "
-            f"tau {result[method].tau:.1f} s"
+            f"fix-error correlation ({method}): share {c.share:.2f}, tau {c.tau:.1f} s, "
+            f"max sigma {max_sigma:.2f} m"
         )
-    write_json_atomic(path, {m: c.to_json() for m, c in result.items()})
+    write_json_atomic(path, result)
     for k in cfg.components:  # beside each model, where `kse localize` looks for it
-        write_json_atomic(out / "models" / f"k{k}" / "error_correlation.json", result[f"k{k}"].to_json())
+        write_json_atomic(out / "models" / f"k{k}" / "error_correlation.json", result[f"k{k}"])
     return result
 
 
@@ -514,7 +528,10 @@ def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None)
     tc = kse.TrackConfig(filter=spec["filter"], gating=spec["gating"], reject_level=spec["level"])
     if spec.get("error_model") == "correlated" and corr is not None:
         c = corr[spec["mixture"]]
-        tc.error_share, tc.error_tau = c.share, c.tau
+        tc.error_share = c["share"]
+        tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
+        if c.get("max_sigma"):
+            tc.error_max_sigma = c["max_sigma"]
     for key, value in cfg.track.items():
         if key == "process_noise":
             for pk, pv in value.items():
@@ -576,7 +593,12 @@ def _run_table(
 # The recommended configuration, fixed before any evaluation (docs/experiment.md): the largest
 # KSE-Net mixture in the GSF with the correlated fix-error state and the mixture chi2 gate at 1 %
 # (a gate whose false-rejection rate is at most its level, plus the lost-track restart).
-RECOMMENDED = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01, "error_model": "correlated"}
+RECOMMENDED = {
+    "filter": "gsf",
+    "gating": "mixture_chi2",
+    "level": 0.01,
+    "error_model": "correlated",
+}
 
 
 def _recommended_row(table: list[dict[str, Any]]) -> int | None:

@@ -73,8 +73,8 @@ TEST(TrackRun, NoCombinationEndsLostAfterOutliers) {
 TEST(TrackRun, AbsurdFixIsRejectedNotFatal) {
   Drive d = straight_drive(100, {}, 5);
   d.fixes.row(50) << 1e154, -1e154;
-  for (auto gating : {kse::GatingMode::kChi2, kse::GatingMode::kGm,
-                      kse::GatingMode::kMixtureChi2}) {
+  for (auto gating :
+       {kse::GatingMode::kChi2, kse::GatingMode::kGm, kse::GatingMode::kMixtureChi2}) {
     kse::TrackConfig c;
     c.filter = kse::FilterKind::kGsf;
     c.gating = gating;

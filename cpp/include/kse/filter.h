@@ -9,6 +9,7 @@
 #include <Eigen/Core>
 #include <cstdint>
 #include <functional>
+#include <limits>
 #include <optional>
 #include <vector>
 
@@ -275,6 +276,10 @@ struct TrackConfig {
   /// with the mixture's covariances times (1 - error_share). 0 = the paper's white-noise filter.
   double error_share = 0.0;  ///< in [0, 1)
   double error_tau = 10.0;   ///< s, > 0 (inf: a constant bias)
+  /// m, > 0: the correlated part's covariance is scaled down where tr/2 exceeds its square
+  /// (a systematic error has a bounded size; an uncertain fix's wide covariance is not all
+  /// systematic). inf = no bound.
+  double error_max_sigma = std::numeric_limits<double>::infinity();
   /// Lost-track detection and restart (docs/filters.md): the filter restarts from the fixes
   /// after lost_rejections consecutive rejected fixes (0 = never), or when |v| exceeds
   /// max_speed; the initialisation rejects fix pairs that imply more than max_speed.
@@ -296,9 +301,9 @@ struct TrackResult {
   std::int64_t n_rejected = 0;
   double n_r = 0.0;  ///< n_rejected / n_fixes (0 when n_fixes = 0)
   FilterCounters counters;
-  std::int64_t merges = 0;    ///< GSF reduction merges
-  std::int64_t n_reinit = 0;  ///< restarts after a gap longer than reinit_gap
-  std::int64_t n_flips = 0;   ///< canonical (v, theta) flips (GSF: whole-bank flips)
+  std::int64_t merges = 0;              ///< GSF reduction merges
+  std::int64_t n_reinit = 0;            ///< restarts after a gap longer than reinit_gap
+  std::int64_t n_flips = 0;             ///< canonical (v, theta) flips (GSF: whole-bank flips)
   std::vector<std::uint8_t> restarted;  ///< the filter restarted here after losing the track
   std::int64_t n_restarts = 0;          ///< restarts after lost_rejections or a speed above max
   // With ground truth (empty otherwise); statistics over initialised steps only:

@@ -63,8 +63,11 @@ def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = Non
             raw = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"--error-correlation: cannot read {path}: {e}") from e
+        max_sigma = raw.pop("max_sigma", None) if isinstance(raw, dict) else None
         c = ErrorCorrelation.from_json(raw)
         cfg.error_share, cfg.error_tau = c.share, c.tau
+        if max_sigma is not None:
+            cfg.error_max_sigma = float(max_sigma)
         note = f"fix-error correlation from {path}"
     if args.error_share is not None:
         cfg.error_share = args.error_share
