@@ -81,6 +81,11 @@ def run(quick: bool) -> str:
     gsf_sal_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_sal), max(3, reps // 3))
     gsf_gm = kse.TrackConfig(filter="gsf", max_components=3, gating="gm", reject_level=0.01)
     gsf_gm_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_gm, gt), max(3, reps // 3))
+    spf_c = kse.TrackConfig(filter="spf", error_share=0.5, error_tau=5.0)
+    spf_c_s = _best(lambda: kse.run_track(t, fixes, mix1, spf_c), reps)
+    gsf_c = kse.TrackConfig(filter="gsf", max_components=3, error_share=0.5, error_tau=5.0)
+    gsf_c_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c), max(3, reps // 3))
+    gsf_c_gt = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c, gt), max(3, reps // 3))
     fp_steps = 300 if quick else 2000
     fp_us = _filterpy_us_per_step(t, fixes, mix1, fp_steps)
     spf_us, gsf_us = spf_s / n * 1e6, gsf_s / n * 1e6
@@ -112,6 +117,30 @@ def run(quick: bool) -> str:
         (
             "GSF, K = 3, cap 3, GM gating 1 %, + credibility",
             f"{gsf_gm_s / n * 1e6:.2f}",
+            "-",
+            "-",
+            "-",
+            "-",
+        ),
+        (
+            "SPF + correlated fix-error state (7 states), K = 1",
+            f"{spf_c_s / n * 1e6:.2f}",
+            "-",
+            "-",
+            "<= 2 us",
+            "yes" if spf_c_s / n * 1e6 <= 2 else "no",
+        ),
+        (
+            "GSF + correlated fix-error state, K = 3, cap 3",
+            f"{gsf_c_s / n * 1e6:.2f}",
+            "-",
+            "-",
+            "<= 10 us",
+            "yes" if gsf_c_s / n * 1e6 <= 10 else "no",
+        ),
+        (
+            "the same + truth: exact HPD level + NEES per step",
+            f"{gsf_c_gt / n * 1e6:.2f}",
             "-",
             "-",
             "-",

@@ -490,7 +490,7 @@ def _error_correlations(
 ) -> dict[str, dict[str, Any]]:
     """(share, tau, max_sigma) of each uncertainty model's fix errors, estimated on the training
     traversals (never the evaluation ones), written to error_correlation.json and beside each
-    model. max_sigma bounds the correlated part's size: sqrt(share * the 90th percentile of
+    model. max_sigma bounds the correlated part's size: sqrt(share * the median of
     tr(R_dom) / 2 over the training inlier fixes)."""
     from kse.error_correlation import INLIER_D2_99, estimate_error_correlation
 
@@ -510,7 +510,7 @@ def _error_correlations(
             d2.append(np.einsum("ni,nij,nj->n", err[ok], np.linalg.inv(cov), err[ok]))
             var.append(0.5 * np.trace(cov, axis1=1, axis2=2))
         inl = np.concatenate(d2) < INLIER_D2_99
-        max_sigma = float(np.sqrt(c.share * np.quantile(np.concatenate(var)[inl], 0.9)))
+        max_sigma = float(np.sqrt(c.share * np.median(np.concatenate(var)[inl])))
         result[method] = {**c.to_json(), "max_sigma": max_sigma if c.share > 0 else None}
         _log(
             f"fix-error correlation ({method}): share {c.share:.2f}, tau {c.tau:.1f} s, "
