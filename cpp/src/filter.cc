@@ -224,6 +224,11 @@ void BasicSquareRootUkf<N>::predict_impl(const F& f,
     rows.template topRows<2 * kN>() = std::sqrt(wi_) * d.transpose();
     rows.template bottomRows<2>() = sqrt_q.transpose();
     s_new = lower_from_qr_fixed<2 * kN + 2, kN>(rows);
+  } else if (m == 4) {  // CTRV + the fix error's noise: fixed-size QR
+    Eigen::Matrix<double, 2 * kN + 4, kN> rows;
+    rows.template topRows<2 * kN>() = std::sqrt(wi_) * d.transpose();
+    rows.template bottomRows<4>() = sqrt_q.transpose();
+    s_new = lower_from_qr_fixed<2 * kN + 4, kN>(rows);
   } else {
     Eigen::Matrix<double, Eigen::Dynamic, kN, 0, 32, kN> rows(2 * kN + m, kN);
     rows.topRows(2 * kN) = std::sqrt(wi_) * d.transpose();
@@ -273,6 +278,46 @@ void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise) {
           return out;
         },
         g7);
+  }
+}
+
+template <int N>
+void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise, double phi,
+                                    const Mat2& b_cov) {
+  if constexpr (N != 7) {
+    KSE_CHECK(false, "predict: the filter has no fix-error state");
+  } else {
+    KSE_CHECK(std::isfinite(dt) && dt > 0.0, "dt: must be > 0, got " << dt);
+    KSE_CHECK(std::isfinite(phi) && phi >= 0.0 && phi <= 1.0,
+              "phi: must lie in [0, 1], got " << phi);
+    Mat2 lb;
+    KSE_CHECK(b_cov.allFinite() && b_cov(0, 0) > 0.0 &&
+                  b_cov(0, 0) * b_cov(1, 1) - b_cov(0, 1) * b_cov(1, 0) > 0.0,
+              "b_cov: must be symmetric positive definite");
+    lb.setZero();
+    lb(0, 0) = std::sqrt(b_cov(0, 0));
+    lb(1, 0) = 0.5 * (b_cov(1, 0) + b_cov(0, 1)) / lb(0, 0);
+    lb(1, 1) = std::sqrt(std::max(b_cov(1, 1) - lb(1, 0) * lb(1, 0), 0.0));
+    lb *= std::sqrt(std::max(0.0, 1.0 - phi * phi));
+    // One unscented step for both: p = m - b moves by CTRV, b' = phi b + u, m' = p' + b'; the
+    // noise factor has the CTRV columns on (p, theta, v, theta_dot) and u on m and b. Exact for
+    // the linear fix-error part (the sigma points carry its first two moments exactly).
+    Eigen::Matrix<double, N, 4> g = Eigen::Matrix<double, N, 4>::Zero();
+    g.template topLeftCorner<5, 2>() = ctrv_noise_factor(x_(2), dt, noise);
+    g.template block<2, 2>(0, 2) = lb;
+    g.template block<2, 2>(5, 2) = lb;
+    const double tau = noise.yaw_rate_tau;
+    predict_impl(
+        [dt, tau, phi](const Vec& s) {
+          Vec5 v = s.template head<5>();
+          v.template head<2>() -= s.template tail<2>();
+          Vec out;
+          out.template head<5>() = ctrv_transition(v, dt, tau);
+          out.template tail<2>() = phi * s.template tail<2>();
+          out.template head<2>() += out.template tail<2>();
+          return out;
+        },
+        g);
   }
 }
 
@@ -523,12 +568,28 @@ void BasicGaussianSumFilter<N>::predict(double dt, const CtrvNoise& noise) {
 }
 
 template <int N>
+void BasicGaussianSumFilter<N>::predict(double dt, const CtrvNoise& noise, double phi,
+                                        const Mat2& b_cov) {
+  for (auto& c : bank_) {
+    const FilterCounters before = c.filter.counters();
+    c.filter.predict(dt, noise, phi, b_cov);
+    add_delta(retired_, c.filter.counters(), before);
+  }
+}
+
+template <int N>
 void BasicGaussianSumFilter<N>::predict_fix_error(double phi, const Mat2& b_cov) {
   for (auto& c : bank_) {
     const FilterCounters before = c.filter.counters();
     c.filter.predict_fix_error(phi, b_cov);
     add_delta(retired_, c.filter.counters(), before);
   }
+}
+
+template <int N>
+void BasicGaussianSumFilter<N>::restore_components(const std::vector<Component>& bank) {
+  KSE_CHECK(!bank.empty(), "bank: must not be empty");
+  bank_ = bank;  // same size class as before: no allocation in the runner's undo
 }
 
 template <int N>

@@ -510,9 +510,16 @@ class TrackRun {
     const double steps = std::min(1e5, std::ceil(dt / c_.max_predict_dt * (1.0 - 1e-9)));
     const int m = std::max(1, static_cast<int>(steps));
     const double h = dt / m;
-    for (int q = 0; q < m; ++q) filter_->predict(h, c_.process_noise);
-    phi_ = std::exp(-dt / c_.error_tau);
-    if (!res_.has_fix[i] && c_.error_share > 0.0) filter_->predict_fix_error(phi_, last_b_);
+    // The fix error's covariance at step i (the fix's dominant component, rotated with the
+    // heading before the prediction), or the last one where there is no fix; m sub-steps of
+    // correlation exp(-h / tau) with one covariance are exactly one step of exp(-dt / tau).
+    if (c_.error_share > 0.0 && res_.has_fix[i]) {
+      fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
+                 c_.error_max_sigma, noise_);
+      last_b_ = noise_.correlated;
+    }
+    const double phi = std::exp(-h / c_.error_tau);
+    for (int q = 0; q < m; ++q) filter_->predict(h, c_.process_noise, phi, last_b_);
     return false;
   }
 
@@ -521,26 +528,22 @@ class TrackRun {
     const Vec2 z = fixes_.row(i).transpose();
     fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
                c_.error_max_sigma, noise_);
-    if (c_.error_share > 0.0) {
-      last_b_ = noise_.correlated;
-      filter_->predict_fix_error(phi_, last_b_);
-    }
-    res_.nis(i) = filter_->nis(z, noise_.condensed);
+    // NIS under the step's noise, and under its dominant component alone (lost track below).
+    double nis_dom = 0.0;
+    filter_->nis(z, noise_.condensed, (1.0 - c_.error_share) * noise_.dominant, res_.nis(i),
+                 nis_dom);
     bool reject =
         detail::gate_rejects(c_, res_.nis(i), z - filter_->measurement_mean(), noise_, *filter_);
     if (!reject) {  // the speed gate: an update that implies more than max_speed is undone
-      filter_->save();
+      const bool bounded = std::isfinite(c_.max_speed);
+      if (bounded) filter_->save();
       filter_->update(z, noise_);
-      Vec5 m;
-      Mat5 p;
-      filter_->vehicle_moments(m, p);
-      reject = !(std::abs(m(3)) <= c_.max_speed);
+      reject = bounded && !(std::abs(filter_->speed()) <= c_.max_speed);
       if (reject) filter_->restore();
     }
     // Lost track: lost_rejections fixes in a row rejected, or far outside the prediction under
     // their dominant component alone (NIS above its 99.9 % quantile: a mixture's wide component
     // can keep every fix "plausible" while the filter sits far from all of them).
-    const double nis_dom = filter_->nis(z, (1.0 - c_.error_share) * noise_.dominant);
     const bool suspect = reject || !(nis_dom <= kLostNis);
     rejections_ = suspect ? rejections_ + 1 : 0;
     if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
@@ -621,7 +624,6 @@ class TrackRun {
   Eigen::Index start_ = 0, reinit_at_ = -1;  // reinit_at_ >= 0: restart pending (coasting)
   bool update_at_start_ = true, pending_lost_ = false;
   int rejections_ = 0;  // consecutive rejected fixes
-  double phi_ = 1.0;    // the fix error's correlation over the last step
   Mat2 last_b_ = Mat2::Zero();
   StepNoise noise_;
   FilterCounters retired_;  // counters of filters replaced by a restart

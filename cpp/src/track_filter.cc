@@ -37,14 +37,21 @@ template <int N>
 class SpfAdapter final : public TrackFilter {
  public:
   SpfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp) : f_(s0, p0, sp) {}
-  void predict(double dt, const CtrvNoise& noise) override { f_.predict(dt, noise); }
-  void predict_fix_error(double phi, const Mat2& b_cov) override {
-    if constexpr (N == 7) f_.predict_fix_error(phi, b_cov);
+  void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov) override {
+    if constexpr (N == 7) {
+      f_.predict(dt, noise, phi, b_cov);
+    } else {
+      f_.predict(dt, noise);
+    }
   }
   [[nodiscard]] double heading() const override { return f_.state()(2); }
-  [[nodiscard]] double nis(const Vec2& z, const Mat2& r) const override {
-    return f_.innovation(z, r).nis;
+  void nis(const Vec2& z, const Mat2& r1, const Mat2& r2, double& nis1,
+           double& nis2) const override {
+    const MeasurementPrediction mp = f_.predict_measurement();
+    nis1 = nis_of(z - mp.mean, mp.cov + r1);
+    nis2 = nis_of(z - mp.mean, mp.cov + r2);
   }
+  [[nodiscard]] double speed() const override { return f_.state()(3); }
   [[nodiscard]] Vec2 measurement_mean() const override { return f_.state().template head<2>(); }
   [[nodiscard]] MeasurementPrior measurement_prior() const override {
     const MeasurementPrediction mp = f_.predict_measurement();
@@ -84,14 +91,22 @@ class GsfAdapter final : public TrackFilter {
  public:
   GsfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp, const GsfOptions& o)
       : f_(s0, p0, sp, o) {}
-  void predict(double dt, const CtrvNoise& noise) override { f_.predict(dt, noise); }
-  void predict_fix_error(double phi, const Mat2& b_cov) override {
-    if constexpr (N == 7) f_.predict_fix_error(phi, b_cov);
+  void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov) override {
+    if constexpr (N == 7) {
+      f_.predict(dt, noise, phi, b_cov);
+    } else {
+      f_.predict(dt, noise);
+    }
   }
   [[nodiscard]] double heading() const override { return f_.mean()(2); }
-  [[nodiscard]] double nis(const Vec2& z, const Mat2& r) const override {
+  void nis(const Vec2& z, const Mat2& r1, const Mat2& r2, double& nis1,
+           double& nis2) const override {
     const Gaussian2 pc = f_.position_condensed();
-    return nis_of(z - pc.mean, pc.cov + r);
+    nis1 = nis_of(z - pc.mean, pc.cov + r1);
+    nis2 = nis_of(z - pc.mean, pc.cov + r2);
+  }
+  [[nodiscard]] double speed() const override {
+    return f_.size() == 1 ? f_.components()[0].filter.state()(3) : f_.mean()(3);
   }
   [[nodiscard]] Vec2 measurement_mean() const override { return f_.position_condensed().mean; }
   [[nodiscard]] MeasurementPrior measurement_prior() const override {
@@ -100,8 +115,8 @@ class GsfAdapter final : public TrackFilter {
   void update(const Vec2& z, const StepNoise& noise) override {
     f_.update(z, noise.w, noise.cov_inertial);
   }
-  void save() override { saved_ = f_; }
-  void restore() override { f_ = saved_; }
+  void save() override { saved_ = f_.components(); }
+  void restore() override { f_.restore_components(saved_); }
   bool canonicalize() override { return f_.canonicalize_speed(); }
   void vehicle_moments(Vec5& mean, Mat5& cov) const override {
     VecN<N> m;
@@ -139,7 +154,8 @@ class GsfAdapter final : public TrackFilter {
       return Gmm2(std::move(w), std::move(means), std::move(covs));
     }
   }
-  BasicGaussianSumFilter<N> f_, saved_ = f_;
+  BasicGaussianSumFilter<N> f_;
+  std::vector<BasicGsfComponent<N>> saved_;
 };
 
 }  // namespace

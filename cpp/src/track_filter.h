@@ -29,14 +29,16 @@ using MeasurementPrior = std::variant<Gaussian2, Gmm2>;
 class TrackFilter {
  public:
   virtual ~TrackFilter() = default;
-  // CTRV predict over dt (the fix error, if any, is held).
-  virtual void predict(double dt, const CtrvNoise& noise) = 0;
-  // The fix error's Gauss-Markov step (no-op without the fix-error state).
-  virtual void predict_fix_error(double phi, const Mat2& b_cov) = 0;
+  // CTRV predict over dt and, with the fix-error state, its Gauss-Markov step (correlation phi
+  // over dt, covariance b_cov); phi and b_cov are ignored without that state.
+  virtual void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov) = 0;
   // Moment-matched heading of the prior (the car-to-inertial rotation of the noise).
   [[nodiscard]] virtual double heading() const = 0;
-  // NIS of z under the condensed prediction plus the measurement noise r.
-  [[nodiscard]] virtual double nis(const Vec2& z, const Mat2& r) const = 0;
+  // NIS of z under the condensed prediction plus the measurement noise r1, and plus r2.
+  virtual void nis(const Vec2& z, const Mat2& r1, const Mat2& r2, double& nis1,
+                   double& nis2) const = 0;
+  // Moment-matched speed (the speed gate).
+  [[nodiscard]] virtual double speed() const = 0;
   // The centre of the predicted measurement and the prediction the GM gates use.
   [[nodiscard]] virtual Vec2 measurement_mean() const = 0;
   [[nodiscard]] virtual MeasurementPrior measurement_prior() const = 0;

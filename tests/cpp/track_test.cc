@@ -143,6 +143,15 @@ TEST(FilterCorrelated, FixErrorStepIsTheExactLinearPrediction) {
       t * p * t.transpose() + (1.0 - phi * phi) * g * b * g.transpose();
   EXPECT_LT((f.cov() - ref).cwiseAbs().maxCoeff(), 1e-10);
   EXPECT_LT((f.state() - t * x).cwiseAbs().maxCoeff(), 1e-12);
+  // The combined step (one unscented transform) equals the CTRV predict followed by the linear
+  // step: the transform's statistics are linear in the propagated points.
+  kse::CorrelatedSquareRootUkf seq(x, p), one(x, p);
+  const kse::CtrvNoise noise;
+  seq.predict(0.1, noise);
+  seq.predict_fix_error(phi, b);
+  one.predict(0.1, noise, phi, b);
+  EXPECT_LT((seq.cov() - one.cov()).cwiseAbs().maxCoeff(), 1e-9);
+  EXPECT_LT((seq.state() - one.state()).cwiseAbs().maxCoeff(), 1e-12);
   kse::SquareRootUkf white(x.head<5>(), p.topLeftCorner<5, 5>());
   EXPECT_THROW(white.predict_fix_error(phi, b), kse::InvalidArgument);
 }

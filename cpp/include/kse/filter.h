@@ -83,6 +83,9 @@ class BasicSquareRootUkf {
   /// Q = sqrt_q sqrt_q^T). Index 2 is treated as an angle (wrapped) in every residual.
   void predict(const std::function<Vec(const Vec&)>& f,
                const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q);
+  /// N = 7 only: predict() and predict_fix_error(phi, b_cov) in one unscented step (the same
+  /// result, one QR).
+  void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov);
   /// N = 7 only: the fix error's Gauss-Markov step b' = phi b + w, w ~ N(0, (1 - phi^2) B), and
   /// m' = m - (1 - phi) b + w (exact: linear, square-root form by one QR). phi in [0, 1], B SPD.
   void predict_fix_error(double phi, const Mat2& b_cov);
@@ -169,6 +172,8 @@ class BasicGaussianSumFilter {
 
   /// CTRV predict of every component.
   void predict(double dt, const CtrvNoise& noise);
+  /// N = 7 only: the combined CTRV and fix-error predict of every component.
+  void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov);
   /// N = 7 only: BasicSquareRootUkf::predict_fix_error of every component.
   void predict_fix_error(double phi, const Mat2& b_cov);
   /// The predicted measurement mixture sum_j w_j N(H x_j, H P_j H^T).
@@ -199,6 +204,9 @@ class BasicGaussianSumFilter {
   /// The bank's position mixture sum_j w_j N(H x_j, H P_j H^T) (same as predicted_measurement).
   [[nodiscard]] Gmm2 position_mixture() const { return predicted_measurement(); }
   [[nodiscard]] const std::vector<Component>& components() const { return bank_; }
+  /// Puts back a bank taken from components() of this filter (e.g. to undo an update); the
+  /// counters keep counting. Throws InvalidArgument on an empty bank.
+  void restore_components(const std::vector<Component>& bank);
   [[nodiscard]] int size() const { return static_cast<int>(bank_.size()); }
   /// Repairs summed over all components, plus merges and prunes done by the reduction.
   [[nodiscard]] FilterCounters counters() const;
