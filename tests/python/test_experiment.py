@@ -31,8 +31,12 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     out, summary = quick_run
     cfg = ExperimentConfig.load(profile="quick")
     rows = _table_rows(cfg)
-    # paper layout: 3 baseline rows + per K: 2 (no gating) + 3 per gating level
-    assert len(rows) == 3 + len(cfg.components) * (2 + 3 * 2)
+    # paper layout: 3 baseline rows + per K: 2 (no gating) + 3 per gating level; then the
+    # correlated-error rows: the baseline SPF and per K the SPF and GSF, at every level
+    paper = 3 + len(cfg.components) * (2 + 3 * 2)
+    assert len(rows) == paper + 3 + len(cfg.components) * 2 * 3
+    assert all("error_model" not in r for r in rows[:paper])
+    assert all(r["error_model"] == "correlated" for r in rows[paper:])
     table = summary["table1"]
     assert [r["label"] for r in table] == [r["label"] for r in rows]
     for r in table:
@@ -41,14 +45,22 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
             assert np.isfinite(res["d_err"]) and res["d_err"] >= 0
             assert all(0 <= c <= 100 for c in res["credibility"])
             assert 0 <= res["n_r"] <= 100
+            assert all(0 <= c <= 100 for c in res["credibility_exact"])
+            assert np.isfinite(res["anees"]) and res["anees"] > 0
             if r["level"] == 0:
                 assert res["n_r"] == 0.0  # no gating, nothing rejected
     csv_lines = (out / "table1.csv").read_text().strip().splitlines()
     assert len(csv_lines) == 1 + len(table) * 3
     for name in ["fig3_calibration.png", "raw_fix_errors.png", "table1.md", "fig3_coverage.csv"]:
         assert (out / name).stat().st_size > 0
-    for name in summary["figures"]["trajectories"]:
+    for name in summary["figures"]["trajectories"] + summary["figures"]["consistency"]:
         assert (out / name).read_bytes()[:4] == b"\x89PNG"
+    assert len(summary["figures"]["consistency"]) == 3
+    corr = summary["error_correlation"]
+    assert set(corr) == {"nkpm", "k1", "k3"}
+    assert all(0 <= c["share"] < 1 for c in corr.values())
+    rec = table[summary["recommended_row"] - 1]
+    assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
     models = {r["model"] for r in summary["calibration"]}
     assert len(models) == 5 and len(summary["calibration"]) == 15
 
