@@ -9,9 +9,11 @@
 #include <cstddef>
 #include <limits>
 #include <random>
+#include <string>
 #include <utility>
 
 #include "kse/errors.h"
+#include "kse/gmm_internal.h"
 
 namespace kse {
 namespace {
@@ -282,6 +284,12 @@ double mahalanobis2(const Vec2& u, const Mat2& c) {
 }
 
 }  // namespace
+
+namespace detail {
+
+void check_covariance(const Mat2& c, const std::string& what) { check_cov(c, what); }
+
+}  // namespace detail
 
 // ---- Gmm1
 // ----------------------------------------------------------------------------------------
@@ -690,22 +698,6 @@ Chi2GateResult mixture_chi2_gate(const Vec2& innovation, const Gmm2& measurement
 
 namespace {
 
-// Checks params is (N, 4K) and errors/x (N, 2); returns K.
-int check_params_shape(const Eigen::Ref<const RowMatrixXd>& params) {
-  KSE_CHECK(params.cols() >= 4 && params.cols() % 4 == 0,
-            "params: must have shape (N, K, 4) (or (N, 4K)), got " << params.cols()
-                                                                   << " columns per row");
-  return static_cast<int>(params.cols() / 4);
-}
-
-void check_points(const Eigen::Ref<const RowMatrixXd>& x, Eigen::Index n, const char* name) {
-  KSE_CHECK(x.cols() == 2 && x.rows() == n, name << ": must have shape (" << n << ", 2), got ("
-                                                 << x.rows() << ", " << x.cols() << ")");
-  for (Eigen::Index i = 0; i < n; ++i)
-    KSE_CHECK(std::isfinite(x(i, 0)) && std::isfinite(x(i, 1)),
-              name << "[" << i << "]: must be finite, got (" << x(i, 0) << ", " << x(i, 1) << ")");
-}
-
 void check_params_row(const Eigen::Ref<const RowMatrixXd>& params, Eigen::Index n, int k) {
   const double* row = params.row(n).data();
   for (int i = 0; i < 4 * k; ++i) {
@@ -727,9 +719,37 @@ void check_params_row(const Eigen::Ref<const RowMatrixXd>& params, Eigen::Index 
                                                             << kWeightSumTol << "), got " << sum);
 }
 
+}  // namespace
+
+namespace detail {
+
+// Checks params is (N, 4K) and errors/x (N, 2); returns K.
+int check_params_shape(const Eigen::Ref<const RowMatrixXd>& params) {
+  KSE_CHECK(params.cols() >= 4 && params.cols() % 4 == 0,
+            "params: must have shape (N, K, 4) (or (N, 4K)), got " << params.cols()
+                                                                   << " columns per row");
+  return static_cast<int>(params.cols() / 4);
+}
+
+void check_points(const Eigen::Ref<const RowMatrixXd>& x, Eigen::Index n, const char* name) {
+  KSE_CHECK(x.cols() == 2 && x.rows() == n, name << ": must have shape (" << n << ", 2), got ("
+                                                 << x.rows() << ", " << x.cols() << ")");
+  for (Eigen::Index i = 0; i < n; ++i)
+    KSE_CHECK(std::isfinite(x(i, 0)) && std::isfinite(x(i, 1)),
+              name << "[" << i << "]: must be finite, got (" << x(i, 0) << ", " << x(i, 1) << ")");
+}
+
 void check_all_params(const Eigen::Ref<const RowMatrixXd>& params, int k) {
   for (Eigen::Index n = 0; n < params.rows(); ++n) check_params_row(params, n, k);
 }
+
+}  // namespace detail
+
+namespace {
+
+using detail::check_all_params;
+using detail::check_params_shape;
+using detail::check_points;
 
 // Condensed covariance (eq. 9) of one row: (c00, c01, c11).
 inline void condense_row(const double* row, int k, double* c00, double* c01, double* c11) {
