@@ -109,6 +109,16 @@ class Gmm2 {
 /// Clamped to [0, 1] (an asymmetric marginal can have 1 - 2 sf < 0 near the mean).
 [[nodiscard]] double probability_level(const Gmm2& g, const Vec2& e);
 
+/// Highest-density-region (HPD) level of x: the mass P_{Y~g}[p(Y) >= p(x)] of the region of
+/// highest density whose boundary passes through x (not in the paper). Uniform on [0, 1] for x
+/// drawn from g, for any mixture; for one Gaussian it is the chi2_2 cdf 1 - exp(-d^2 / 2) of the
+/// Mahalanobis distance, which the Gaussian2 overload returns in closed form. The mixture
+/// overload is a deterministic quadrature (method in hpd.cc, accuracy and speed in docs/gmm.md):
+/// absolute error well below 1e-6; 0 at a mode shared by all components; 1 once p(x) underflows
+/// (e.g. |x| = 1e300). Throws InvalidArgument unless x (and g for the Gaussian2) is finite.
+[[nodiscard]] double hpd_level(const Gaussian2& g, const Vec2& x);
+[[nodiscard]] double hpd_level(const Gmm2& g, const Vec2& x);
+
 /// chi2 quantile with nu degrees of freedom: x with P(X <= x) = p. nu = 2 in closed form
 /// -2 ln(1 - p). Throws unless 0 <= p < 1 and nu >= 1.
 [[nodiscard]] double chi2_quantile(double p, int nu = 2);
@@ -176,6 +186,10 @@ using RowMatrixXd = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen:
 /// frame of the params (the car frame for KSE-Net).
 [[nodiscard]] Eigen::VectorXd probability_level_batch(const Eigen::Ref<const RowMatrixXd>& params,
                                                       const Eigen::Ref<const RowMatrixXd>& errors);
+/// hpd_level(Gmm2::from_params(params_i), errors_i) for each row; errors (N, 2) in the frame of
+/// the params. Zero means: the region is star-shaped about 0, the fast path of hpd_level.
+[[nodiscard]] Eigen::VectorXd hpd_level_batch(const Eigen::Ref<const RowMatrixXd>& params,
+                                              const Eigen::Ref<const RowMatrixXd>& errors);
 /// Condensed covariance (eq. 9) of each row, returned (N, 4) as (c00, c01, c10, c11).
 [[nodiscard]] RowMatrixXd condense_batch(const Eigen::Ref<const RowMatrixXd>& params);
 /// R_k of eq. (4) for every component of every row, returned (N, 4K): row i holds K blocks
