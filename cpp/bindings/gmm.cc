@@ -354,6 +354,16 @@ void bind_gmm(py::module_& m) {
       [](const Gmm2& g, const py::object& e) { return probability_level(g, to_vec2(e, "e")); },
       py::arg("g"), py::arg("e"),
       "Mass of the marginal along e - mean within +-|e - mean| (GM marginalised).");
+  m.def(
+      "hpd_level",
+      [](const Gaussian2& g, const py::object& x) { return hpd_level(g, to_vec2(x, "x")); },
+      py::arg("g"), py::arg("x"),
+      "HPD level of x under one Gaussian: 1 - exp(-d^2 / 2), d^2 the Mahalanobis distance.");
+  m.def(
+      "hpd_level", [](const Gmm2& g, const py::object& x) { return hpd_level(g, to_vec2(x, "x")); },
+      py::arg("g"), py::arg("x"),
+      "Exact HPD level of x: the mass P[p(Y) >= p(x)] of the highest-density region whose boundary "
+      "passes through x (deterministic quadrature, uniform on [0, 1] for x drawn from g).");
   m.def("chi2_quantile", &chi2_quantile, py::arg("p"), py::arg("nu") = 2,
         "x with P(chi2_nu <= x) = p, 0 <= p < 1.");
   m.def("chi2_cdf", &chi2_cdf, py::arg("x"), py::arg("nu") = 2, "P(chi2_nu <= x).");
@@ -455,6 +465,21 @@ void bind_gmm(py::module_& m) {
       },
       py::arg("params"), py::arg("errors"),
       "GM-marginalised probability level of errors (N, 2) under KSE-Net params (N, K, 4).");
+  m.def(
+      "hpd_level_batch",
+      [](const py::object& params, const py::object& errors) {
+        Eigen::Index n, k;
+        const Array p = params_array(params, &n, &k);
+        const Array e = points_array(errors, "errors", n);
+        Eigen::VectorXd out;
+        {
+          py::gil_scoped_release release;
+          out = hpd_level_batch(as_matrix(p, n, 4 * k), as_matrix(e, n, 2));
+        }
+        return to_numpy(out);
+      },
+      py::arg("params"), py::arg("errors"),
+      "Exact HPD level of errors (N, 2) under KSE-Net params (N, K, 4) -> (N,).");
   m.def(
       "condense_batch",
       [](const py::object& params) {
