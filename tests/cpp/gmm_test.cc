@@ -207,4 +207,172 @@ TEST(Gmm, BatchMatchesScalar) {
   }
 }
 
+// ---- exact HPD level ----------------------------------------------------------------------------
+
+double mahalanobis2(const Vec2& u, const Mat2& s) { return u.dot(s.inverse() * u); }
+
+TEST(Hpd, OneGaussianIsChi2CdfOfMahalanobis) {
+  const Gaussian2 g{Vec2(0.5, -1.0), cov(4.0, 1.5, 1.0)};
+  for (const Vec2& x : {Vec2(0.5, -1.0), Vec2(1.0, 0.0), Vec2(-3.0, 2.0), Vec2(10.0, -20.0)}) {
+    const double want = -std::expm1(-0.5 * mahalanobis2(x - g.mean, g.cov));
+    EXPECT_NEAR(kse::hpd_level(g, x), want, 1e-13);
+    EXPECT_NEAR(kse::hpd_level(Gmm2::from_gaussian(g), x), want, 1e-13);
+  }
+  kse::RowMatrixXd params(1, 4), e(1, 2);
+  params << 1.0, 2.0, 0.5, 0.7;
+  e << 1.0, -0.3;
+  const double d2 = mahalanobis2(Vec2(1.0, -0.3), cov(4.0, 0.7, 0.25));
+  EXPECT_NEAR(kse::hpd_level_batch(params, e)(0), -std::expm1(-0.5 * d2), 1e-13);
+}
+
+TEST(Hpd, IdenticalComponentsAreOneGaussian) {
+  const Mat2 s = cov(2.0, -1.2, 1.0);  // rho = -0.85
+  const Vec2 mu(1.0, -2.0);
+  const Gmm2 g({0.2, 0.3, 0.5}, {mu, mu, mu}, {s, s, s});
+  // The same mixture with means 1e-9 apart takes the general (slicing) path.
+  const Gmm2 gen({0.2, 0.3, 0.5}, {mu, mu + Vec2(1e-9, 0.0), mu - Vec2(0.0, 1e-9)}, {s, s, s});
+  for (const Vec2& x : {mu, Vec2(1.01, -2.0), Vec2(2.0, -2.5), Vec2(-1.0, 0.0), Vec2(6.0, 1.0)}) {
+    const double want = -std::expm1(-0.5 * mahalanobis2(x - mu, s));
+    EXPECT_NEAR(kse::hpd_level(g, x), want, 1e-9) << x.transpose();
+    EXPECT_NEAR(kse::hpd_level(gen, x), want, 1e-7) << x.transpose();
+  }
+}
+
+TEST(Hpd, ConcentricProportionalCovariancesHaveEllipticRegions) {
+  // S_k = c_k S: p depends on y only through d^2 = y^T S^-1 y, so {p >= p(x)} is the ellipse
+  // d^2 <= d^2(x) and the level is sum_k w_k (1 - exp(-d^2 / (2 c_k))). S is elongated 20:1
+  // (the shadow terms of the quadrature are active).
+  const Mat2 s = cov(400.0, 0.0, 1.0);
+  const double c[3] = {0.01, 1.0, 50.0}, w[3] = {0.5, 0.3, 0.2};
+  const Mat2 r = kse::inertial_from_car(0.4);
+  const Mat2 sr = r * s * r.transpose();
+  const Gmm2 g({w[0], w[1], w[2]}, {c[0] * sr, c[1] * sr, c[2] * sr});
+  for (const Vec2& x :
+       {Vec2(0.3, 0.0), Vec2(0.0, 0.3), Vec2(5.0, 2.0), Vec2(-40.0, 1.0), Vec2(100.0, -50.0)}) {
+    const double d2 = mahalanobis2(x, sr);
+    double want = 0.0;
+    for (int k = 0; k < 3; ++k) want -= w[k] * std::expm1(-0.5 * d2 / c[k]);
+    EXPECT_NEAR(kse::hpd_level(g, x), want, 1e-9) << x.transpose();
+  }
+}
+
+TEST(Hpd, SeparatedComponentsAddTheirOwnRegions) {
+  // Components 40 sigma apart: near either, the other's density is below exp(-700) of it, so
+  // {p >= c} is the union of the ellipses {w_k N_k >= c} and the level adds their masses.
+  const std::vector<double> w = {0.7, 0.3};
+  const std::vector<Vec2> mu = {Vec2(0.0, 0.0), Vec2(40.0, 5.0)};
+  const std::vector<Mat2> s = {cov(1.0, 0.3, 0.5), cov(0.25, -0.2, 0.4)};
+  const Gmm2 g(w, mu, s);
+  for (const Vec2& x : {Vec2(0.5, 0.2), Vec2(-1.0, 1.0), Vec2(40.3, 5.1), Vec2(39.0, 4.0)}) {
+    const double log_c = g.log_pdf(x);
+    double want = 0.0;
+    for (int k = 0; k < 2; ++k) {
+      const double d2 =
+          2.0 * (std::log(w[k]) - std::log(2.0 * kPi) - 0.5 * std::log(s[k].determinant()) - log_c);
+      if (d2 > 0.0) want -= w[k] * std::expm1(-0.5 * d2);
+    }
+    EXPECT_NEAR(kse::hpd_level(g, x), want, 1e-7) << x.transpose();
+  }
+}
+
+TEST(Hpd, ModeFarAndHugePoints) {
+  Eigen::MatrixXd p(3, 4);
+  p << 0.5, 0.2, 1.5, 0.3, 0.3, 2.0, 0.5, -0.8, 0.2, 5.0, 4.0, 0.0;
+  const Gmm2 g = Gmm2::from_params(p);
+  const Gmm2 gen(g.weights(), {Vec2(0.0, 0.0), Vec2(1.0, -1.0), Vec2(-3.0, 2.0)}, g.covs());
+  EXPECT_LT(kse::hpd_level(g, Vec2::Zero()), 1e-12);  // the common centre is the mode
+  EXPECT_GT(kse::hpd_level(g, Vec2(0.0, 1e-6)), 0.0);
+  EXPECT_NEAR(kse::hpd_level(g, Vec2(200.0, -100.0)), 1.0, 1e-15);
+  EXPECT_NEAR(kse::hpd_level(gen, Vec2(200.0, -100.0)), 1.0, 1e-12);
+  for (const Vec2& x : {Vec2(1e300, 0.0), Vec2(1e300, -1e300), Vec2(-1e300, 1e300),
+                        Vec2(0.0, 1.7e308), Vec2(1e300, 1e300)}) {
+    EXPECT_EQ(kse::hpd_level(g, x), 1.0) << x.transpose();
+    EXPECT_EQ(kse::hpd_level(gen, x), 1.0) << x.transpose();
+    EXPECT_EQ(kse::hpd_level(Gaussian2{Vec2::Zero(), cov(1.0, 0.9, 1.0)}, x), 1.0);
+  }
+}
+
+TEST(Hpd, NeverNanOnExtremeMixtures) {
+  std::mt19937_64 gen(11);
+  std::uniform_real_distribution<double> u(0.0, 1.0);
+  const int n = 40, k = 3;
+  kse::RowMatrixXd params(n, 4 * k), e(n, 2);
+  for (int i = 0; i < n; ++i) {
+    double sum = 0.0, w[k];
+    for (int j = 0; j < k; ++j) sum += (w[j] = u(gen) + 1e-3);
+    for (int j = 0; j < k; ++j)
+      params.row(i).segment<4>(4 * j) << w[j] / sum, std::pow(10.0, 8.0 * u(gen) - 4.0),
+          std::pow(10.0, 8.0 * u(gen) - 4.0), 0.999 * (2.0 * u(gen) - 1.0);
+    const double scale = std::pow(10.0, 12.0 * u(gen) - 6.0);
+    e.row(i) << scale * (2.0 * u(gen) - 1.0), scale * (2.0 * u(gen) - 1.0);
+  }
+  e.row(0) << 0.0, 0.0;
+  e.row(1) << 1e300, -1e300;
+  const Eigen::VectorXd lv = kse::hpd_level_batch(params, e);
+  for (int i = 0; i < n; ++i) {
+    EXPECT_TRUE(lv(i) >= 0.0 && lv(i) <= 1.0) << i << ": " << lv(i);
+  }
+  EXPECT_EQ(lv(1), 1.0);
+}
+
+TEST(Hpd, BadInputNamesTheArgument) {
+  const Gmm2 g({1.0}, {Mat2::Identity()});
+  const double nan = std::numeric_limits<double>::quiet_NaN();
+  const double inf = std::numeric_limits<double>::infinity();
+  for (const Vec2& x : {Vec2(nan, 0.0), Vec2(0.0, inf), Vec2(-inf, 1.0)}) {
+    try {
+      (void)kse::hpd_level(g, x);
+      FAIL() << "no throw";
+    } catch (const kse::InvalidArgument& ex) {
+      EXPECT_NE(std::string(ex.what()).find("x: must be finite"), std::string::npos) << ex.what();
+    }
+    EXPECT_THROW((void)kse::hpd_level(Gaussian2{}, x), kse::InvalidArgument);
+  }
+  EXPECT_THROW((void)kse::hpd_level(Gaussian2{Vec2(nan, 0.0), Mat2::Identity()}, Vec2::Zero()),
+               kse::InvalidArgument);
+  EXPECT_THROW((void)kse::hpd_level(Gaussian2{Vec2::Zero(), cov(1.0, 2.0, 1.0)}, Vec2::Zero()),
+               kse::InvalidArgument);
+  kse::RowMatrixXd params(2, 4), e(2, 2);
+  params << 1.0, 1.0, 1.0, 0.0, 1.0, 1.0, 1.0, 0.0;
+  e << 0.0, 0.0, nan, 0.0;
+  try {
+    (void)kse::hpd_level_batch(params, e);
+    FAIL() << "no throw";
+  } catch (const kse::InvalidArgument& ex) {
+    EXPECT_NE(std::string(ex.what()).find("errors[1]"), std::string::npos) << ex.what();
+  }
+}
+
+TEST(Hpd, BatchMatchesSingleCallDeterministicallySymmetricAndMonotone) {
+  std::mt19937_64 gen(3);
+  std::uniform_real_distribution<double> u(0.1, 5.0), r(-0.95, 0.95);
+  const int n = 30, k = 3;
+  kse::RowMatrixXd params(n, 4 * k), e(n, 2);
+  for (int i = 0; i < n; ++i) {
+    double sum = 0.0, w[k];
+    for (int j = 0; j < k; ++j) sum += (w[j] = u(gen));
+    for (int j = 0; j < k; ++j)
+      params.row(i).segment<4>(4 * j) << w[j] / sum, u(gen), u(gen), r(gen);
+    e.row(i) << 2.0 * r(gen), 2.0 * r(gen);
+  }
+  const Eigen::VectorXd lv = kse::hpd_level_batch(params, e);
+  const Eigen::VectorXd again = kse::hpd_level_batch(params, e);
+  for (int i = 0; i < n; ++i) {
+    EXPECT_EQ(lv(i), again(i));  // deterministic, bit for bit
+    Eigen::MatrixXd pi = Eigen::Map<const kse::RowMatrixXd>(params.row(i).data(), k, 4);
+    const Gmm2 g = Gmm2::from_params(pi);
+    const Vec2 x = e.row(i).transpose();
+    EXPECT_NEAR(kse::hpd_level(g, x), lv(i), 1e-9);
+    EXPECT_NEAR(kse::hpd_level(g, -x), lv(i), 1e-9);  // zero means: p(-y) = p(y)
+    if (i < 5) {  // p decreases along rays from the centre: the level increases
+      double last = 0.0;
+      for (double t = 0.25; t <= 4.0; t += 0.25) {
+        const double l = kse::hpd_level(g, t * x);
+        EXPECT_GE(l, last - 1e-9) << i << " t " << t;
+        last = l;
+      }
+    }
+  }
+}
+
 }  // namespace
