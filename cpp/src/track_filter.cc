@@ -131,7 +131,7 @@ class GsfAdapter final : public TrackFilter {
     return probability_level(position_mixture(), truth);
   }
   [[nodiscard]] double level_exact(const Vec2& truth) const override {
-    return probability_level(position_mixture(), truth);  // TEMP until hpd_level lands
+    return hpd_level(position_mixture(), truth);
   }
   [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
   [[nodiscard]] std::int64_t merges() const override { return f_.merges(); }
