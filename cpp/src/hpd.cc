@@ -226,21 +226,23 @@ struct Work {
 // for any increasing tau with tau(theta + pi) = tau(theta) + pi. With tau = sum_k w_k psi_k
 // (the quantile of the mixture's direction) G is the probability given the direction, in [0, 1],
 // and the narrow angular peaks of elongated components are spread out; a "shadow" term per
-// component with kap_k > kShadowKappa (the same axis, anisotropy sqrt(kap_k), the same weight;
-// all tau weights then normalised, so G <= 2) also spreads the directions just outside such a
-// needle, where the other components' radial masses jump (the needle's reach extends the
-// region). tau - theta = sum of c_j atan((kap_j - 1)
-// sin alpha_j cos alpha_j / (cos^2 alpha_j + kap_j sin^2 alpha_j)) (the denominator is positive:
-// no branch cuts). G is smooth and pi-periodic in tau: the periodic trapezoid rule converges
-// exponentially; levels of 8, 16, 32, 64, ... nodes are nested (each level's nodes are the
-// tau-midpoints of the last, found from Hermite guesses), and the quadrature stops when two
-// levels agree to kStarTol, from 64 nodes on (coarser levels can agree by chance: their errors
-// alternate in sign), or to kStarTolEarly at 32 nodes.
+// component with kap_k > kShadowKappa (the same axis, anisotropy sqrt(kap_k), the same weight)
+// also spreads the directions just outside such a needle, where the other components' radial
+// masses jump (the needle's reach extends the region). The tau weights are max(w_k, kTauFloor),
+// normalised: a light component's core would otherwise get a tau-width ~w_k, too narrow for the
+// nodes, while G there can reach sum_k w_k / c_k > 1 (it stays bounded). tau - theta = sum of c_j
+// atan((kap_j - 1) sin alpha_j cos alpha_j / (cos^2 alpha_j + kap_j sin^2 alpha_j)) (the
+// denominator is positive: no branch cuts). G is smooth and pi-periodic in tau: the periodic
+// trapezoid rule converges exponentially; levels of 8, 16, 32, 64, ... nodes are nested (each
+// level's nodes are the tau-midpoints of the last, found from Hermite guesses), and the quadrature
+// stops when two levels agree to kStarTol, from 64 nodes on (coarser levels can agree by chance:
+// their errors alternate in sign), or to kStarTolEarly at 32 nodes.
 constexpr int kStarStart = 8;        // nodes of the first level
 constexpr int kStarMaxNodes = 4096;  // nodes at most (then the last level is returned)
 constexpr double kStarTol = 1e-6;    // two successive levels agree to this: the finer is returned
 constexpr double kStarTolEarly = 1e-11;  // ... at 32 nodes
 constexpr double kShadowKappa = 4.0;     // components more elongated than this get a shadow
+constexpr double kTauFloor = 0.02;       // tau weight of a component at least (before normalising)
 
 // exp(x) for |x| <= 0.1 by its Taylor series to x^8 (relative error < 3e-15), Horner form.
 inline double exp_series(double x) {
@@ -554,8 +556,8 @@ double star_level_n(Work& w, double log_c) {
     sk.sl2 = ck.sl * ck.sl;
     sk.isl2 = 1.0 / sk.sl2;
     sk.w = ck.w;
-    sk.cw = ck.w;
-    sk.sw = sk.kap > kShadowKappa ? ck.w : 0.0;
+    sk.cw = std::max(ck.w, kTauFloor);
+    sk.sw = sk.kap > kShadowKappa ? sk.cw : 0.0;
     tsum += sk.cw + sk.sw;
   }
   for (int k = 0; k < n; ++k) {
@@ -695,6 +697,24 @@ double line_root(Work& w, int n, double lo, double flo, double hi) {
   return 0.5 * (lo + hi);
 }
 
+// An extremum of line_f in (lo, hi), where its derivative changes sign: bisection on the sign
+// of the derivative (40 halvings: 1e-12 of the bracket, enough to tell the side there).
+double line_extremum(Work& w, int n, double lo, double hi) {
+  double dlo = 0.0;
+  (void)line_f(w, n, lo, &dlo);
+  for (int it = 0; it < 40; ++it) {
+    const double mid = 0.5 * (lo + hi);
+    double dm = 0.0;
+    (void)line_f(w, n, mid, &dm);
+    if ((dm > 0.0) == (dlo > 0.0)) {
+      lo = mid;
+    } else {
+      hi = mid;
+    }
+  }
+  return 0.5 * (lo + hi);
+}
+
 // The intervals of {y : p(y1, y) >= c} (the terms prepared in w), in increasing order, into
 // w.ivl as (start, end) pairs; returns their number. With n components of positive weight,
 // p >= c needs one term >= c / n and holds where one term >= c: the set contains the "inner"
@@ -703,8 +723,10 @@ double line_root(Work& w, int n, double lo, double flo, double hi) {
 // terms that matter (those above 1e-6 c / n somewhere on the piece: their "significance"
 // intervals, which are further break points, cover it) set the scale: the piece is sampled at
 // steps <= 1 / (2 sqrt(a_max)) (half the narrowest such width) and every change of sign is
-// refined. (A narrow term just outside its outer interval can still dominate the sum: the
-// outer intervals alone do not bound the scale of p there.)
+// refined; where p has an extremum between two samples on the same side (its derivative changes
+// sign) the extremum is located and checked too (a small region around a mode of the slice).
+// (A narrow term just outside its outer interval can still dominate the sum: the outer
+// intervals alone do not bound the scale of p there.)
 constexpr double kLogSignificant = 13.815510557964274;  // ln 1e6
 
 int line_intervals(Work& w, int n, double log_n) {
@@ -736,24 +758,37 @@ int line_intervals(Work& w, int n, double log_n) {
   std::sort(pts, pts + m);
   int count = 0;
   bool inside = false;  // left of every outer interval p < c
-  double start = 0.0, prev_y = pts[0], prev_f = -1.0;
+  double start = 0.0, prev_y = pts[0], prev_f = -1.0, prev_df = 0.0;
   bool prev_eval = false;
-  auto visit = [&](double y, double f, bool evaluated) {
+  auto flip = [&](double rho) {  // the side changes at rho
+    if (!inside) {
+      start = rho;
+    } else {
+      w.ivl[2 * count] = start;
+      w.ivl[2 * count + 1] = rho;
+      ++count;
+    }
+    inside = !inside;
+  };
+  auto visit = [&](double y, double f, double df, bool evaluated) {
     const bool in = f >= 0.0;
+    const bool both = evaluated && prev_eval && y > prev_y;
     if (in != inside) {
-      double rho = y;
-      if (evaluated && prev_eval && y > prev_y) rho = line_root(w, n, prev_y, prev_f, y);
-      if (in) {
-        start = rho;
-      } else {
-        w.ivl[2 * count] = start;
-        w.ivl[2 * count + 1] = rho;
-        ++count;
+      flip(both ? line_root(w, n, prev_y, prev_f, y) : y);
+    } else if (both && (in ? prev_df < 0.0 && df > 0.0 : prev_df > 0.0 && df < 0.0)) {
+      // The same side at both samples but an extremum of p between them (its derivative changes
+      // sign): a small excursion to the other side would be missed. Locate the extremum.
+      const double ye = line_extremum(w, n, prev_y, y);
+      double de = 0.0;
+      const double fe = line_f(w, n, ye, &de);
+      if ((fe >= 0.0) != in) {
+        flip(line_root(w, n, prev_y, prev_f, ye));
+        flip(line_root(w, n, ye, fe, y));
       }
-      inside = in;
     }
     prev_y = y;
     prev_f = f;
+    prev_df = df;
     prev_eval = evaluated;
   };
   for (int i = 0; i + 1 < m; ++i) {
@@ -770,8 +805,8 @@ int line_intervals(Work& w, int n, double log_n) {
     }
     if (in_inner || !covered) {  // the side is known on the whole segment
       const double f = in_inner ? 1.0 : -1.0;
-      visit(p, f, false);
-      visit(q, f, false);
+      visit(p, f, 0.0, false);
+      visit(q, f, 0.0, false);
       continue;
     }
     const int sub =
@@ -779,7 +814,8 @@ int line_intervals(Work& w, int n, double log_n) {
     for (int s = 0; s <= sub; ++s) {
       const double y = s == sub ? q : p + (q - p) * s / sub;
       double df = 0.0;
-      visit(y, line_f(w, n, y, &df), true);
+      const double f = line_f(w, n, y, &df);
+      visit(y, f, df, true);
     }
   }
   if (inside) {  // only by rounding at the last outer end
@@ -788,6 +824,66 @@ int line_intervals(Work& w, int n, double log_n) {
     ++count;
   }
   return count;
+}
+
+// Break points at the modes of the mixture above the level: every connected part of {p >= c}
+// holds a local mode, and a part around a mode that no component's own inner range covers can be
+// narrower than the panels. The modes are the limits of the fixed-point ascent y <- (sum_k r_k
+// P_k)^-1 sum_k r_k P_k mu_k (P_k = S_k^-1, r_k the responsibilities at y; each step increases
+// p: Carreira-Perpinan, IEEE TPAMI 22, 2000) from every component mean. Near a mode m the part
+// is about the ellipse (y - m)^T B (y - m) <= 2 (ln p(m) - ln c), B = -Hessian of ln p(m) =
+// sum_k r_k (P_k - g_k g_k^T), g_k = P_k (mu_k - m): its y1-range and m_1 become break points.
+void add_mode_breaks(Work& w, double log_c, double* breaks, int* nb) {
+  const auto& comps = w.comps;
+  const int n = static_cast<int>(comps.size());
+  for (int start = 0; start < n && *nb + 3 <= kMaxBreaks; ++start) {
+    double y0 = comps[start].mx, y1 = comps[start].my;
+    double b00 = 0.0, b01 = 0.0, b11 = 0.0, log_p = -kInf;
+    for (int it = 0; it < 500; ++it) {
+      double tmax = -kInf;
+      for (int k = 0; k < n; ++k) {
+        const Comp& c = comps[k];
+        w.terms[k] = c.lam - 0.5 * whitened2(c, y0 - c.mx, y1 - c.my);
+        tmax = std::max(tmax, w.terms[k]);
+      }
+      double sum = 0.0;
+      for (int k = 0; k < n; ++k) sum += w.terms[k] = std::exp(w.terms[k] - tmax);
+      log_p = tmax + std::log(sum);
+      double a00 = 0.0, a01 = 0.0, a11 = 0.0, v0 = 0.0, v1 = 0.0;
+      b00 = b01 = b11 = 0.0;
+      for (int k = 0; k < n; ++k) {
+        const Comp& c = comps[k];
+        const double r = w.terms[k] / sum;
+        const double s00 = c.l00 * c.l00, s01 = c.l00 * c.l10, s11 = c.l10 * c.l10 + c.l11 * c.l11;
+        const double idet = 1.0 / (s00 * s11 - s01 * s01);
+        const double p00 = s11 * idet, p01 = -s01 * idet, p11 = s00 * idet;  // S_k^-1
+        const double d0 = c.mx - y0, d1 = c.my - y1;
+        const double g0 = p00 * d0 + p01 * d1, g1 = p01 * d0 + p11 * d1;
+        a00 += r * p00;
+        a01 += r * p01;
+        a11 += r * p11;
+        v0 += r * (p00 * c.mx + p01 * c.my);
+        v1 += r * (p01 * c.mx + p11 * c.my);
+        b00 += r * (p00 - g0 * g0);
+        b01 += r * (p01 - g0 * g1);
+        b11 += r * (p11 - g1 * g1);
+      }
+      const double adet = a00 * a11 - a01 * a01;
+      const double n0 = (a11 * v0 - a01 * v1) / adet, n1 = (a00 * v1 - a01 * v0) / adet;
+      const double step = std::hypot(n0 - y0, n1 - y1);
+      y0 = n0;
+      y1 = n1;
+      if (!(step > 1e-12)) break;  // units: the largest sigma is 1
+    }
+    if (!(log_p >= log_c) || !std::isfinite(y0)) continue;
+    breaks[(*nb)++] = y0;
+    const double bdet = b00 * b11 - b01 * b01;
+    if (b00 > 0.0 && bdet > 0.0) {
+      const double e = std::sqrt(2.0 * (log_p - log_c) * b11 / bdet);  // (B^-1)_00 = b11 / det
+      breaks[(*nb)++] = y0 - e;
+      breaks[(*nb)++] = y0 + e;
+    }
+  }
 }
 
 // General means: level = int dy1 sum_k w_k int_{p(y1, .) >= c} N_k(y1, y) dy. On the slice,
@@ -803,9 +899,9 @@ double general_level(Work& w, double log_c) {
   const double log_n = std::log(static_cast<double>(n));
   double breaks[kMaxBreaks];
   int nb = 0;
+  for (int k = 0; k < n; ++k) w.h[k] = comps[k].lam - log_c;
   for (int k = 0; k < n && nb + 4 <= kMaxBreaks; ++k) {
     const Comp& c = comps[k];
-    w.h[k] = c.lam - log_c;
     if (w.h[k] + log_n > 0.0) {
       const double r = c.l00 * std::sqrt(2.0 * (w.h[k] + log_n));
       breaks[nb++] = c.mx - r;
@@ -818,6 +914,7 @@ double general_level(Work& w, double log_c) {
     }
   }
   if (nb == 0) return 0.0;  // no term reaches c / n anywhere: the region is empty
+  add_mode_breaks(w, log_c, breaks, &nb);
   std::sort(breaks, breaks + nb);
   constexpr double kInvSqrt2Pi = 0.39894228040143267794;
   constexpr double kSqrt1_2 = 0.70710678118654752440;
@@ -859,6 +956,12 @@ double level_of(Work& w, double x, double y) {
   const double log_c = log_density(comps, x, y);
   if (!(log_c > -kInf)) return 1.0;  // p(x) underflows: all the mass lies above
   if (n == 1) return -std::expm1(-0.5 * whitened2(comps[0], x - comps[0].mx, y - comps[0].my));
+  // {p >= c} contains {w_k N_k >= c}, component k's ellipse of Mahalanobis radius^2 2 h_k,
+  // h_k = ln(w_k N_k(mu_k)) - ln c: once every h_k > 750 each holds 1 - exp(-750) = 1 of its
+  // component (far points: exactly 1 rather than 1 minus the quadrature error).
+  double h_min = kInf;
+  for (const Comp& c : comps) h_min = std::min(h_min, c.lam - log_c);
+  if (h_min > 0.5 * kSMax) return 1.0;
   bool common = true;
   for (const Comp& c : comps) common = common && c.mx == comps[0].mx && c.my == comps[0].my;
   w.resize();
