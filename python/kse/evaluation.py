@@ -10,7 +10,10 @@
 * GM condensed: the KSE-Net mixture condensed to one Gaussian (eq. 9), d^2 by eq. (17)
   (``kse.mahalanobis2_batch``; the mixture maths itself lives in kse._core);
 * GM marginalised: the probability level P of the error under the mixture along the error
-  direction (eq. 13), shown as F^-1_chi2_2(P) so that a calibrated model gives a chi2_2 density.
+  direction (eq. 13), shown as F^-1_chi2_2(P) so that a calibrated model gives a chi2_2 density;
+* GM 2-D HPD level (not in the paper): the exact mass of the mixture's highest-density region
+  through the error (``kse.hpd_level_batch``), uniform for a calibrated model, likewise shown as
+  F^-1_chi2_2 (``d2_hpd``).
 
 Mixture arrays are (N, K, 4) rows (w, sigma_x, sigma_y, rho) in the car frame, as KSE-Net
 outputs them; errors are (N, 2) car-frame e = r_gt - r_hat.
@@ -82,11 +85,20 @@ def _mixture_logpdf(x: np.ndarray, w: np.ndarray, covs: np.ndarray) -> np.ndarra
 
 
 def hpd_level(
-    errors: np.ndarray, params: np.ndarray, samples: int = 4000, seed: int = 0, chunk: int = 256
+    errors: np.ndarray,
+    params: np.ndarray,
+    samples: int = 4000,
+    seed: int = 0,
+    chunk: int = 256,
+    method: str = "exact",
 ) -> np.ndarray:
-    """Exact 2-D probability level of each error: the mass of the highest-density region of
-    its mixture whose boundary passes through e, P[p(X) >= p(e)], by Monte Carlo with
-    ``samples`` draws per fix (standard error <= 0.5 / sqrt(samples)).
+    """2-D probability level of each error: the mass of the highest-density region of its
+    mixture whose boundary passes through e, P[p(X) >= p(e)].
+
+    ``method="exact"`` (default): ``kse.hpd_level_batch``, a deterministic quadrature (absolute
+    error ~1e-6, see docs/gmm.md); ``samples``, ``seed`` and ``chunk`` are then ignored.
+    ``method="monte_carlo"``: the estimate from ``samples`` draws per fix (standard error
+    <= 0.5 / sqrt(samples)), reproducible for a given ``seed``, in chunks of ``chunk`` fixes.
 
     Unlike the 1-D marginalised level of the paper, this level is uniform on [0, 1] when the
     errors follow the predicted mixtures, so F^-1_chi2_2 of it is chi2_2-distributed for a
@@ -104,10 +116,16 @@ def hpd_level(
         raise ValueError(
             f"errors must be (N, 2) and params (N, K, 4), got {errors.shape} and {params.shape}"
         )
-    if samples < 10:
-        raise ValueError(f"samples must be >= 10, got {samples}")
     from kse import _core
 
+    if method == "exact":
+        return np.asarray(
+            _core.hpd_level_batch(np.ascontiguousarray(params), np.ascontiguousarray(errors))
+        )
+    if method != "monte_carlo":
+        raise ValueError(f"method must be 'exact' or 'monte_carlo', got {method!r}")
+    if samples < 10:
+        raise ValueError(f"samples must be >= 10, got {samples}")
     rng = np.random.default_rng(seed)
     out = np.empty(errors.shape[0])
     for lo in range(0, errors.shape[0], chunk):
@@ -131,11 +149,18 @@ def hpd_level(
 
 
 def d2_hpd(
-    errors: np.ndarray, params: np.ndarray, samples: int = 4000, seed: int = 0
+    errors: np.ndarray,
+    params: np.ndarray,
+    samples: int = 4000,
+    seed: int = 0,
+    method: str = "exact",
 ) -> np.ndarray:
-    """F^-1_chi2_2 of hpd_level: chi2_2-distributed for a calibrated mixture model."""
-    p = hpd_level(errors, params, samples, seed)
-    return _chi2_2_ppf(np.clip(p, 0.0, 1.0 - 0.5 / samples))
+    """F^-1_chi2_2 of hpd_level: chi2_2-distributed for a calibrated mixture model. Levels are
+    clipped below 1 first: to 1 - 1e-16 for the exact level (d^2 at most ~73.4: a level that
+    rounds to 1 in double precision), to 1 - 0.5 / samples for the Monte Carlo estimate."""
+    p = hpd_level(errors, params, samples, seed, method=method)
+    top = 1.0 - 1e-16 if method == "exact" else 1.0 - 0.5 / samples
+    return _chi2_2_ppf(np.clip(p, 0.0, top))
 
 
 def coverage(d2: np.ndarray, levels: Sequence[float] = LEVELS) -> np.ndarray:

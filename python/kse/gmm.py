@@ -2,7 +2,8 @@
 """Gaussian mixtures and gating (eqs. 4, 8-9, 12-15), implemented in C++ (kse._core).
 
 ``Gmm2`` is the 2-D error mixture KSE-Net predicts (car frame: x lateral right, y forward),
-``Gmm1`` its 1-D marginal along a direction (eq. 13), ``tail_threshold`` the beta of eq. (14).
+``Gmm1`` its 1-D marginal along a direction (eq. 13), ``tail_threshold`` the beta of eq. (14),
+``hpd_level`` the exact highest-density-region level of a point (not in the paper).
 The ``*_batch`` functions take N mixtures as KSE-Net rows ``params`` (N, K, 4) =
 (w, sigma_x, sigma_y, rho) and release the GIL. Bad input raises ``ValueError``.
 """
@@ -20,6 +21,8 @@ from kse._core import (
     condense_batch,
     covs_from_params_batch,
     gm_gate,
+    hpd_level,
+    hpd_level_batch,
     inertial_from_car,
     log_pdf_batch,
     mahalanobis2_batch,
@@ -44,6 +47,8 @@ __all__ = [
     "condense_batch",
     "covs_from_params_batch",
     "gm_gate",
+    "hpd_level",
+    "hpd_level_batch",
     "inertial_from_car",
     "log_pdf_batch",
     "mahalanobis2_batch",
