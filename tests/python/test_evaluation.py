@@ -74,6 +74,27 @@ def test_hpd_level_of_one_gaussian_is_chi2_cdf_of_mahalanobis(rng: np.random.Gen
     assert np.max(np.abs(got - want)) < 5 * 0.5 / np.sqrt(20_000)
 
 
+def test_hpd_level_exact_and_monte_carlo_agree(rng: np.random.Generator) -> None:
+    n = 40
+    w = rng.dirichlet(np.ones(3), size=n)
+    sig = rng.uniform(0.2, 4.0, size=(n, 3, 2))
+    rho = rng.uniform(-0.9, 0.9, size=(n, 3))
+    params = np.stack([w, sig[..., 0], sig[..., 1], rho], axis=-1)
+    e = rng.normal(size=(n, 2)) * 2
+    exact = ev.hpd_level(e, params)
+    mc = ev.hpd_level(e, params, samples=20_000, seed=5, method="monte_carlo")
+    assert np.max(np.abs(exact - mc)) < 5 * 0.5 / np.sqrt(20_000)
+    # samples and seed only apply to the Monte Carlo estimate
+    np.testing.assert_array_equal(ev.hpd_level(e, params, samples=10, seed=99), exact)
+    with pytest.raises(ValueError, match="method"):
+        ev.hpd_level(e, params, method="quadrature")
+    with pytest.raises(ValueError, match="samples"):
+        ev.hpd_level(e, params, samples=5, method="monte_carlo")
+    far = np.full((n, 2), 1e6)
+    d2 = ev.d2_hpd(far, params)  # level 1: clipped below 1, d^2 finite
+    assert np.all(np.isfinite(d2)) and np.all(d2 > 70.0)
+
+
 def test_hpd_level_is_uniform_for_errors_from_the_mixture(rng: np.random.Generator) -> None:
     n = 4000
     params = np.array([[0.7, 1.0, 1.5, 0.2], [0.3, 8.0, 20.0, -0.5]])

@@ -299,6 +299,135 @@ def test_probability_level_mixture_consistent_with_threshold(rng: np.random.Gene
     assert kse.probability_level(g, w @ means) == 0.0
 
 
+# ---- exact HPD level ----------------------------------------------------------------------------
+
+HPD_MC_DRAWS = 1_000_000
+
+
+def numpy_mixture_draws(
+    rng: np.random.Generator, w: np.ndarray, means: np.ndarray, covs: np.ndarray, n: int
+) -> np.ndarray:
+    """n draws of the mixture with numpy only (component by weight, then mean + L z)."""
+    comp = rng.choice(len(w), size=n, p=w)
+    z = rng.standard_normal((n, 2))
+    chol = np.linalg.cholesky(covs)
+    return means[comp] + np.einsum("nij,nj->ni", chol[comp], z)
+
+
+def numpy_logpdf(w: np.ndarray, means: np.ndarray, covs: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """ln p at points x (N, 2), written out with numpy (vectorised for the 10^6 draws)."""
+    inv = np.linalg.inv(covs)
+    logc = np.log(w) - np.log(2.0 * np.pi) - 0.5 * np.log(np.linalg.det(covs))
+    terms = np.empty((x.shape[0], len(w)))
+    for k in range(len(w)):
+        d0, d1 = x[:, 0] - means[k, 0], x[:, 1] - means[k, 1]
+        q = inv[k, 0, 0] * d0 * d0 + 2.0 * inv[k, 0, 1] * d0 * d1 + inv[k, 1, 1] * d1 * d1
+        terms[:, k] = logc[k] - 0.5 * q
+    top = terms.max(axis=1)
+    return top + np.log(np.exp(terms - top[:, None]).sum(axis=1))
+
+
+def hpd_mixture(rng: np.random.Generator, k: int, with_means: bool) -> tuple:
+    """Random weights, sigmas log-uniform over 3 orders of magnitude, |rho| <= 0.95."""
+    w = rng.dirichlet(np.ones(k))
+    sig = np.exp(rng.uniform(np.log(0.01), np.log(10.0), (k, 2)))
+    rho = rng.uniform(-0.95, 0.95, k)
+    params = np.stack([w, sig[:, 0], sig[:, 1], rho], axis=1)
+    means = rng.normal(0.0, 2.0, (k, 2)) if with_means else np.zeros((k, 2))
+    return w, means, covs_of(params), params
+
+
+@pytest.mark.parametrize("with_means", [False, True])
+def test_hpd_level_matches_monte_carlo(with_means: bool) -> None:
+    """12 mixtures per case (K = 2, 3, 5), query points at the modes, between modes, typical
+    and far: the exact level within 5 standard errors of a 10^6-draw Monte Carlo (numpy draws
+    and densities; fixed seeds), and within 0.5 points everywhere."""
+    rng = np.random.default_rng(2024 + with_means)
+    worst = 0.0
+    for trial in range(12):
+        k = (2, 3, 5)[trial % 3]
+        w, means, covs, params = hpd_mixture(rng, k, with_means)
+        y = numpy_mixture_draws(rng, w, means, covs, HPD_MC_DRAWS)
+        lp_y = np.sort(numpy_logpdf(w, means, covs, y))
+        spread = np.sqrt(np.max(np.linalg.eigvalsh(covs)))
+        x = np.concatenate(
+            [
+                means,
+                0.5 * (means[:-1] + means[1:]),  # between modes
+                y[:6],  # typical points
+                means[0] + spread * rng.normal(0.0, 3.0, (3, 2)),  # far out
+            ]
+        )
+        lp_x = numpy_logpdf(w, means, covs, x)
+        mc = 1.0 - np.searchsorted(lp_y, lp_x, side="left") / HPD_MC_DRAWS
+        if with_means:
+            g = kse.Gmm2(weights=w, covs=covs, means=means)
+            exact = np.array([kse.hpd_level(g, xi) for xi in x])
+        else:
+            exact = kse.hpd_level_batch(np.broadcast_to(params, (len(x), k, 4)), x)
+        se = np.sqrt(mc * (1.0 - mc) / HPD_MC_DRAWS)
+        err = np.abs(exact - mc)
+        assert np.all(err <= 5.0 * se + 2e-6), (trial, k, x[np.argmax(err - 5 * se)], err.max())
+        worst = max(worst, float(err.max()))
+    assert worst <= 0.005
+
+
+def test_hpd_level_of_one_gaussian_is_chi2_cdf(rng: np.random.Generator) -> None:
+    for _ in range(20):
+        p = random_params(rng, 1, 1)[0]
+        cov = covs_of(p)[0]
+        mean = rng.normal(0.0, 1.0, 2)
+        x = mean + rng.normal(0.0, 3.0, 2)
+        d2 = float((x - mean) @ np.linalg.solve(cov, x - mean))
+        want = stats.chi2.cdf(d2, 2)
+        assert kse.hpd_level(kse.Gaussian2(mean=mean, cov=cov), x) == pytest.approx(want, abs=1e-13)
+        g = kse.Gmm2(weights=[1.0], covs=[cov], means=[mean])
+        assert kse.hpd_level(g, x) == pytest.approx(want, abs=1e-13)
+        lv = kse.hpd_level_batch(p[None], (x - mean)[None])
+        assert lv[0] == pytest.approx(want, abs=1e-13)
+    assert kse.hpd_level(kse.Gaussian2(), [1e300, -1e300]) == 1.0
+
+
+def test_hpd_level_batch_equals_single_call(rng: np.random.Generator) -> None:
+    for k in (1, 2, 3, 5):
+        n = 12
+        p = random_params(rng, n, k)
+        e = rng.normal(0.0, 3.0, (n, 2))
+        e[0] = 0.0
+        lv = kse.hpd_level_batch(p, e)
+        assert lv.shape == (n,) and np.all((lv >= 0.0) & (lv <= 1.0))
+        assert lv[0] <= 1e-12  # the common centre is the mode
+        single = [kse.hpd_level(kse.Gmm2.from_params(p[i]), e[i]) for i in range(n)]
+        np.testing.assert_allclose(lv, single, rtol=0.0, atol=1e-9)
+        np.testing.assert_array_equal(kse.hpd_level_batch(p, e), lv)  # deterministic
+    assert kse.hpd_level_batch(np.zeros((0, 3, 4)), np.zeros((0, 2))).shape == (0,)
+
+
+def test_hpd_level_bad_input_names_the_argument(rng: np.random.Generator) -> None:
+    g = kse.Gmm2(weights=[0.5, 0.5], covs=[np.eye(2), 2 * np.eye(2)])
+    for x in ([np.nan, 0.0], [0.0, np.inf]):
+        with pytest.raises(ValueError, match="x: must be finite"):
+            kse.hpd_level(g, x)
+        with pytest.raises(ValueError, match="x: must be finite"):
+            kse.hpd_level(kse.Gaussian2(), x)
+    with pytest.raises(ValueError, match=r"x: must have shape \(2,\)"):
+        kse.hpd_level(g, [1.0, 2.0, 3.0])
+    p = random_params(rng, 5, 3)
+    e = np.ones((5, 2))
+    bad = e.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match=r"errors\[3\].*finite"):
+        kse.hpd_level_batch(p, bad)
+    with pytest.raises(ValueError, match=r"errors: must have shape \(5, 2\)"):
+        kse.hpd_level_batch(p, np.ones((4, 2)))
+    badp = p.copy()
+    badp[2, 1, 3] = -1.0
+    with pytest.raises(ValueError, match=r"params\[2\].*rho"):
+        kse.hpd_level_batch(badp, e)
+    with pytest.raises(ValueError, match=r"params: must have shape \(N, K, 4\)"):
+        kse.hpd_level_batch(p[..., :3], e)
+
+
 # ---- gating (eqs. 12, 15) -----------------------------------------------------------------------
 
 
