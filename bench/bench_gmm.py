@@ -1,9 +1,12 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Tail threshold beta (eq. 14) and chi2 threshold (eq. 12): kse against scipy in the same run.
+"""Tail threshold beta (eq. 14), chi2 threshold (eq. 12), probability levels: kse against its
+peers in the same run.
 
 Peer path for beta: scipy.optimize.brentq on the mixture survival function written with
 scipy.special.ndtr, bracketed by the per-component quantiles (scipy.special.ndtri). Peer for the
-chi2 threshold: scipy.special.chdtri. Mixtures: K = 3, seeded, zero means, sigma in [0.1, 5].
+chi2 threshold: scipy.special.chdtri. Peer for the exact HPD level: its Monte Carlo estimate with
+4000 draws per fix (kse.evaluation.hpd_level(method="monte_carlo"), numpy). Mixtures: K = 3,
+seeded, zero means, sigma in [0.1, 5] (rho in [-0.9, 0.9] for the levels).
 """
 
 from __future__ import annotations
@@ -101,6 +104,34 @@ def run(quick: bool) -> str:
     t_lvl_np = _best(numpy_levels, repeat) / n_batch
     lvl_err = float(np.max(np.abs(kse.probability_level_batch(params, e) - numpy_levels())))
 
+    # Exact HPD level (K = 3, the same rows) vs its Monte Carlo estimate with 4000 draws per fix
+    # (kse.evaluation, numpy): per fix, batched and single calls.
+    from kse import evaluation
+
+    n_hpd = 2_000 if quick else 10_000
+    n_hpd_single = 300 if quick else 2_000
+    n_mc = 100 if quick else 500
+    hp, he = params[:n_hpd], e[:n_hpd]
+    t_hpd = _best(lambda: kse.hpd_level_batch(hp, he), repeat) / n_hpd
+    cpu_hpd = float("inf")
+    for _ in range(repeat):
+        c0 = time.process_time()
+        kse.hpd_level_batch(hp, he)
+        cpu_hpd = min(cpu_hpd, time.process_time() - c0)
+    cpu_hpd /= n_hpd
+    g2 = [kse.Gmm2.from_params(params[i]) for i in range(n_hpd_single)]
+    t_hpd_single = (
+        _best(lambda: [kse.hpd_level(g, e[i]) for i, g in enumerate(g2)], repeat) / n_hpd_single
+    )
+
+    def mc_levels() -> np.ndarray:
+        return evaluation.hpd_level(
+            e[:n_mc], params[:n_mc], samples=4000, seed=1, method="monte_carlo"
+        )
+
+    t_hpd_mc = _best(mc_levels, repeat) / n_mc
+    hpd_err = float(np.max(np.abs(kse.hpd_level_batch(params[:n_mc], e[:n_mc]) - mc_levels())))
+
     us = 1e6
     rows = [
         (f"beta, batched (per mixture, N={n_batch})", t_batch, t_scipy),
@@ -109,6 +140,8 @@ def run(quick: bool) -> str:
         ("chi2 threshold nu=2, single call", t_chi, t_chdtri),
         ("chi2 threshold nu=4, single call", t_chi4, t_chdtri4),
         ("probability level, batched (per fix)", t_lvl, t_lvl_np),
+        (f"exact HPD level, K=3, batched (us per fix, N={n_hpd})", t_hpd, t_hpd_mc),
+        ("exact HPD level, K=3, single call from Python (Gmm2 prebuilt)", t_hpd_single, t_hpd_mc),
     ]
     peers = [
         "brentq + ndtr",
@@ -117,9 +150,11 @@ def run(quick: bool) -> str:
         "special.chdtri",
         "special.chdtri",
         "numpy/special.erf vectorised",
+        "Monte Carlo 4000 draws (numpy)",
+        "Monte Carlo 4000 draws (numpy)",
     ]
     lines = [
-        "## gmm: tail threshold and chi2 threshold",
+        "## gmm: tail threshold, chi2 threshold, probability levels",
         "",
         f"K = {k} mixtures, tail = {TAIL}; best of {repeat} runs; peers in the same process.",
         "",
@@ -141,6 +176,10 @@ def run(quick: bool) -> str:
         "(wall times above include preemption).",
         f"Target (batched beta <= 1 us per mixture and >= 30x scipy): "
         f"{'met' if t_batch <= 1e-6 and t_scipy / t_batch >= 30 else 'NOT met'}.",
+        f"Exact HPD level: batched CPU time {cpu_hpd * us:.1f} us per fix; max |exact - Monte "
+        f"Carlo| over {n_mc} fixes = {hpd_err:.1e} (the estimate's standard error is <= 0.008).",
+        f"Target (exact HPD level, K = 3, <= 20 us per fix, batched and single call): "
+        f"{'met' if max(t_hpd, t_hpd_single) <= 20e-6 else 'NOT met'}.",
         "",
     ]
     return "\n".join(lines)

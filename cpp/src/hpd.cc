@@ -241,7 +241,7 @@ constexpr int kStarStart = 8;        // nodes of the first level
 constexpr int kStarMaxNodes = 4096;  // nodes at most (then the last level is returned)
 constexpr double kStarTol = 1e-6;    // two successive levels agree to this: the finer is returned
 constexpr double kStarTolEarly = 1e-11;  // ... at 32 nodes
-constexpr double kShadowKappa = 4.0;     // components more elongated than this get a shadow
+constexpr double kShadowKappa = 16.0;    // components more elongated than this get a shadow
 constexpr double kTauFloor = 0.02;       // tau weight of a component at least (before normalising)
 
 // exp(x) for |x| <= 0.1 by its Taylor series to x^8 (relative error < 3e-15), Horner form.
