@@ -332,9 +332,7 @@ def run_experiment(
             )
         )
         panels.append(
-            ev.CalibrationPanel(
-                f"GM 2-D HPD level (K={kfig})", q.tr.condition, ev.d2_hpd(e, gm)
-            )
+            ev.CalibrationPanel(f"GM 2-D HPD level (K={kfig})", q.tr.condition, ev.d2_hpd(e, gm))
         )
     ev.plot_calibration(panels, out / "fig3_calibration.png")
     calib_rows = [
