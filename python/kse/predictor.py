@@ -3,7 +3,9 @@
 
 The exported file is a TorchScript module with ``forward(dkpm (B, Len, 7), mask (B, Len) bool)
 -> (B, K, 4)`` rows (w, sigma_x, sigma_y, rho), integer attributes ``k`` and ``len``, and the JSON
-metadata ``kse_meta.json`` inside (torch.jit ``_extra_files``).
+metadata ``kse_meta.json`` inside (torch.jit ``_extra_files``). The metadata may hold a
+``recalibration`` object (kse.calibration.Recalibration.to_dict()): Predictor.predict applies it
+unless ``calibrated=False``; files without it load and predict as before (raw output).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 import torch
 
 from kse import __version__
+from kse.calibration import Recalibration
 from kse.dataset import atomic_path
 from kse.dkpm import build_dkpm
 from kse.model import KseNet
@@ -32,8 +35,12 @@ NORMALISATION = "x/(W-1), y/(H-1) per image; ms in [0,1]; classes as trainIds (2
 __all__ = ["Predictor", "export_model", "export_checkpoint", "load_model"]
 
 
-def _metadata(model: KseNet, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    return {
+def _metadata(
+    model: KseNet,
+    extra: dict[str, Any] | None = None,
+    recalibration: Recalibration | None = None,
+) -> dict[str, Any]:
+    meta = {
         "format": MODEL_FORMAT,
         "version": MODEL_VERSION,
         "k": model.k,
@@ -47,15 +54,26 @@ def _metadata(model: KseNet, extra: dict[str, Any] | None = None) -> dict[str, A
         "model_config": model.config.to_dict(),
         **(extra or {}),
     }
+    if recalibration is not None:
+        meta["recalibration"] = recalibration.to_dict()
+    return meta
 
 
 def export_model(
-    model: KseNet, path: str | os.PathLike[str], extra: dict[str, Any] | None = None
+    model: KseNet,
+    path: str | os.PathLike[str],
+    extra: dict[str, Any] | None = None,
+    recalibration: Recalibration | None = None,
 ) -> Path:
-    """Script the model (eval mode, CPU) and write it with its metadata, atomically."""
+    """Script the model (eval mode, CPU) and write it with its metadata, atomically; a
+    ``recalibration`` (kse.calibration) is stored in the metadata and applied by the Predictor."""
     path = Path(path)
+    if recalibration is not None and not isinstance(recalibration, Recalibration):
+        raise ValueError(
+            f"recalibration must be a kse.calibration.Recalibration, got {type(recalibration)}"
+        )
     model = model.eval()
-    meta = json.dumps(_metadata(model, extra), indent=2)
+    meta = json.dumps(_metadata(model, extra, recalibration), indent=2)
     tmp = atomic_path(path)
     try:
         # TorchScript is deprecated upstream in favour of torch.export, but it is what libtorch
@@ -71,14 +89,21 @@ def export_model(
     return path
 
 
-def export_checkpoint(checkpoint: str | os.PathLike[str], path: str | os.PathLike[str]) -> Path:
+def export_checkpoint(
+    checkpoint: str | os.PathLike[str],
+    path: str | os.PathLike[str],
+    recalibration: Recalibration | None = None,
+) -> Path:
     """`kse export`: a training checkpoint (best.pt or checkpoint.pt) -> TorchScript file."""
     from kse.train import load_checkpoint, model_from_checkpoint
 
     ck = load_checkpoint(checkpoint)
     model = model_from_checkpoint(ck)
     return export_model(
-        model, path, {"trained_epochs": ck["epoch"], "best_epoch": ck["best_epoch"]}
+        model,
+        path,
+        {"trained_epochs": ck["epoch"], "best_epoch": ck["best_epoch"]},
+        recalibration=recalibration,
     )
 
 
@@ -90,14 +115,21 @@ class Predictor:
         self.metadata = metadata
         self.k: int = int(metadata["k"])
         self.len: int = int(metadata["len"])
+        rc = metadata.get("recalibration")
+        self.recalibration: Recalibration | None = (
+            Recalibration.from_dict(rc) if rc is not None else None
+        )
 
     def __repr__(self) -> str:
         return (
-            f"Predictor(k={self.k}, len={self.len}, kse_version={self.metadata['kse_version']!r})"
+            f"Predictor(k={self.k}, len={self.len}, kse_version={self.metadata['kse_version']!r}, "
+            f"recalibrated={self.recalibration is not None})"
         )
 
-    def predict(self, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """dkpm (B, Len, 7) or (Len, 7), mask (B, Len) or (Len,) -> (B, K, 4) or (K, 4)."""
+    def predict(self, dkpm: np.ndarray, mask: np.ndarray, calibrated: bool = True) -> np.ndarray:
+        """dkpm (B, Len, 7) or (Len, 7), mask (B, Len) or (Len,) -> (B, K, 4) or (K, 4).
+        With a stored recalibration the output is recalibrated unless ``calibrated=False``
+        (the raw network output); without one both give the raw output."""
         x = np.asarray(dkpm, np.float32)
         m = np.asarray(mask, bool)
         single = x.ndim == 2
@@ -115,6 +147,8 @@ class Predictor:
         # float32 softmax weights sum to 1 within ~1e-7; renormalise in float64 so that the
         # mixture API's 1e-9 rule holds for what the predictor hands out.
         res[..., 0] /= res[..., 0].sum(axis=-1, keepdims=True)
+        if calibrated and self.recalibration is not None:
+            res = self.recalibration.apply(res, x, m)
         return res[0] if single else res
 
     def predict_matches(
@@ -124,6 +158,7 @@ class Predictor:
         scores: np.ndarray,
         image_size_q: Sequence[int],
         image_size_r: Sequence[int],
+        calibrated: bool = True,
         **classes_or_labels: Any,
     ) -> np.ndarray:
         """(K, 4) from the raw matches of one pair: builds D_kpm with the C++ builder
@@ -131,7 +166,7 @@ class Predictor:
         rows, mask, _ = build_dkpm(
             kp_q, kp_r, scores, image_size_q, image_size_r, len=self.len, **classes_or_labels
         )
-        return self.predict(rows, mask)
+        return self.predict(rows, mask, calibrated=calibrated)
 
 
 def load_model(path: str | os.PathLike[str]) -> Predictor:
@@ -159,4 +194,7 @@ def load_model(path: str | os.PathLike[str]) -> Predictor:
             f"{path}: class table {meta.get('class_table')!r} != {CLASS_TABLE_VERSION}"
         )
     module.eval()
-    return Predictor(module, meta)
+    try:
+        return Predictor(module, meta)
+    except ValueError as exc:
+        raise ValueError(f"{path}: corrupt recalibration in {META_FILE} ({exc})") from exc

@@ -40,6 +40,25 @@ def register_export(subparsers: Any) -> None:
     p = subparsers.add_parser("export", help="export a checkpoint to TorchScript")
     p.add_argument("checkpoint", help="best.pt or checkpoint.pt written by kse train")
     p.add_argument("--out", required=True, help="TorchScript file to write, e.g. model.pt")
+    p.add_argument(
+        "--calibrate-on",
+        default=None,
+        metavar="DATASET",
+        help="fit a post-hoc recalibration (kse.calibration) on held-out query fixes of this "
+        "kse dataset and store it in the export; use fixes the model was NOT trained on",
+    )
+    p.add_argument(
+        "--calibrate-splits",
+        default="val",
+        help="comma-separated query splits of --calibrate-on to fit on (default val)",
+    )
+    p.add_argument(
+        "--regimes",
+        type=int,
+        default=3,
+        help="recalibration regimes chosen from the inputs (default 3; 1 = one global map)",
+    )
+    p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed of the fit")
     p.set_defaults(func=_export)
 
 
@@ -86,6 +105,22 @@ def _train(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from kse.predictor import export_checkpoint
 
-    path = export_checkpoint(args.checkpoint, args.out)
+    recal = None
+    if args.calibrate_on:
+        from kse.calibration import fit_model_recalibration
+        from kse.train import load_checkpoint, load_training_data, model_from_checkpoint
+
+        model = model_from_checkpoint(load_checkpoint(args.checkpoint))
+        splits = [s for s in args.calibrate_splits.split(",") if s]
+        data = load_training_data(args.calibrate_on, model.len, splits)
+        recal = fit_model_recalibration(
+            model, data.dkpm, data.mask, data.err, regimes=args.regimes, seed=args.seed
+        )
+        print(
+            f"recalibration on {len(data)} fixes of {args.calibrate_on} ({','.join(splits)}): "
+            f"scale {[round(v, 3) for v in recal.scale]}, floor "
+            f"{[round(v, 3) for v in recal.floor]} m, fixes per regime {recal.n_fit}"
+        )
+    path = export_checkpoint(args.checkpoint, args.out, recalibration=recal)
     print(f"wrote {path}")
     return 0

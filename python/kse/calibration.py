@@ -1,0 +1,401 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Post-hoc recalibration of KSE-Net mixtures, fitted on held-out training fixes.
+
+KSE-Net trained by mixture NLL is not coverage-calibrated (docs/kse-net.md, "Calibration"): the
+zero-mean Gaussian family cannot express errors whose along-track offset the network sees but
+whose sign it cannot state, nor the GPS label noise of the references that no input shows, and
+the mis-calibration differs per condition. The recalibration maps every component covariance as
+
+    R' = c_r^2 R + tau_r^2 I        (weights unchanged)
+
+where r is the *regime* of the fix: the nearest of a few centroids in a space of input statistics
+that the model sees at run time (log(1 + n_valid), mean match score, share of matches whose two
+classes agree; no condition label). The regimes are found by k-means on the fitting data, and
+(c_r, tau_r) are chosen per regime so that the exact 2-D HPD coverage of the fitting fixes at
+``levels`` (default 68.3 / 95.4 / 99.7 %) is as close as possible to the nominal one
+(least squares; ``kse.evaluation.hpd_level``). c scales the predicted spread, tau adds an isotropic
+floor (metres) that the network cannot predict from its inputs. A regime with fewer than
+``min_fixes`` fitting fixes is not formed; without inputs there is one regime.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from kse.evaluation import LEVELS
+
+FORMAT = "kse-recalibration"
+VERSION = 1
+FEATURES = ("log1p_n_valid", "mean_score", "class_agreement")
+MIN_FIXES = 100  # default fewest fitting fixes per regime (and in all)
+
+__all__ = [
+    "FEATURES",
+    "MIN_FIXES",
+    "Recalibration",
+    "fit_model_recalibration",
+    "fit_recalibration",
+    "input_features",
+    "raw_params",
+    "transform_params",
+]
+
+
+def _check_params(params: Any, name: str = "params") -> np.ndarray:
+    p = np.asarray(params, np.float64)
+    if p.ndim != 3 or p.shape[2] != 4 or p.shape[1] < 1:
+        raise ValueError(f"{name} must have shape (N, K, 4), got {p.shape}")
+    if not np.all(np.isfinite(p)):
+        raise ValueError(f"{name} must be finite")
+    if np.any(p[..., 0] < 0) or np.any(p[..., 1:3] <= 0) or np.any(np.abs(p[..., 3]) >= 1):
+        raise ValueError(f"{name}: need w >= 0, sigma_x, sigma_y > 0 and |rho| < 1")
+    return p
+
+
+def _check_inputs(dkpm: Any, mask: Any, n: int | None) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray(dkpm, np.float32)
+    m = np.asarray(mask, bool)
+    if x.ndim != 3 or x.shape[2] != 7:
+        raise ValueError(f"dkpm must have shape (N, Len, 7), got {x.shape}")
+    if m.shape != x.shape[:2]:
+        raise ValueError(f"mask must have shape {x.shape[:2]}, got {m.shape}")
+    if n is not None and x.shape[0] != n:
+        raise ValueError(f"dkpm must have one row per mixture ({n}), got {x.shape[0]}")
+    return x, m
+
+
+def input_features(dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, 3) statistics of D_kpm that tell the regimes apart (``FEATURES``): log(1 + n_valid),
+    the mean match score and the share of valid rows with class_q == class_r (0 when empty)."""
+    x, m = _check_inputs(dkpm, mask, None)
+    n = m.sum(axis=1)
+    denom = np.maximum(n, 1)
+    score = np.where(m, x[..., 4], 0.0).sum(axis=1) / denom
+    agree = np.where(m, x[..., 5] == x[..., 6], False).sum(axis=1) / denom
+    return np.stack([np.log1p(n), score, agree], axis=1).astype(np.float64)
+
+
+def transform_params(params: np.ndarray, scale: Any, floor: Any) -> np.ndarray:
+    """R' = scale^2 R + floor^2 I for every component; scale and floor are scalars or (N,)."""
+    p = np.array(params, np.float64, copy=True)
+    c = np.asarray(scale, np.float64).reshape(-1, 1) if np.ndim(scale) else float(scale)
+    t = np.asarray(floor, np.float64).reshape(-1, 1) if np.ndim(floor) else float(floor)
+    sx, sy, rho = p[..., 1].copy(), p[..., 2].copy(), p[..., 3].copy()
+    vx = (c * sx) ** 2 + t**2
+    vy = (c * sy) ** 2 + t**2
+    p[..., 1] = np.sqrt(vx)
+    p[..., 2] = np.sqrt(vy)
+    p[..., 3] = c * c * rho * sx * sy / np.sqrt(vx * vy)
+    return p
+
+
+@dataclass
+class Recalibration:
+    """Per-regime covariance map R' = scale^2 R + floor^2 I (see the module doc).
+
+    ``centroids`` live in the standardised feature space ((f - feature_mean) / feature_std);
+    with one regime they may be empty and no inputs are needed."""
+
+    scale: list[float]
+    floor: list[float]  # metres
+    centroids: list[list[float]] = field(default_factory=list)
+    feature_mean: list[float] = field(default_factory=list)
+    feature_std: list[float] = field(default_factory=list)
+    n_fit: list[int] = field(default_factory=list)
+    levels: list[float] = field(default_factory=lambda: list(LEVELS))
+    method: str = "coverage"
+    features: list[str] = field(default_factory=lambda: list(FEATURES))
+
+    def __post_init__(self) -> None:
+        self.scale = [float(v) for v in self.scale]
+        self.floor = [float(v) for v in self.floor]
+        self.centroids = [[float(v) for v in c] for c in self.centroids]
+        self.feature_mean = [float(v) for v in self.feature_mean]
+        self.feature_std = [float(v) for v in self.feature_std]
+        self.n_fit = [int(v) for v in self.n_fit]
+        self.levels = [float(v) for v in self.levels]
+        self.features = [str(v) for v in self.features]
+        r = len(self.scale)
+        if r < 1:
+            raise ValueError("scale must hold one value per regime (at least one)")
+        if len(self.floor) != r:
+            raise ValueError(f"floor must hold {r} values (one per regime), got {len(self.floor)}")
+        if not all(math.isfinite(v) and v > 0 for v in self.scale):
+            raise ValueError(f"scale must be finite and > 0, got {self.scale}")
+        if not all(math.isfinite(v) and v >= 0 for v in self.floor):
+            raise ValueError(f"floor must be finite and >= 0, got {self.floor}")
+        if r > 1:
+            nf = len(self.features)
+            if len(self.centroids) != r or any(len(c) != nf for c in self.centroids):
+                raise ValueError(f"centroids must be {r} vectors of {nf} features")
+            if len(self.feature_mean) != nf or len(self.feature_std) != nf:
+                raise ValueError(f"feature_mean and feature_std must hold {nf} values")
+            if not all(math.isfinite(v) and v > 0 for v in self.feature_std):
+                raise ValueError("feature_std must be finite and > 0")
+            if tuple(self.features) != FEATURES:
+                raise ValueError(f"features must be {list(FEATURES)}, got {self.features}")
+        if self.n_fit and len(self.n_fit) != r:
+            raise ValueError(f"n_fit must hold {r} values (one per regime), got {len(self.n_fit)}")
+
+    @classmethod
+    def identity(cls) -> Recalibration:
+        return cls(scale=[1.0], floor=[0.0])
+
+    @property
+    def n_regimes(self) -> int:
+        return len(self.scale)
+
+    def regimes(self, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Regime index (N,) of each D_kpm (all 0 with one regime)."""
+        f = input_features(dkpm, mask)
+        if self.n_regimes == 1:
+            return np.zeros(f.shape[0], dtype=np.int64)
+        z = (f - np.asarray(self.feature_mean)) / np.asarray(self.feature_std)
+        c = np.asarray(self.centroids)
+        return np.argmin(((z[:, None, :] - c[None]) ** 2).sum(axis=-1), axis=1)
+
+    def apply(
+        self,
+        params: np.ndarray,
+        dkpm: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Recalibrated mixtures (N, K, 4) float64; the weights are kept. dkpm (N, Len, 7) and
+        mask (N, Len) are needed when there is more than one regime."""
+        p = _check_params(params)
+        if self.n_regimes == 1:
+            return transform_params(p, self.scale[0], self.floor[0])
+        if dkpm is None or mask is None:
+            raise ValueError(
+                f"dkpm and mask are needed: this recalibration has {self.n_regimes} regimes "
+                "chosen from the inputs"
+            )
+        _check_inputs(dkpm, mask, p.shape[0])
+        r = self.regimes(dkpm, mask)
+        return transform_params(p, np.asarray(self.scale)[r], np.asarray(self.floor)[r])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"format": FORMAT, "version": VERSION, **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Recalibration:
+        if not isinstance(d, dict) or d.get("format") != FORMAT:
+            raise ValueError(f"not a {FORMAT} object")
+        if int(d.get("version", 0)) > VERSION:
+            raise ValueError(f"{FORMAT} version {d['version']} is newer than this kse")
+        known = set(cls.__dataclass_fields__)
+        unknown = sorted(set(d) - known - {"format", "version"})
+        if unknown:
+            raise ValueError(f"{FORMAT}: unknown keys {unknown}")
+        try:
+            return cls(**{k: v for k, v in d.items() if k in known})
+        except TypeError as exc:
+            raise ValueError(f"{FORMAT}: {exc}") from exc
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> Recalibration:
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"{FORMAT}: not JSON ({exc})") from exc
+        return cls.from_dict(d)
+
+
+# ----------------------------------------------------------------------------------------------
+# fitting
+
+
+def _kmeans(z: np.ndarray, k: int, iters: int = 100) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic k-means: centroids start at the quantiles of the first principal axis
+    (robust to a few outlying fixes), then Lloyd iterations."""
+    zc = z - z.mean(axis=0)
+    _, _, vt = np.linalg.svd(zc, full_matrices=False)
+    proj = zc @ vt[0]
+    order = np.argsort(proj, kind="stable")
+    seeds = [order[int((j + 0.5) / k * len(order))] for j in range(k)]
+    c = z[seeds].copy()
+    a = np.zeros(len(z), dtype=np.int64)
+    for _ in range(iters):
+        a = np.argmin(((z[:, None, :] - c[None]) ** 2).sum(axis=-1), axis=1)
+        new = np.array([z[a == j].mean(axis=0) if np.any(a == j) else c[j] for j in range(k)])
+        if np.allclose(new, c):
+            break
+        c = new
+    return c, a
+
+
+class _Levels:
+    """HPD levels (kse.evaluation.hpd_level, the same estimator) of fixed errors under maps
+    R' = c^2 R + tau^2 I of fixed mixtures, with the Monte Carlo draws made once: the maps keep
+    the weights, so each draw's component and standard-normal pair can be reused (common random
+    numbers make the coverage a deterministic function of (c, tau))."""
+
+    def __init__(self, e: np.ndarray, p: np.ndarray, samples: int, seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        n, k = p.shape[0], p.shape[1]
+        w = p[..., 0] / p[..., 0].sum(axis=1, keepdims=True)
+        comp = (rng.random((n, samples, 1)) > np.cumsum(w, axis=1)[:, None, :]).sum(-1)
+        self.comp = np.minimum(comp, k - 1)
+        self.z = rng.standard_normal((n, samples, 2))
+        self.e, self.p, self.w = e, p, w
+
+    def __call__(self, c: float, tau: float) -> np.ndarray:
+        from kse.evaluation import _mixture_logpdf
+
+        q = transform_params(self.p, c, tau)
+        sx, sy, rho = q[..., 1], q[..., 2], q[..., 3]
+        take = np.take_along_axis
+        sxc, syc, rc = (take(v, self.comp, axis=1) for v in (sx, sy, rho))
+        z = self.z
+        x = np.stack(
+            [sxc * z[..., 0], syc * (rc * z[..., 0] + np.sqrt(1 - rc * rc) * z[..., 1])], axis=-1
+        )
+        covs = np.empty(q.shape[:2] + (2, 2))
+        covs[..., 0, 0] = sx * sx
+        covs[..., 1, 1] = sy * sy
+        covs[..., 0, 1] = covs[..., 1, 0] = rho * sx * sy
+        lp_x = _mixture_logpdf(x, self.w, covs)
+        lp_e = _mixture_logpdf(self.e[:, None, :], self.w, covs)
+        out: np.ndarray = np.mean(lp_x >= lp_e, axis=1)
+        return out
+
+
+def _typical_sigma(p: np.ndarray) -> float:
+    """Median over fixes of the dominant component's sqrt(sigma_x sigma_y)."""
+    dom = np.argmax(p[..., 0], axis=1)
+    pd = p[np.arange(len(p)), dom]
+    return float(np.median(np.sqrt(pd[:, 1] * pd[:, 2])))
+
+
+def _fit_scale(levels_of: _Levels, levels: np.ndarray, tau: float) -> tuple[float, float]:
+    """The scale c minimising the squared coverage deviation for a fixed floor: (c, loss)."""
+    from scipy.optimize import minimize_scalar
+
+    def loss(log_c: float) -> float:
+        u = levels_of(math.exp(log_c), tau)
+        cov = np.array([np.mean(u <= lv) for lv in levels])
+        # The coverage is a step function of c: the tiny pull towards c = 1 picks the mildest
+        # scale among equally good ones.
+        return float(np.sum((cov - levels) ** 2)) + 1e-6 * log_c**2
+
+    r = minimize_scalar(loss, bounds=(math.log(0.2), math.log(5.0)), method="bounded",
+                        options={"xatol": 5e-3})  # fmt: skip
+    return math.exp(float(r.x)), float(r.fun)
+
+
+def fit_recalibration(
+    params: np.ndarray,
+    errors: np.ndarray,
+    dkpm: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    *,
+    regimes: int | None = None,
+    levels: Sequence[float] = LEVELS,
+    min_fixes: int = MIN_FIXES,
+    floors: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5),
+    samples: int = 1000,
+    seed: int = 0,
+) -> Recalibration:
+    """Fit a Recalibration on held-out fixes: predicted mixtures params (N, K, 4), their
+    car-frame errors (N, 2) and, for regimes chosen from the inputs, their dkpm (N, Len, 7) and
+    mask (N, Len). ``regimes``: number of k-means regimes (default 3 with inputs, 1 without);
+    ``floors``: candidate floors tau in units of the typical predicted sigma (the median of the
+    dominant component's sqrt(sigma_x sigma_y)), one floor for all regimes; ``samples``/``seed``:
+    the Monte Carlo HPD levels of the fit. Never fit on the data you evaluate on."""
+    p = _check_params(params)
+    e = np.asarray(errors, np.float64)
+    if e.shape != (p.shape[0], 2):
+        raise ValueError(f"errors must have shape ({p.shape[0]}, 2), got {e.shape}")
+    if not np.all(np.isfinite(e)):
+        raise ValueError("errors must be finite (drop fixes without an error)")
+    lv = np.asarray(levels, np.float64)
+    if lv.ndim != 1 or lv.size < 1 or np.any(lv <= 0) or np.any(lv >= 1):
+        raise ValueError(f"levels must be values in (0, 1), got {list(levels)}")
+    if min_fixes < 10:
+        raise ValueError(f"min_fixes must be >= 10, got {min_fixes}")
+    if p.shape[0] < min_fixes:
+        raise ValueError(f"params: need at least min_fixes = {min_fixes} fixes, got {p.shape[0]}")
+    fl = [float(v) for v in floors]
+    if not fl or any(not (math.isfinite(v) and v >= 0) for v in fl):
+        raise ValueError(f"floors must be finite values >= 0, got {list(floors)}")
+    have_inputs = dkpm is not None or mask is not None
+    if have_inputs and (dkpm is None or mask is None):
+        raise ValueError("give both dkpm and mask (or neither)")
+    k = regimes if regimes is not None else (3 if have_inputs else 1)
+    if k < 1:
+        raise ValueError(f"regimes must be >= 1, got {k}")
+    if k > 1 and not have_inputs:
+        raise ValueError("regimes > 1 need dkpm and mask (the regimes are chosen from them)")
+
+    common: dict[str, Any] = {"levels": list(lv)}
+    assign = np.zeros(p.shape[0], dtype=np.int64)
+    centroids = np.zeros((1, len(FEATURES)))
+    if k > 1:
+        assert dkpm is not None and mask is not None
+        _check_inputs(dkpm, mask, p.shape[0])
+        f = input_features(dkpm, mask)
+        mu, sd = f.mean(axis=0), f.std(axis=0)
+        sd = np.where(sd > 1e-9, sd, 1.0)
+        z = (f - mu) / sd
+        # Fewer regimes until every one holds min_fixes fitting fixes.
+        while k > 1:
+            centroids, assign = _kmeans(z, k)
+            if np.bincount(assign, minlength=k).min() >= min_fixes:
+                break
+            k -= 1
+        if k > 1:
+            common.update(feature_mean=list(mu), feature_std=list(sd))
+    # The floor (what no input shows: label noise, lane offsets) is one for all fixes, fitted
+    # with one global scale; then each regime gets its own scale under that floor. Per-regime
+    # floors were tried and follow the noise of a few validation blocks (docs/kse-net.md).
+    typical = _typical_sigma(p)
+    all_levels = _Levels(e, p, samples, seed)
+    best = (math.inf, 1.0, 0.0)
+    for q in fl:
+        c, loss = _fit_scale(all_levels, lv, q * typical)
+        loss += 1e-6 * q**2
+        if loss < best[0]:
+            best = (loss, c, q * typical)
+    tau = best[2]
+    scales, counts = [best[1]], [p.shape[0]]
+    if k > 1:
+        scales, counts = [], []
+        for j in range(k):
+            sel = assign == j
+            scales.append(_fit_scale(_Levels(e[sel], p[sel], samples, seed), lv, tau)[0])
+            counts.append(int(sel.sum()))
+    taus = [tau] * k
+    cents = [list(c) for c in centroids] if k > 1 else []
+    return Recalibration(
+        scale=scales, floor=taus, centroids=cents, n_fit=counts, method="coverage", **common
+    )
+
+
+def raw_params(model: Any, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N, K, 4) float64 output of a KSE-Net (eager or scripted) with the weights renormalised
+    in float64, as Predictor.predict(calibrated=False) gives it."""
+    import torch
+
+    x, m = _check_inputs(dkpm, mask, None)
+    with torch.no_grad():
+        out = model(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(m))
+    res: np.ndarray = out.numpy().astype(np.float64)
+    res[..., 0] /= res[..., 0].sum(axis=-1, keepdims=True)
+    return res
+
+
+def fit_model_recalibration(
+    model: Any, dkpm: np.ndarray, mask: np.ndarray, errors: np.ndarray, **kw: Any
+) -> Recalibration:
+    """fit_recalibration on a model's own predictions for held-out D_kpm (N, Len, 7), mask
+    (N, Len) with known errors (N, 2); keyword arguments go to fit_recalibration."""
+    return fit_recalibration(raw_params(model, dkpm, mask), errors, dkpm, mask, **kw)
