@@ -246,12 +246,7 @@ void BasicSquareRootUkf<N>::predict_impl(const F& f,
   }
   Vec x_new = y0 + delta;
   x_new(2) = wrap_angle(x_new(2));
-  if (!all_finite<kN>(x_new, s_new)) {
-    ++counters_.numerical_resets;
-    return;
-  }
-  x_ = x_new;
-  s_ = s_new;
+  commit(x_new, s_new);
 }
 
 template <int N>
@@ -281,6 +276,24 @@ void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise) {
   }
 }
 
+namespace {
+
+// Lower factor of (1 - phi^2) B, the fix error's Gauss-Markov noise over one step; checks phi
+// and B.
+Mat2 fix_error_noise_factor(double phi, const Mat2& b_cov) {
+  KSE_CHECK(std::isfinite(phi) && phi >= 0.0 && phi <= 1.0, "phi: must lie in [0, 1], got " << phi);
+  KSE_CHECK(b_cov.allFinite() && b_cov(0, 0) > 0.0 && b_cov(1, 1) > 0.0 &&
+                b_cov(0, 0) * b_cov(1, 1) - b_cov(0, 1) * b_cov(1, 0) > 0.0,
+            "b_cov: must be symmetric positive definite");
+  Mat2 l = Mat2::Zero();
+  l(0, 0) = std::sqrt(b_cov(0, 0));
+  l(1, 0) = 0.5 * (b_cov(1, 0) + b_cov(0, 1)) / l(0, 0);
+  l(1, 1) = std::sqrt(std::max(b_cov(1, 1) - l(1, 0) * l(1, 0), 0.0));
+  return std::sqrt(std::max(0.0, 1.0 - phi * phi)) * l;
+}
+
+}  // namespace
+
 template <int N>
 void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise, double phi,
                                     const Mat2& b_cov) {
@@ -288,17 +301,7 @@ void BasicSquareRootUkf<N>::predict(double dt, const CtrvNoise& noise, double ph
     KSE_CHECK(false, "predict: the filter has no fix-error state");
   } else {
     KSE_CHECK(std::isfinite(dt) && dt > 0.0, "dt: must be > 0, got " << dt);
-    KSE_CHECK(std::isfinite(phi) && phi >= 0.0 && phi <= 1.0,
-              "phi: must lie in [0, 1], got " << phi);
-    Mat2 lb;
-    KSE_CHECK(b_cov.allFinite() && b_cov(0, 0) > 0.0 &&
-                  b_cov(0, 0) * b_cov(1, 1) - b_cov(0, 1) * b_cov(1, 0) > 0.0,
-              "b_cov: must be symmetric positive definite");
-    lb.setZero();
-    lb(0, 0) = std::sqrt(b_cov(0, 0));
-    lb(1, 0) = 0.5 * (b_cov(1, 0) + b_cov(0, 1)) / lb(0, 0);
-    lb(1, 1) = std::sqrt(std::max(b_cov(1, 1) - lb(1, 0) * lb(1, 0), 0.0));
-    lb *= std::sqrt(std::max(0.0, 1.0 - phi * phi));
+    const Mat2 lb = fix_error_noise_factor(phi, b_cov);
     // One unscented step for both: p = m - b moves by CTRV, b' = phi b + u, m' = p' + b'; the
     // noise factor has the CTRV columns on (p, theta, v, theta_dot) and u on m and b. Exact for
     // the linear fix-error part (the sigma points carry its first two moments exactly).
@@ -326,35 +329,29 @@ void BasicSquareRootUkf<N>::predict_fix_error(double phi, const Mat2& b_cov) {
   if constexpr (N != 7) {
     KSE_CHECK(false, "predict_fix_error: the filter has no fix-error state");
   } else {
-    KSE_CHECK(std::isfinite(phi) && phi >= 0.0 && phi <= 1.0,
-              "phi: must lie in [0, 1], got " << phi);
-    KSE_CHECK(b_cov.allFinite() && b_cov(0, 0) > 0.0 && b_cov(1, 1) > 0.0 &&
-                  b_cov(0, 0) * b_cov(1, 1) - b_cov(0, 1) * b_cov(1, 0) > 0.0,
-              "b_cov: must be symmetric positive definite");
+    const Mat2 lb = fix_error_noise_factor(phi, b_cov);
     // x' = A x + G w: m' = m - (1 - phi) b + w, b' = phi b + w, Var(w) = (1 - phi^2) B.
     Mat a = Mat::Identity();
     a(0, 5) = a(1, 6) = -(1.0 - phi);
     a(5, 5) = a(6, 6) = phi;
-    const double l00 = std::sqrt(b_cov(0, 0));
-    const double l10 = 0.5 * (b_cov(1, 0) + b_cov(0, 1)) / l00;
-    const double l11 = std::sqrt(std::max(b_cov(1, 1) - l10 * l10, 0.0));
-    const double q = std::sqrt(std::max(0.0, 1.0 - phi * phi));
     Eigen::Matrix<double, N, 2> g = Eigen::Matrix<double, N, 2>::Zero();
-    g(0, 0) = g(5, 0) = q * l00;
-    g(1, 0) = g(6, 0) = q * l10;
-    g(1, 1) = g(6, 1) = q * l11;
+    g.template topRows<2>() = lb;
+    g.template bottomRows<2>() = lb;
     Eigen::Matrix<double, N + 2, N> rows;
     rows.template topRows<N>() = (a * s_).transpose();
     rows.template bottomRows<2>() = g.transpose();
-    const Mat s_new = lower_from_qr_fixed<N + 2, N>(rows);
-    const Vec x_new = a * x_;
-    if (!all_finite<N>(x_new, s_new)) {
-      ++counters_.numerical_resets;
-      return;
-    }
-    x_ = x_new;
-    s_ = s_new;
+    commit(a * x_, lower_from_qr_fixed<N + 2, N>(rows));
   }
+}
+
+template <int N>
+void BasicSquareRootUkf<N>::commit(const Vec& x_new, const Mat& s_new) {
+  if (!all_finite<N>(x_new, s_new)) {
+    ++counters_.numerical_resets;
+    return;
+  }
+  x_ = x_new;
+  s_ = s_new;
 }
 
 template <int N>

@@ -121,6 +121,8 @@ class BasicSquareRootUkf {
   void set_weights();
   template <class F>
   void predict_impl(const F& f, const Eigen::Ref<const Eigen::MatrixXd>& sqrt_q);
+  // Takes the new mean and factor if finite; otherwise keeps the old ones (counted).
+  void commit(const Vec& x_new, const Mat& s_new);
 
   Vec x_ = Vec::Zero();
   Mat s_ = Mat::Identity();
