@@ -124,7 +124,6 @@ struct Comp {
   double l00 = 1.0, l10 = 0.0, l11 = 1.0;  // S = L L^T, L lower triangular
   // S = V diag(sl^2, ss^2) V^T with V the rotation by the long axis (ct, st), sl >= ss.
   double ct = 1.0, st = 0.0, sl = 1.0, ss = 1.0;
-  double nu = 1.0;  // w / sqrt(det S): angular responsibility factor (see star_g)
 };
 
 // From the covariance entries (c00, c01, c11) and det = c00 c11 - c01^2 (the caller may have it
@@ -144,7 +143,6 @@ Comp make_comp(double w, double mx, double my, double c00, double c01, double c1
   c.st = std::sin(th);
   c.sl = std::sqrt(big);
   c.ss = std::sqrt(det / big);
-  c.nu = w / std::sqrt(det);
   return c;
 }
 
@@ -211,8 +209,7 @@ struct Work {
   }
 };
 
-// ---- common centre: one integral over the mixture's direction law
-// --------------------------------
+// ---- common centre: one integral over the mixture's direction law ------------------------------
 
 // Common centre (all components centred on the origin). Direction theta of Y, alpha_k = theta
 // minus component k's long axis, kap_k = sl_k / ss_k: given Y from component k, tan psi_k =
