@@ -114,8 +114,9 @@ class Gmm2 {
 /// drawn from g, for any mixture; for one Gaussian it is the chi2_2 cdf 1 - exp(-d^2 / 2) of the
 /// Mahalanobis distance, which the Gaussian2 overload returns in closed form. The mixture
 /// overload is a deterministic quadrature (method in hpd.cc, accuracy and speed in docs/gmm.md):
-/// absolute error well below 1e-6; 0 at a mode shared by all components; 1 once p(x) underflows
-/// (e.g. |x| = 1e300). Throws InvalidArgument unless x (and g for the Gaussian2) is finite.
+/// absolute error about 1e-6 at most (measured); 0 at a mode shared by all components; 1 once p(x)
+/// underflows (e.g. |x| = 1e300). Throws InvalidArgument unless x (and g for the Gaussian2) is
+/// finite.
 [[nodiscard]] double hpd_level(const Gaussian2& g, const Vec2& x);
 [[nodiscard]] double hpd_level(const Gmm2& g, const Vec2& x);
 
