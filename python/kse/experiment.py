@@ -272,28 +272,9 @@ def run_experiment(
         res = train(
             tcfg, data_tr, val=data_va, out_dir=mdir, resume=(mdir / "checkpoint.pt").is_file()
         )
-        # Post-hoc recalibration on the held-out validation fixes (kse.calibration), stored in
-        # the export and applied by its Predictor (docs/kse-net.md, "Calibration").
-        from kse.calibration import MIN_FIXES, fit_model_recalibration
-
-        recal = (
-            fit_model_recalibration(
-                res.model, data_va.dkpm, data_va.mask, data_va.err, seed=cfg.seed
-            )
-            if len(data_va) >= MIN_FIXES
-            else None
-        )
-        export_model(
-            res.model, models[k], extra={"experiment": cfg.name, "K": k}, recalibration=recal
-        )
+        export_model(res.model, models[k], extra={"experiment": cfg.name, "K": k})
         state.mark(
-            step,
-            time.time() - t0,
-            {
-                "best_epoch": res.best_epoch,
-                "best_val_nll": res.best_val,
-                "recalibration": recal.to_dict() if recal is not None else None,
-            },
+            step, time.time() - t0, {"best_epoch": res.best_epoch, "best_val_nll": res.best_val}
         )
 
     # 3. predictions on evaluation (and validation, for reporting) ----------------------------
