@@ -55,18 +55,33 @@ TEST(TrackRun, NoCombinationEndsLostAfterOutliers) {
           c.gating = gating;
           c.reject_level = gating == kse::GatingMode::kNone ? 0.0 : 0.01;
           c.error_share = share;
-          const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+          // Without ground truth (the exact levels are evaluation, tested elsewhere): the
+          // final error from the states.
+          const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c);
           ASSERT_TRUE(r.states.allFinite());
-          EXPECT_LT(r.error(r.error.size() - 1), 5.0) << "outliers at " << outliers[0];
+          const Eigen::Index last = r.states.rows() - 1;
+          const double err = (r.states.row(last).head<2>() - d.truth.row(last)).norm();
+          EXPECT_LT(err, 5.0) << "outliers at " << outliers[0];
           EXPECT_LT(r.states.col(3).cwiseAbs().maxCoeff(), 60.0);
           EXPECT_LT(r.n_r, 0.1);
-          for (int k = 0; k < 3; ++k) {
-            EXPECT_GE(r.credibility_exact(k), 0.0);
-            EXPECT_LE(r.credibility_exact(k), 1.0);
-          }
         }
       }
     }
+  }
+}
+
+TEST(TrackRun, ExactCredibilityIsAFraction) {
+  const Drive d = straight_drive(60, {1}, 4);
+  for (auto filter : {kse::FilterKind::kSpf, kse::FilterKind::kGsf}) {
+    kse::TrackConfig c;
+    c.filter = filter;
+    c.error_share = 0.5;
+    const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+    for (int k = 0; k < 3; ++k) {
+      EXPECT_GE(r.credibility_exact(k), 0.0);
+      EXPECT_LE(r.credibility_exact(k), 1.0);
+    }
+    EXPECT_TRUE(std::isfinite(r.anees) && r.anees > 0.0);
   }
 }
 
