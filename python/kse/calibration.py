@@ -6,16 +6,16 @@ zero-mean Gaussian family cannot express errors whose along-track offset the net
 whose sign it cannot state, nor the GPS label noise of the references that no input shows, and
 the mis-calibration differs per condition. The recalibration maps every component covariance as
 
-    R' = c_r^2 R + tau_r^2 I        (weights unchanged)
+    R' = c_r^2 R + tau^2 I        (weights unchanged)
 
 where r is the *regime* of the fix: the nearest of a few centroids in a space of input statistics
 that the model sees at run time (log(1 + n_valid), mean match score, share of matches whose two
-classes agree; no condition label). The regimes are found by k-means on the fitting data, and
-(c_r, tau_r) are chosen per regime so that the exact 2-D HPD coverage of the fitting fixes at
-``levels`` (default 68.3 / 95.4 / 99.7 %) is as close as possible to the nominal one
-(least squares; ``kse.evaluation.hpd_level``). c scales the predicted spread, tau adds an isotropic
-floor (metres) that the network cannot predict from its inputs. A regime with fewer than
-``min_fixes`` fitting fixes is not formed; without inputs there is one regime.
+classes agree; no condition label). The regimes are found by k-means on the fitting data; tau
+(an isotropic floor in metres: what no input shows) is fitted once with a global scale, then each
+regime gets its own scale c_r, all so that the exact 2-D HPD coverage of the fitting fixes at
+``levels`` (default 68.3 / 95.4 / 99.7 %) is as close as possible to the nominal one (least
+squares; the estimator of ``kse.evaluation.hpd_level``). A regime with fewer than ``min_fixes``
+fitting fixes is not formed; without inputs there is one regime.
 """
 
 from __future__ import annotations
@@ -239,8 +239,13 @@ class _Levels:
     the weights, so each draw's component and standard-normal pair can be reused (common random
     numbers make the coverage a deterministic function of (c, tau))."""
 
-    def __init__(self, e: np.ndarray, p: np.ndarray, samples: int, seed: int) -> None:
+    def __init__(
+        self, e: np.ndarray, p: np.ndarray, samples: int, seed: int, max_fixes: int
+    ) -> None:
         rng = np.random.default_rng(seed)
+        if p.shape[0] > max_fixes:  # a seeded subset: bounded memory, coverage to < 1 point
+            keep = np.sort(rng.choice(p.shape[0], size=max_fixes, replace=False))
+            e, p = e[keep], p[keep]
         n, k = p.shape[0], p.shape[1]
         w = p[..., 0] / p[..., 0].sum(axis=1, keepdims=True)
         comp = (rng.random((n, samples, 1)) > np.cumsum(w, axis=1)[:, None, :]).sum(-1)
@@ -304,13 +309,15 @@ def fit_recalibration(
     floors: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5),
     samples: int = 1000,
     seed: int = 0,
+    max_fixes: int = 5000,
 ) -> Recalibration:
     """Fit a Recalibration on held-out fixes: predicted mixtures params (N, K, 4), their
     car-frame errors (N, 2) and, for regimes chosen from the inputs, their dkpm (N, Len, 7) and
     mask (N, Len). ``regimes``: number of k-means regimes (default 3 with inputs, 1 without);
     ``floors``: candidate floors tau in units of the typical predicted sigma (the median of the
     dominant component's sqrt(sigma_x sigma_y)), one floor for all regimes; ``samples``/``seed``:
-    the Monte Carlo HPD levels of the fit. Never fit on the data you evaluate on."""
+    the Monte Carlo HPD levels of the fit; ``max_fixes``: larger fits (and regimes) use a seeded
+    subset of that many fixes. Never fit on the data you evaluate on."""
     p = _check_params(params)
     e = np.asarray(errors, np.float64)
     if e.shape != (p.shape[0], 2):
@@ -322,6 +329,10 @@ def fit_recalibration(
         raise ValueError(f"levels must be values in (0, 1), got {list(levels)}")
     if min_fixes < 10:
         raise ValueError(f"min_fixes must be >= 10, got {min_fixes}")
+    if samples < 10:
+        raise ValueError(f"samples must be >= 10, got {samples}")
+    if max_fixes < min_fixes:
+        raise ValueError(f"max_fixes must be >= min_fixes = {min_fixes}, got {max_fixes}")
     if p.shape[0] < min_fixes:
         raise ValueError(f"params: need at least min_fixes = {min_fixes} fixes, got {p.shape[0]}")
     fl = [float(v) for v in floors]
@@ -358,7 +369,7 @@ def fit_recalibration(
     # with one global scale; then each regime gets its own scale under that floor. Per-regime
     # floors were tried and follow the noise of a few validation blocks (docs/kse-net.md).
     typical = _typical_sigma(p)
-    all_levels = _Levels(e, p, samples, seed)
+    all_levels = _Levels(e, p, samples, seed, max_fixes)
     best = (math.inf, 1.0, 0.0)
     for q in fl:
         c, loss = _fit_scale(all_levels, lv, q * typical)
@@ -371,7 +382,8 @@ def fit_recalibration(
         scales, counts = [], []
         for j in range(k):
             sel = assign == j
-            scales.append(_fit_scale(_Levels(e[sel], p[sel], samples, seed), lv, tau)[0])
+            levels_j = _Levels(e[sel], p[sel], samples, seed, max_fixes)
+            scales.append(_fit_scale(levels_j, lv, tau)[0])
             counts.append(int(sel.sum()))
     taus = [tau] * k
     cents = [list(c) for c in centroids] if k > 1 else []

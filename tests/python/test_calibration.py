@@ -85,6 +85,9 @@ def test_recovers_a_known_scale_factor() -> None:
     rc = fit_recalibration(p, e, floors=(0.0,), samples=300)
     assert rc.n_regimes == 1 and rc.floor == [0.0]
     assert abs(rc.scale[0] / 1.4 - 1) < 0.04, rc.scale
+    # A seeded subset of max_fixes fixes (bounded memory) lands close as well.
+    sub = fit_recalibration(p, e, floors=(0.0,), samples=300, max_fixes=1500)
+    assert abs(sub.scale[0] / 1.4 - 1) < 0.06 and sub.n_fit == [4000], sub
     # Given floor candidates, the map stays (nearly) a pure scale.
     rc2 = fit_recalibration(p[:2000], e[:2000], floors=(0.0, 0.25, 0.5), samples=200)
     assert abs(rc2.scale[0] / 1.4 - 1) < 0.06 and rc2.floor[0] < 0.3, rc2
@@ -287,6 +290,10 @@ def test_bad_input_names_the_argument() -> None:
         fit_recalibration(p, e, floors=(-1.0,))
     with pytest.raises(ValueError, match="min_fixes"):
         fit_recalibration(p[:50], e[:50])
+    with pytest.raises(ValueError, match="samples"):
+        fit_recalibration(p, e, samples=3)
+    with pytest.raises(ValueError, match="max_fixes"):
+        fit_recalibration(p, e, max_fixes=50)
     with pytest.raises(ValueError, match="scale"):
         Recalibration(scale=[0.0], floor=[0.0])
     with pytest.raises(ValueError, match="floor"):
