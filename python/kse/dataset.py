@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +22,8 @@ from typing import Any
 
 import h5py
 import numpy as np
+
+from kse._io import atomic_write, write_json_atomic
 
 FORMAT = "kse-dataset"
 VERSION = 1
@@ -81,7 +82,7 @@ class Traversal:
 
     def error_car(self) -> np.ndarray:
         """e = r_gt - r_hat (eq. 1) in the query's car frame (x lateral right, y forward),
-        with the ground-truth heading (DESIGN.md). NaN rows where there is no fix."""
+        with the ground-truth heading (docs/design.md). NaN rows where there is no fix."""
         if self.fix_xy is None:
             raise ValueError(f"traversal {self.name!r}: not a query traversal (no fixes)")
         e = self.gt_xy - self.fix_xy
@@ -163,56 +164,32 @@ _ARRAYS = {
 }
 
 
-def atomic_path(path: Path) -> Path:
-    """A temporary sibling of path; os.replace it onto path when complete."""
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    umask = os.umask(0o022)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the final file the usual mode
-    return Path(tmp)
-
-
-def write_json_atomic(path: str | os.PathLike[str], obj: Any) -> None:
-    path = Path(path)
-    tmp = atomic_path(path)
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
-
-
 def write_traversal(path: str | os.PathLike[str], tr: Traversal) -> None:
     """Write one traversal to an HDF5 file, atomically (temp file + rename)."""
     tr.validate()
-    path = Path(path)
-    tmp = atomic_path(path)
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs.update(
-                {
-                    "format": FORMAT,
-                    "version": VERSION,
-                    "name": tr.name,
-                    "role": tr.role,
-                    "condition": tr.condition,
-                    "split": tr.split,
-                    "image_size": np.asarray(tr.image_size, np.int32),
-                    "attrs_json": json.dumps(tr.attrs),
-                }
-            )
-            for key, dtype in _ARRAYS.items():
-                a = getattr(tr, key)
-                if a is not None:
-                    f.create_dataset(
-                        key,
-                        data=np.asarray(a, dtype=dtype),
-                        compression="gzip" if a.size > 4096 else None,
-                    )
-            if tr.images is not None:
-                f.create_dataset("images", data=np.array(tr.images, dtype=h5py.string_dtype()))
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_write(path, "path") as tmp, h5py.File(tmp, "w") as f:
+        f.attrs.update(
+            {
+                "format": FORMAT,
+                "version": VERSION,
+                "name": tr.name,
+                "role": tr.role,
+                "condition": tr.condition,
+                "split": tr.split,
+                "image_size": np.asarray(tr.image_size, np.int32),
+                "attrs_json": json.dumps(tr.attrs),
+            }
+        )
+        for key, dtype in _ARRAYS.items():
+            a = getattr(tr, key)
+            if a is not None:
+                f.create_dataset(
+                    key,
+                    data=np.asarray(a, dtype=dtype),
+                    compression="gzip" if a.size > 4096 else None,
+                )
+        if tr.images is not None:
+            f.create_dataset("images", data=np.array(tr.images, dtype=h5py.string_dtype()))
 
 
 def read_traversal(path: str | os.PathLike[str]) -> Traversal:

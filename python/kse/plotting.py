@@ -92,20 +92,14 @@ def plot_track(
     ax.legend(loc="best", fontsize=8)
     if not own_figure:
         return ax
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
     path = Path(os.fspath(ax_or_path))
-    tmp = atomic_path(path)
     try:
-        fig.savefig(tmp, format="png")
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600
-        os.replace(tmp, path)
+        with atomic_write(path, "path") as tmp:
+            fig.savefig(tmp, format="png")
     finally:
         import matplotlib.pyplot as plt
 
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
     return path

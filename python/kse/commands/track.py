@@ -79,7 +79,7 @@ def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = Non
 
 def _run(args: argparse.Namespace) -> int:
     import kse
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
     d = read_track_csv(args.input)
     cfg = kse.TrackConfig(
@@ -101,10 +101,8 @@ def _run(args: argparse.Namespace) -> int:
     if res.error is not None and res.level is not None:
         cols += [res.error[:, None], res.level[:, None]]
         header += ",error,level"
-    out = Path(args.output)
-    tmp = atomic_path(out)
-    np.savetxt(tmp, np.hstack(cols), delimiter=",", header=header, comments="", fmt="%.17g")
-    os.replace(tmp, out)
+    with atomic_write(args.output, "path") as tmp:
+        np.savetxt(tmp, np.hstack(cols), delimiter=",", header=header, comments="", fmt="%.17g")
     msg = f"kse track: {len(d['t'])} steps, {res.n_fixes} fixes, n_r = {res.n_r:.4f}"
     c = res.credibility
     if res.d_err is not None and c is not None:

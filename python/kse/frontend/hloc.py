@@ -256,9 +256,6 @@ def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
 
 
 def write_pairs(path: str | os.PathLike[str], pairs: Iterable[tuple[str, str]]) -> None:
-    from kse.dataset import atomic_path
+    from kse._io import write_text_atomic
 
-    p = Path(path)
-    tmp = atomic_path(p)
-    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
-    os.replace(tmp, p)
+    write_text_atomic(path, "".join(f"{a} {b}\n" for a, b in pairs))

@@ -22,7 +22,8 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kse.dataset import Dataset, Traversal, atomic_path, write_json_atomic
+from kse._io import atomic_write, write_json_atomic
+from kse.dataset import Dataset, Traversal
 from kse.frontend.features import Extractor, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
@@ -76,10 +77,8 @@ class QueryResults:
         )
 
     def save(self, path: Path) -> None:
-        tmp = atomic_path(path)
-        with open(tmp, "wb") as fh:
+        with atomic_write(path, "wb") as fh:
             np.savez(fh, **{k: getattr(self, k) for k in (*_PER_QUERY, "offsets", *_PER_MATCH)})
-        os.replace(tmp, path)
 
     @classmethod
     def load(cls, path: Path) -> QueryResults:

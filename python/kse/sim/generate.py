@@ -160,7 +160,7 @@ def plot_error_histograms(ds: Dataset, path: str | os.PathLike[str], max_m: floa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
     trs = list(ds.queries())
     fig, axes = plt.subplots(2, len(trs), figsize=(3.2 * len(trs), 5.5), squeeze=False)
@@ -183,9 +183,7 @@ def plot_error_histograms(ds: Dataset, path: str | os.PathLike[str], max_m: floa
         ax.set_xlabel("car-frame error (m)", fontsize=8)
         ax.legend(fontsize=6)
     fig.tight_layout()
-    path = Path(path)
-    tmp = atomic_path(path)
-    fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
+    with atomic_write(path, "path") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+        plt.close(fig)
+        os.chmod(tmp, 0o644)
