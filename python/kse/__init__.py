@@ -3,10 +3,12 @@
 
 The C++ core (``kse._core``) holds the mixture maths, the D_kpm builder and the filters; the
 Python package adds KSE-Net (PyTorch), the simulator, the image front end and the experiments.
-Importing ``kse`` does not import torch; ``kse.model`` and friends do, on first use.
+Importing ``kse`` does not import torch; ``kse.load_model`` (kse.predictor.load_model, a lazy
+attribute of the package) and ``kse.model`` and friends do, on first use.
 """
 
 from pkgutil import extend_path
+from typing import TYPE_CHECKING, Any
 
 # A developer build puts _core in <build>/python/kse; with PYTHONPATH=python:<build>/python the
 # package spans both folders (an installed wheel has everything in one).
@@ -20,4 +22,28 @@ from kse.dkpm import *  # noqa: E402, F403
 from kse.filters import *  # noqa: E402, F403
 from kse.gmm import *  # noqa: E402, F403
 
-__all__ = ["NumericalError", "__version__", *_gmm.__all__, *_filters.__all__, *_dkpm.__all__]
+if TYPE_CHECKING:
+    from kse.predictor import load_model as load_model
+
+# load_model is left out of __all__: ``from kse import *`` would import torch.
+__all__ = [
+    "NumericalError",
+    "__version__",
+    *_gmm.__all__,
+    *_filters.__all__,
+    *_dkpm.__all__,
+]
+
+
+def __getattr__(name: str) -> Any:
+    """``kse.load_model`` (kse.predictor.load_model): imports torch on first use only."""
+    if name == "load_model":
+        from kse.predictor import load_model
+
+        globals()[name] = load_model
+        return load_model
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), "load_model"})

@@ -18,10 +18,7 @@ from kse import _core
 from kse._core import DKPM_COLUMNS, LookupOptions, cityscapes_classes
 
 if TYPE_CHECKING:
-    import os
-
     from kse.dataset import Traversal
-    from kse.predictor import Predictor
 
 DEFAULT_LEN: int = _core.DEFAULT_DKPM_LEN
 
@@ -33,7 +30,6 @@ __all__ = [
     "build_dkpm_batch",
     "cityscapes_classes",
     "dkpm_for_traversal",
-    "load_model",
     "lookup_classes",
 ]
 
@@ -180,11 +176,3 @@ def dkpm_for_traversal(
         np.ascontiguousarray(size_r),
         len,
     )
-
-
-def load_model(path: str | os.PathLike[str]) -> Predictor:
-    """``kse.load_model``: the KSE-Net predictor of a file written by ``kse export`` (imports
-    torch on first use; see kse.predictor.load_model). ValueError for a wrong or corrupt file."""
-    from kse.predictor import load_model as _load_model
-
-    return _load_model(path)

@@ -20,9 +20,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from kse import __version__
+from kse._core import __version__
+from kse._io import atomic_write
 from kse.calibration import Recalibration
-from kse.dataset import atomic_path
+from kse.checkpoint import load_checkpoint, model_from_checkpoint
 from kse.dkpm import build_dkpm
 from kse.model import KseNet
 from kse.semantics import CLASS_TABLE_VERSION
@@ -74,18 +75,12 @@ def export_model(
         )
     model = model.eval()
     meta = json.dumps(_metadata(model, extra, recalibration), indent=2)
-    tmp = atomic_path(path)
-    try:
-        # TorchScript is deprecated upstream in favour of torch.export, but it is what libtorch
-        # loads from C++ without Python; silence the notice.
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", DeprecationWarning)
-            scripted = torch.jit.script(model)
-            torch.jit.save(scripted, str(tmp), _extra_files={META_FILE: meta})
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    # TorchScript is deprecated upstream in favour of torch.export, but it is what libtorch
+    # loads from C++ without Python; silence the notice.
+    with atomic_write(path, "path") as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        scripted = torch.jit.script(model)
+        torch.jit.save(scripted, str(tmp), _extra_files={META_FILE: meta})
     return path
 
 
@@ -95,8 +90,6 @@ def export_checkpoint(
     recalibration: Recalibration | None = None,
 ) -> Path:
     """`kse export`: a training checkpoint (best.pt or checkpoint.pt) -> TorchScript file."""
-    from kse.train import load_checkpoint, model_from_checkpoint
-
     ck = load_checkpoint(checkpoint)
     model = model_from_checkpoint(ck)
     return export_model(

@@ -31,13 +31,18 @@ import torch
 import torch.distributed as dist
 from tqdm import tqdm
 
-from kse import __version__
-from kse.dataset import Dataset, atomic_path, write_json_atomic
+from kse._core import __version__
+from kse._io import atomic_write, write_json_atomic
+from kse.checkpoint import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    load_checkpoint,
+    model_from_checkpoint,
+    save_checkpoint,
+)
+from kse.dataset import Dataset
 from kse.dkpm import dkpm_for_traversal
 from kse.model import KseNet, ModelConfig, l2_penalty, mixture_log_prob
-
-CHECKPOINT_FORMAT = "kse-checkpoint"
-CHECKPOINT_VERSION = 1
 
 __all__ = [
     "TrainConfig",
@@ -172,38 +177,6 @@ def _set_rng_state(s: dict[str, Any]) -> None:
     random.setstate(s["python"])
 
 
-def _save(path: Path, obj: dict[str, Any]) -> None:
-    tmp = atomic_path(path)
-    try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
-def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """A checkpoint written by train(); ValueError for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from exc
-    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file")
-    return ck
-
-
-def model_from_checkpoint(ck: dict[str, Any]) -> KseNet:
-    cfg = TrainConfig(**ck["config"])
-    model = KseNet(cfg.model)
-    model.load_state_dict(ck["model"])
-    model.eval()
-    return model
-
-
 def _plot(history: dict[str, list[float]], path: Path) -> None:
     import matplotlib
 
@@ -218,10 +191,9 @@ def _plot(history: dict[str, list[float]], path: Path) -> None:
     ax.set_ylabel("loss")
     ax.legend()
     ax.grid(alpha=0.3)
-    tmp = atomic_path(path.with_suffix(".tmp.png"))
-    fig.savefig(tmp, format="png", dpi=100)
+    with atomic_write(path, "path") as tmp:
+        fig.savefig(tmp, format="png", dpi=100)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def _dist() -> tuple[int, int]:
@@ -231,6 +203,49 @@ def _dist() -> tuple[int, int]:
     if dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
     return 0, 1
+
+
+def _train_epoch(
+    model: KseNet,
+    net: torch.nn.Module,
+    optim: torch.optim.Optimizer,
+    config: TrainConfig,
+    tensors: tuple[torch.Tensor, ...],
+    epoch: int,
+    rank: int,
+    world: int,
+) -> float:
+    """One epoch over the rows (dkpm, mask, err) in the order of (seed, epoch); returns the
+    training loss (mean NLL over all ranks + lambda_reg * the mean regulariser)."""
+    dkpm, mask, err = tensors
+    n, bs = dkpm.shape[0], config.batch_size
+    model.train()
+    g = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
+    order = torch.randperm(n, generator=g)
+    nll_sum = torch.zeros(2, dtype=torch.float64)  # (sum of NLL, rows)
+    reg_sum, steps = 0.0, 0
+    for a in range(0, n, bs):
+        idx = order[a : a + bs]
+        if idx.numel() < world:
+            break  # a tail batch too small to give every rank a row
+        mine = idx[rank::world]
+        logp = mixture_log_prob(net(dkpm[mine], mask[mine]), err[mine])
+        reg = l2_penalty(model)
+        # Sum over this rank's rows scaled by world / |batch|: DDP's gradient average over the
+        # ranks then equals the gradient of the mean over the whole batch (eq. 16).
+        loss = -logp.sum() * (world / idx.numel()) + config.lambda_reg * reg
+        optim.zero_grad(set_to_none=True)
+        loss.backward()
+        if config.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optim.step()
+        nll_sum[0] += float(-logp.detach().sum())
+        nll_sum[1] += float(mine.numel())
+        reg_sum += float(reg.detach())
+        steps += 1
+    if world > 1:
+        dist.all_reduce(nll_sum)
+    return float(nll_sum[0] / nll_sum[1]) + config.lambda_reg * reg_sum / max(steps, 1)
 
 
 def train(
@@ -285,8 +300,7 @@ def train(
     if world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model)
 
-    dkpm, mask, err = (torch.from_numpy(a) for a in (data.dkpm, data.mask, data.err))
-    n, bs = len(data), config.batch_size
+    tensors = tuple(torch.from_numpy(a) for a in (data.dkpm, data.mask, data.err))
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
     bar = tqdm(
         range(start, end),
@@ -297,33 +311,7 @@ def train(
         disable=not config.progress or rank != 0,
     )
     for epoch in bar:
-        model.train()
-        g = torch.Generator().manual_seed(config.seed * 1_000_003 + epoch)
-        order = torch.randperm(n, generator=g)
-        nll_sum = torch.zeros(2, dtype=torch.float64)  # (sum of NLL, rows)
-        reg_sum, steps = 0.0, 0
-        for a in range(0, n, bs):
-            idx = order[a : a + bs]
-            if idx.numel() < world:
-                break  # a tail batch too small to give every rank a row
-            mine = idx[rank::world]
-            logp = mixture_log_prob(net(dkpm[mine], mask[mine]), err[mine])
-            reg = l2_penalty(model)
-            # Sum over this rank's rows scaled by world / |batch|: DDP's gradient average over the
-            # ranks then equals the gradient of the mean over the whole batch (eq. 16).
-            loss = -logp.sum() * (world / idx.numel()) + config.lambda_reg * reg
-            optim.zero_grad(set_to_none=True)
-            loss.backward()
-            if config.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optim.step()
-            nll_sum[0] += float(-logp.detach().sum())
-            nll_sum[1] += float(mine.numel())
-            reg_sum += float(reg.detach())
-            steps += 1
-        if world > 1:
-            dist.all_reduce(nll_sum)
-        train_loss = float(nll_sum[0] / nll_sum[1]) + config.lambda_reg * reg_sum / max(steps, 1)
+        train_loss = _train_epoch(model, net, optim, config, tensors, epoch, rank, world)
         model.eval()
         val_nll = evaluate_nll(model, val) if len(val) else train_loss
         history["train"].append(train_loss)
@@ -346,8 +334,8 @@ def train(
         }
         if out is not None and rank == 0:
             if improved:
-                _save(out / "best.pt", state)
-            _save(out / "checkpoint.pt", state)
+                save_checkpoint(out / "best.pt", state)
+            save_checkpoint(out / "checkpoint.pt", state)
             write_json_atomic(
                 out / "history.json",
                 {**history, "best_epoch": best_epoch, "best_val": best_val},
