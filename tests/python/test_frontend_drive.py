@@ -227,6 +227,57 @@ def test_cli_localize_writes_track(drive: dict[str, Any], tmp_path: Path) -> Non
     assert json.loads((loc / "summary.json").read_text())["images"] == len(q)
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_localize_called_directly(drive: dict[str, Any], tmp_path: Path) -> None:
+    """kse.frontend.localize.localize as a program calls it: the fixes are those of
+    localize_images, the mixtures those of the model on D_kpm, the track follows the GPS."""
+    import kse
+    from kse.frontend.localize import localize, query_images, write_outputs
+    from kse.predictor import load_model
+
+    model = load_model(_tiny_kse_net(tmp_path / "net.pt"))
+    q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
+    qcsv = tmp_path / "q.csv"
+    write_manifest(qcsv, [q], frame=drive["m"].frame)
+    idx = ReferenceIndex.load(drive["out"] / "index", backend="numpy")
+    paths, root, t, gps = query_images(idx, drive["out"], qcsv)
+    assert paths == list(q.paths) and len(t) == len(q)
+    assert gps is not None and np.abs(gps - q.xy).max() < 1e-6  # lat/lon round trip
+    labels = PngLabels(drive["out"] / "labels")
+    cfg = kse.TrackConfig(filter="spf", gating="chi2", reject_level=0.01)
+    loc = localize(idx, model, paths, root, t, cfg, gps, labels=labels, top_n=TOP_N,
+                   progress=False)  # fmt: skip
+    # the fixes: what the fixture's localize_images found for the same images
+    np.testing.assert_array_equal(loc.results.fix_xy, drive["res"]["eval_sunny"].fix_xy)
+    assert loc.mixtures.shape == (len(q), 2, 4)
+    np.testing.assert_allclose(loc.mixtures[..., 0].sum(axis=1), 1.0, atol=1e-9)
+    np.testing.assert_array_equal(loc.n_kpm, np.diff(loc.results.offsets))
+    xy = loc.states[:, :2]
+    assert np.all(np.isfinite(xy)) and np.median(np.hypot(*(xy - q.xy).T)) < 10.0
+    assert loc.track.d_err is not None and loc.track.d_err < 10.0
+    summary = write_outputs(loc, tmp_path / "out", "spf", "chi2", every=3)
+    assert summary["images"] == len(q) and summary["filter"] == "spf"
+    assert summary["d_err_vs_manifest_gps_m"] == float(loc.track.d_err)
+    with (tmp_path / "out" / "track.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    np.testing.assert_array_equal([[float(r["x"]), float(r["y"])] for r in rows], xy)
+
+
+def test_extractor_registry_serves_cli_and_index() -> None:
+    from kse.frontend.features import EXTRACTORS, extractor_from_spec, make_extractor
+
+    ex = extractor_from_spec("sift", max_keypoints=123)
+    assert isinstance(ex, SiftExtractor) and ex.max_keypoints == 123
+    again = make_extractor(ex.config())  # as ReferenceIndex reloads it
+    assert type(again) is SiftExtractor and again.config() == ex.config()
+    assert set(EXTRACTORS) == {"sift", "xfeat", "torchscript"}
+    for bad in ("sift:x", "torchscript", "orb"):
+        with pytest.raises(ValueError, match="--features must be"):
+            extractor_from_spec(bad)
+    with pytest.raises(ValueError, match="not built in"):
+        make_extractor({"name": "orb"})
+
+
 class _ConstSeg(torch.nn.Module):
     """Every pixel is vegetation (8), at a quarter of the resolution."""
 

@@ -14,8 +14,8 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
-import os
 import shutil
 from pathlib import Path
 from typing import Any
@@ -23,8 +23,6 @@ from typing import Any
 import numpy as np
 
 from kse.commands.track import add_error_args, apply_error_args
-
-_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 
 def _origin(text: str | None) -> Any:
@@ -42,16 +40,9 @@ def _origin(text: str | None) -> Any:
 
 
 def _extractor(args: argparse.Namespace) -> Any:
-    from kse.frontend.features import SiftExtractor, TorchScriptExtractor, XFeatExtractor
+    from kse.frontend.features import extractor_from_spec
 
-    kind = args.features
-    if kind == "sift":
-        return SiftExtractor(max_keypoints=args.max_keypoints)
-    if kind == "xfeat":
-        return XFeatExtractor(max_keypoints=args.max_keypoints)
-    if kind.startswith("torchscript:"):
-        return TorchScriptExtractor(kind.split(":", 1)[1], device=args.device)
-    raise ValueError(f"--features must be sift, xfeat or torchscript:PATH, got {kind!r}")
+    return extractor_from_spec(args.features, max_keypoints=args.max_keypoints, device=args.device)
 
 
 def _labels(args: argparse.Namespace) -> Any:
@@ -145,22 +136,8 @@ def register_match(subparsers: Any) -> None:
     p.set_defaults(func=_run_match)
 
 
-def _same_frame(idx_frame: Any, m: Any) -> None:
-    if idx_frame is None and m.frame is not None:
-        raise ValueError(
-            f"{m.source}: the index was built from local x/y positions, the queries give "
-            "lat/lon: give the queries as x/y in the same frame"
-        )
-
-
-def _query_travs(m: Any) -> list[Any]:
-    travs = m.select("query")
-    if not travs:
-        raise ValueError(f"{m.source}: no query traversals")
-    return travs
-
-
 def _run_match(args: argparse.Namespace) -> int:
+    from kse.frontend.localize import check_same_frame, query_traversals
     from kse.frontend.manifest import read_manifest
     from kse.frontend.pipeline import to_traversal, write_dataset
 
@@ -175,14 +152,14 @@ def _run_match(args: argparse.Namespace) -> int:
 
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     m = read_manifest(args.manifest, args.images, frame=idx.frame)
-    _same_frame(idx.frame, m)
+    check_same_frame(idx.frame, m)
     labels = _labels(args)
     matcher = MnnRatioMatcher(ratio=args.ratio)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
     trs = []
-    for q in _query_travs(m):
+    for q in query_traversals(m):
         g = None
         if args.global_descriptors:
             _, g = read_global_descriptors(args.global_descriptors, q.paths)
@@ -222,14 +199,15 @@ class _HlocExporter:
     """Collects query features and chosen matches; writes hloc features/matches/pairs."""
 
     def __init__(self, out: Path, idx: Any) -> None:
-        from kse.dataset import atomic_path
+        from kse._io import atomic_write
 
         out.mkdir(parents=True, exist_ok=True)
         self.out, self.idx = out, idx
-        self.feat_tmp = atomic_path(out / "features.h5")
+        self._files = contextlib.ExitStack()  # close() commits both files
+        self.feat_tmp = self._files.enter_context(atomic_write(out / "features.h5", "path"))
         shutil.copyfile(idx.root / "features.h5", self.feat_tmp)
-        self.match_tmp = atomic_path(out / "matches.h5")
-        self.match_tmp.unlink()
+        self.match_tmp = self._files.enter_context(atomic_write(out / "matches.h5", "path"))
+        self.match_tmp.unlink()  # created by the first write_matches (none: no matches.h5)
         self.pairs: list[tuple[str, str]] = []
 
     def add(self, rel: str, fq: Any, row: int, m: Any) -> None:
@@ -243,14 +221,13 @@ class _HlocExporter:
     def close(self) -> None:
         from kse.frontend.hloc import write_pairs
 
-        os.replace(self.feat_tmp, self.out / "features.h5")
-        if self.match_tmp.exists():
-            os.replace(self.match_tmp, self.out / "matches.h5")
+        self._files.close()
         write_pairs(self.out / "pairs.txt", self.pairs)
 
 
 def _run_match_hloc(args: argparse.Namespace) -> int:
     from kse.frontend.hloc import read_pairs
+    from kse.frontend.localize import check_same_frame, query_traversals
     from kse.frontend.manifest import read_manifest
     from kse.frontend.pipeline import results_from_hloc, to_traversal, write_dataset
 
@@ -268,12 +245,12 @@ def _run_match_hloc(args: argparse.Namespace) -> int:
         raise ValueError(f"from hloc outputs, also give {', '.join(missing)}")
     refs_m = read_manifest(args.references, args.images)
     qm = read_manifest(args.manifest, args.images, frame=refs_m.frame)
-    _same_frame(refs_m.frame, qm)
+    check_same_frame(refs_m.frame, qm)
     ref_travs = refs_m.select("reference")
     table = _table_from_hloc(ref_travs, args.hloc_ref_features or args.hloc_features)
     pairs = read_pairs(args.hloc_pairs)
     trs = []
-    for q in _query_travs(qm):
+    for q in query_traversals(qm):
         res = results_from_hloc(
             q.paths,
             table,
@@ -339,173 +316,36 @@ def register_localize(subparsers: Any) -> None:
     p.set_defaults(func=_run_localize)
 
 
-def _list_images(folder: Path) -> list[str]:
-    if not folder.is_dir():
-        raise FileNotFoundError(f"image folder not found: {folder}")
-    files = sorted(
-        str(p.relative_to(folder))
-        for p in folder.rglob("*")
-        if p.is_file() and p.suffix.lower() in _IMAGE_SUFFIXES
-    )
-    if not files:
-        raise ValueError(f"{folder}: no images ({', '.join(sorted(_IMAGE_SUFFIXES))})")
-    return files
-
-
 def _run_localize(args: argparse.Namespace) -> int:
     import kse
-    from kse.dataset import atomic_path, write_json_atomic
-    from kse.dkpm import build_dkpm_batch
     from kse.frontend.index import ReferenceIndex
-    from kse.frontend.manifest import read_manifest
+    from kse.frontend.localize import localize, query_images, write_outputs
     from kse.frontend.matching import MnnRatioMatcher
-    from kse.frontend.pipeline import localize_images
     from kse.predictor import load_model
 
     model = load_model(args.model)
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    gps: np.ndarray | None = None
-    if args.manifest is not None:
-        m = read_manifest(args.manifest, args.images, frame=idx.frame)
-        _same_frame(idx.frame, m)
-        qs = _query_travs(m)
-        if len(qs) != 1:
-            raise ValueError(
-                f"{args.manifest}: kse localize runs one traversal, found {[q.name for q in qs]}"
-            )
-        paths, root, t, gps = qs[0].paths, m.root, qs[0].t, qs[0].xy
-    else:
-        if args.images is None:
-            raise ValueError("give --images (a folder) or --manifest")
-        if not args.fps > 0:
-            raise ValueError(f"--fps must be > 0, got {args.fps}")
-        root = Path(args.images)
-        paths = _list_images(root)
-        t = np.arange(len(paths)) / args.fps
-    ck = out / ".partial"
-    if args.restart and ck.exists():
-        shutil.rmtree(ck)
-    res = localize_images(
+    paths, root, t, gps = query_images(idx, args.images, args.manifest, args.fps)
+    cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
+    note = apply_error_args(cfg, args, args.model)
+    loc = localize(
         idx,
+        model,
         paths,
         root,
+        t,
+        cfg,
+        gps,
         matcher=MnnRatioMatcher(ratio=args.ratio),
         labels=_labels(args),
         top_n=args.top_n,
-        checkpoint=ck,
+        checkpoint=out / ".partial",
+        restart=args.restart,
         progress=not args.no_progress,
     )
-    size_r = np.array(
-        [idx.traversals[int(idx.refs.traversal[max(j, 0)])]["image_size"] for j in res.ref],
-        np.int32,
-    )
-    rows, mask, n_kpm = build_dkpm_batch(
-        res.offsets,
-        res.kp_q,
-        res.kp_r,
-        res.scores,
-        res.class_q,
-        res.class_r,
-        np.ascontiguousarray(res.image_size),
-        np.ascontiguousarray(size_r),
-        len=model.len,
-    )
-    mix = model.predict(rows, mask)  # (N, K, 4) car frame
-    cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
-    print(f"kse localize: {apply_error_args(cfg, args, args.model)}")
-    track = kse.run_track(t, res.fix_xy, mix, cfg, gps)
-    states = np.asarray(track.states)
-    covs = np.asarray(track.covs)
-    k = mix.shape[1]
-    names = [f"{c}{i}" for i in range(k) for c in ("w", "sx", "sy", "rho")]
-
-    def write_csv(path: Path, header: list[str], cols: list[Any]) -> None:
-        import csv
-
-        tmp = atomic_path(path)
-        with tmp.open("w", newline="") as fh:
-            wr = csv.writer(fh)
-            wr.writerow(header)
-            for r in zip(*cols, strict=True):
-                wr.writerow([v if isinstance(v, str) else repr(float(v)) for v in r])
-        os.replace(tmp, path)
-
-    ll = idx.frame.to_latlon(res.fix_xy) if idx.frame is not None else None
-    fix_cols: list[Any] = [t, paths, res.fix_xy[:, 0], res.fix_xy[:, 1], res.n_kpm]
-    fix_cols.append([idx.refs.paths[j] if j >= 0 else "" for j in res.ref])
-    fix_head = ["t", "path", "x", "y", "n_kpm", "reference"]
-    if ll is not None:
-        fix_cols += [ll[:, 0], ll[:, 1]]
-        fix_head += ["lat", "lon"]
-    write_csv(out / "fixes.csv", fix_head, fix_cols)
-    write_csv(out / "mixtures.csv", ["t", *names], [t, *mix.reshape(len(t), -1).T])
-    tr_head = ["t", "x", "y", "theta", "v", "theta_dot", "p_xx", "p_xy", "p_yy", "rejected"]
-    tr_cols: list[Any] = [t, *states.T, covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]]
-    tr_cols.append(np.asarray(track.rejected, float))
-    tl = idx.frame.to_latlon(states[:, :2]) if idx.frame is not None else None
-    if tl is not None:
-        tr_cols += [tl[:, 0], tl[:, 1]]
-        tr_head += ["lat", "lon"]
-    write_csv(out / "track.csv", tr_head, tr_cols)
-    if tl is not None and ll is not None:
-        ok = np.asarray(track.initialized, bool)
-        feats: list[dict[str, Any]] = [
-            {
-                "type": "Feature",
-                "geometry": {
-                    "type": "LineString",
-                    "coordinates": [[float(b), float(a)] for a, b in tl[ok]],
-                },
-                "properties": {"name": "filtered track", "filter": args.filter},
-            }
-        ]
-        for i in range(len(t)):
-            if not np.all(np.isfinite(ll[i])):
-                continue
-            feats.append(
-                {
-                    "type": "Feature",
-                    "geometry": {
-                        "type": "Point",
-                        "coordinates": [float(ll[i, 1]), float(ll[i, 0])],
-                    },
-                    "properties": {
-                        "t": float(t[i]),
-                        "kind": "fix",
-                        "n_kpm": int(res.n_kpm[i]),
-                        "rejected": bool(track.rejected[i]),
-                        "track_sigma_m": float(np.sqrt(max(covs[i, 0, 0] + covs[i, 1, 1], 0))),
-                    },
-                }
-            )
-        write_json_atomic(out / "track.geojson", {"type": "FeatureCollection", "features": feats})
-    else:
-        print("kse localize: no geodetic origin (x/y manifest): track.geojson not written")
-    from kse.plotting import plot_track
-
-    plot_track(
-        out / "track.png",
-        t,
-        states,
-        covs,
-        gt=gps,
-        fixes=res.fix_xy,
-        rejected=np.asarray(track.rejected, bool),
-        every=args.every,
-        title=f"kse localize ({args.filter}, gating {args.gating})",
-    )
-    summary = {
-        "images": len(paths),
-        "n_fixes": int(track.n_fixes),
-        "n_rejected": int(track.n_rejected),
-        "median_n_kpm": float(np.median(n_kpm)) if len(n_kpm) else 0.0,
-        "filter": args.filter,
-        "gating": args.gating,
-    }
-    if gps is not None and track.d_err is not None:
-        summary["d_err_vs_manifest_gps_m"] = float(track.d_err)
-    write_json_atomic(out / "summary.json", summary)
+    print(f"kse localize: {note}")
+    summary = write_outputs(loc, out, args.filter, args.gating, every=args.every)
     print(f"kse localize: {json.dumps(summary)} -> {out}")
     return 0

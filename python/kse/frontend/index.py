@@ -18,7 +18,7 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from kse.dataset import atomic_path, write_json_atomic
+from kse._io import atomic_write, write_json_atomic
 from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
@@ -191,6 +191,90 @@ def _chunks(n: int, size: int) -> list[tuple[int, int]]:
     return [(a, min(n, a + size)) for a in range(0, n, size)]
 
 
+def _extract_chunks(
+    manifest: Manifest,
+    travs: list[ManifestTraversal],
+    chunks: list[tuple[int, int]],
+    partial: Path,
+    extractor: Extractor,
+    labels: LabelSource,
+    progress: bool,
+    on_chunk: Callable[[int], None] | None,
+) -> dict[str, tuple[int, int]]:
+    """Features of every reference image into partial/features_<first>.h5 per chunk (chunks
+    already there are kept); returns the image size of each traversal."""
+    paths: list[str] = [p for tr in travs for p in tr.paths]
+    trav_of = np.concatenate([np.full(len(tr), k, np.int32) for k, tr in enumerate(travs)])
+    sizes: dict[str, tuple[int, int]] = {}
+    bar = tqdm(total=len(paths), desc="index: features", unit="img", disable=not progress)
+    for a, b in chunks:
+        cf = partial / f"features_{a:09d}.h5"
+        if cf.is_file():
+            with h5py.File(cf, "r") as f:
+                for i in range(a, b):
+                    size = tuple(int(v) for v in f[paths[i]]["image_size"][()])
+                    _check_size(sizes, travs[trav_of[i]].name, paths[i], (size[0], size[1]))
+            bar.update(b - a)
+            continue
+        feats = {}
+        for i in range(a, b):
+            feat, _ = extract_image(manifest.resolve(paths[i]), paths[i], extractor, labels)
+            _check_size(sizes, travs[trav_of[i]].name, paths[i], feat.image_size)
+            feats[paths[i]] = feat
+            bar.update(1)
+        with atomic_write(cf, "path") as tmp:
+            tmp.unlink()
+            write_features(tmp, feats, float16=False, mode="w")
+        if on_chunk is not None:
+            on_chunk(b)
+    bar.close()
+
+    return sizes
+
+
+def _chunk_descriptors(
+    partial: Path, chunks: list[tuple[int, int]], paths: list[str]
+) -> Iterator[tuple[int, np.ndarray]]:
+    """(image number, descriptors (N, D)) of every reference image, from the chunk files."""
+    for a, _b in chunks:
+        with h5py.File(partial / f"features_{a:09d}.h5", "r") as f:
+            for i in range(a, _b):
+                yield i, np.asarray(f[paths[i]]["descriptors"][()], np.float32).T
+
+
+def _learn_vlad(
+    each_descriptors: Callable[[], Iterator[tuple[int, np.ndarray]]],
+    n: int,
+    vlad_config: VladConfig,
+    progress: bool,
+) -> tuple[Vlad, np.ndarray]:
+    """The VLAD codebook (and PCA) learnt on the n reference images; their (n, D) descriptors."""
+    rng = np.random.default_rng(vlad_config.seed)
+    per = max(1, -(-vlad_config.max_train_descriptors // n))
+    sample = []
+    for _, d in tqdm(each_descriptors(), total=n, desc="index: codebook", disable=not progress):
+        if len(d) > per:
+            d = d[rng.choice(len(d), per, replace=False)]
+        sample.append(d)
+    vlad = Vlad(Vlad.fit_codebook(sample, vlad_config), config=vlad_config)
+    del sample
+    raw_dim = vlad.centers.size
+    if vlad_config.pca_dim is not None and vlad_config.pca_dim < raw_dim:
+        pick = np.arange(n)
+        if len(pick) > vlad_config.max_pca_images:
+            pick = np.sort(rng.choice(pick, vlad_config.max_pca_images, replace=False))
+        chosen = set(pick.tolist())
+        raw = [vlad.encode_raw(d) for i, d in each_descriptors() if i in chosen]
+        vlad.pca_mean, vlad.pca_components = fit_pca(np.stack(raw), vlad_config.pca_dim)
+        del raw
+    rows = [
+        vlad.encode(d)
+        for _, d in tqdm(each_descriptors(), total=n, desc="index: VLAD", disable=not progress)
+    ]
+    g = np.stack(rows).astype(np.float32)
+    return vlad, g
+
+
 def build_index(
     manifest: Manifest,
     out_dir: str | os.PathLike[str],
@@ -231,38 +315,11 @@ def build_index(
         partial.mkdir()
     write_json_atomic(plan_file, plan)
 
-    trav_of = np.concatenate([np.full(len(tr), k, np.int32) for k, tr in enumerate(travs)])
-    sizes: dict[str, tuple[int, int]] = {}
     chunks = _chunks(len(paths), chunk)
-    bar = tqdm(total=len(paths), desc="index: features", unit="img", disable=not progress)
-    for a, b in chunks:
-        cf = partial / f"features_{a:09d}.h5"
-        if cf.is_file():
-            with h5py.File(cf, "r") as f:
-                for i in range(a, b):
-                    size = tuple(int(v) for v in f[paths[i]]["image_size"][()])
-                    _check_size(sizes, travs[trav_of[i]].name, paths[i], (size[0], size[1]))
-            bar.update(b - a)
-            continue
-        feats = {}
-        for i in range(a, b):
-            feat, _ = extract_image(manifest.resolve(paths[i]), paths[i], extractor, labels)
-            _check_size(sizes, travs[trav_of[i]].name, paths[i], feat.image_size)
-            feats[paths[i]] = feat
-            bar.update(1)
-        tmp = atomic_path(cf)
-        tmp.unlink()
-        write_features(tmp, feats, float16=False, mode="w")
-        os.replace(tmp, cf)
-        if on_chunk is not None:
-            on_chunk(b)
-    bar.close()
+    sizes = _extract_chunks(manifest, travs, chunks, partial, extractor, labels, progress, on_chunk)
 
-    def each_descriptors() -> Any:
-        for a, _b in chunks:
-            with h5py.File(partial / f"features_{a:09d}.h5", "r") as f:
-                for i in range(a, _b):
-                    yield i, np.asarray(f[paths[i]]["descriptors"][()], np.float32).T
+    def each_descriptors() -> Iterator[tuple[int, np.ndarray]]:
+        return _chunk_descriptors(partial, chunks, paths)
 
     meta_global: dict[str, Any]
     if global_descriptors is not None:
@@ -271,57 +328,24 @@ def build_index(
         meta_global = {"kind": "user", "source": str(global_descriptors), "dim": int(g.shape[1])}
         vlad = None
     else:
-        rng = np.random.default_rng(vlad_config.seed)
-        per = max(1, -(-vlad_config.max_train_descriptors // len(paths)))
-        sample = []
-        for _, d in tqdm(
-            each_descriptors(), total=len(paths), desc="index: codebook", disable=not progress
-        ):
-            if len(d) > per:
-                d = d[rng.choice(len(d), per, replace=False)]
-            sample.append(d)
-        vlad = Vlad(Vlad.fit_codebook(sample, vlad_config), config=vlad_config)
-        del sample
-        raw_dim = vlad.centers.size
-        if vlad_config.pca_dim is not None and vlad_config.pca_dim < raw_dim:
-            pick = np.arange(len(paths))
-            if len(pick) > vlad_config.max_pca_images:
-                pick = np.sort(rng.choice(pick, vlad_config.max_pca_images, replace=False))
-            chosen = set(pick.tolist())
-            raw = [vlad.encode_raw(d) for i, d in each_descriptors() if i in chosen]
-            vlad.pca_mean, vlad.pca_components = fit_pca(np.stack(raw), vlad_config.pca_dim)
-            del raw
-        rows = [
-            vlad.encode(d)
-            for _, d in tqdm(
-                each_descriptors(), total=len(paths), desc="index: VLAD", disable=not progress
-            )
-        ]
-        g = np.stack(rows).astype(np.float32)
+        vlad, g = _learn_vlad(each_descriptors, len(paths), vlad_config, progress)
         meta_global = {"kind": "vlad", "config": vlad.config_json(), "dim": int(g.shape[1])}
 
     # merge the chunks into one hloc features.h5
-    tmp = atomic_path(out / "features.h5")
-    with h5py.File(tmp, "w") as dst:
+    with atomic_write(out / "features.h5", "path") as tmp, h5py.File(tmp, "w") as dst:
         for a, b in chunks:
             with h5py.File(partial / f"features_{a:09d}.h5", "r") as src:
                 for i in range(a, b):
                     parent = os.path.dirname(paths[i])
                     grp = dst.require_group(parent) if parent else dst
                     src.copy(src[paths[i]], grp, name=os.path.basename(paths[i]))
-    os.replace(tmp, out / "features.h5")
-    tmp = atomic_path(out / "global.npy")
-    with open(tmp, "wb") as fh:
+    with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
-    os.replace(tmp, out / "global.npy")
     if vlad is not None:
-        tmp = atomic_path(out / "vlad.npz")
-        with open(tmp, "wb") as fh:
+        with atomic_write(out / "vlad.npz", "wb") as fh:
             np.savez(fh, **vlad.to_arrays())  # type: ignore[arg-type]
-        os.replace(tmp, out / "vlad.npz")
     table = ReferenceTable.from_manifest(travs, sizes)
-    tmp = atomic_path(out / "refs.npz")
-    with open(tmp, "wb") as fh:
+    with atomic_write(out / "refs.npz", "wb") as fh:
         np.savez(
             fh,
             traversal=table.traversal,
@@ -331,7 +355,6 @@ def build_index(
             heading=table.heading,
             paths=np.array(table.paths, dtype=str),
         )
-    os.replace(tmp, out / "refs.npz")
     meta = {
         "format": INDEX_FORMAT,
         "version": INDEX_VERSION,

@@ -96,6 +96,51 @@ def _float(value: str, column: str, line: int, src: str) -> float:
     return v
 
 
+def _role(items: list[tuple[int, list[str]]], c_role: int | None, src: str) -> str | None:
+    if c_role is None:
+        return None
+    roles = {r[c_role].strip().lower() for _, r in items}
+    if len(roles) != 1 or not roles <= {"reference", "query"}:
+        raise ValueError(
+            f"{src}: traversal role must be one 'reference' or 'query' per traversal, "
+            f"got {sorted(roles)}"
+        )
+    return roles.pop()
+
+
+def _heading_column(
+    items: list[tuple[int, list[str]]], c_head: dict[str, int | None], src: str
+) -> np.ndarray | None:
+    """Headings (rad, CCW from east) from the first heading column present, else None."""
+    for key, c in c_head.items():
+        if c is None:
+            continue
+        v = np.array([_float(r[c], key, ln, src) for ln, r in items])
+        if key == "heading":
+            heading = v
+        elif key == "heading_deg":
+            heading = np.deg2rad(v)
+        else:  # compass bearing: clockwise from north
+            heading = np.deg2rad(90.0 - v)
+        return np.arctan2(np.sin(heading), np.cos(heading))
+    return None
+
+
+def _group_rows(
+    body: list[list[str]], n_cols: int, c_trav: int | None, stem: str, src: str
+) -> dict[str, list[tuple[int, list[str]]]]:
+    """Traversal id -> its (line number, row) pairs, in file order."""
+    groups: dict[str, list[tuple[int, list[str]]]] = {}
+    for line, r in enumerate(body, start=2):
+        if len(r) < n_cols:
+            raise ValueError(f"{src}:{line}: expected {n_cols} columns, got {len(r)}")
+        name = r[c_trav].strip() if c_trav is not None else stem
+        if not name:
+            raise ValueError(f"{src}:{line}: empty traversal id")
+        groups.setdefault(name, []).append((line, r))
+    return groups
+
+
 def read_manifest(
     csv_path: str | os.PathLike[str],
     image_root: str | os.PathLike[str] | None = None,
@@ -137,27 +182,9 @@ def read_manifest(
     c_head = {k: header.get(k) for k in ("heading", "heading_deg", "bearing_deg")}
     c_trav, c_cond, c_role = header.get("traversal"), header.get("condition"), header.get("role")
 
-    groups: dict[str, list[tuple[int, list[str]]]] = {}
-    for line, r in enumerate(body, start=2):
-        if len(r) < len(rows[0]):
-            raise ValueError(f"{src}:{line}: expected {len(rows[0])} columns, got {len(r)}")
-        name = r[c_trav].strip() if c_trav is not None else csv_path.stem
-        if not name:
-            raise ValueError(f"{src}:{line}: empty traversal id")
-        groups.setdefault(name, []).append((line, r))
+    groups = _group_rows(body, len(rows[0]), c_trav, csv_path.stem, src)
 
-    def role_of(items: list[tuple[int, list[str]]]) -> str | None:
-        if c_role is None:
-            return None
-        roles = {r[c_role].strip().lower() for _, r in items}
-        if len(roles) != 1 or not roles <= {"reference", "query"}:
-            raise ValueError(
-                f"{src}: traversal role must be one 'reference' or 'query' per traversal, "
-                f"got {sorted(roles)}"
-            )
-        return roles.pop()
-
-    roles = {name: role_of(items) for name, items in groups.items()}
+    roles = {name: _role(items, c_role, src) for name, items in groups.items()}
     if geodetic and frame is None:
         first = next((n for n, rr in roles.items() if rr == "reference"), next(iter(groups)))
         line, r = groups[first][0]
@@ -185,19 +212,7 @@ def read_manifest(
             xy = np.array(
                 [[_float(r[c_x], "x", ln, src), _float(r[c_y], "y", ln, src)] for ln, r in items]
             )
-        heading: np.ndarray | None = None
-        for key, c in c_head.items():
-            if c is None:
-                continue
-            v = np.array([_float(r[c], key, ln, src) for ln, r in items])
-            if key == "heading":
-                heading = v
-            elif key == "heading_deg":
-                heading = np.deg2rad(v)
-            else:  # compass bearing: clockwise from north
-                heading = np.deg2rad(90.0 - v)
-            heading = np.arctan2(np.sin(heading), np.cos(heading))
-            break
+        heading = _heading_column(items, c_head, src)
         paths = [items[i][1][c_path].strip() for i in order]
         if any(not p for p in paths):
             raise ValueError(f"{src}: traversal {name!r}: empty image path")
@@ -229,11 +244,9 @@ def write_manifest(
     frame: LocalFrame | None = None,
 ) -> None:
     """Write traversals as a manifest CSV (lat/lon when a frame is given, else x/y)."""
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
-    csv_path = Path(csv_path)
-    tmp = atomic_path(csv_path)
-    with tmp.open("w", newline="") as fh:
+    with atomic_write(csv_path, "w", newline="") as fh:
         w = csv.writer(fh)
         pos = ["lat", "lon"] if frame is not None else ["x", "y"]
         with_role = all(tr.role is not None for tr in traversals)
@@ -254,4 +267,3 @@ def write_manifest(
                         *([tr.role] if with_role else []),
                     ]
                 )
-    os.replace(tmp, csv_path)

@@ -1,0 +1,282 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``kse localize`` as a library call: images + a reference index + KSE-Net -> fixes, mixtures
+and the filtered track (docs/frontend.md).
+
+``localize(index, model, paths, root, t)`` returns a :class:`Localization` (the query results,
+D_kpm match counts, the (N, K, 4) mixtures and kse.run_track's result); ``write_outputs`` writes
+what the CLI writes (fixes.csv, mixtures.csv, track.csv, track.geojson, track.png,
+summary.json). ``query_images`` turns a manifest or an image folder into (paths, root, t, gps).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kse._io import atomic_write, write_json_atomic
+from kse.dkpm import build_dkpm_batch
+from kse.frontend.index import ReferenceIndex
+from kse.frontend.manifest import Manifest, ManifestTraversal, read_manifest
+from kse.frontend.matching import Matcher
+from kse.frontend.pipeline import QueryResults, localize_images
+from kse.frontend.semantics import LabelSource
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
+
+__all__ = [
+    "IMAGE_SUFFIXES",
+    "Localization",
+    "check_same_frame",
+    "list_images",
+    "localize",
+    "query_images",
+    "query_traversals",
+    "write_outputs",
+]
+
+
+@dataclass
+class Localization:
+    """What `localize` computed for one traversal of N query images."""
+
+    paths: list[str]  # image paths, relative to the image root
+    t: np.ndarray  # (N,) s
+    gps: np.ndarray | None  # (N, 2) the manifest's positions, when given
+    results: QueryResults  # fixes, references and matches (kse.frontend.pipeline)
+    n_kpm: np.ndarray  # (N,) matches per fix before D_kpm's crop
+    mixtures: np.ndarray  # (N, K, 4) KSE-Net mixtures, car frame
+    track: Any  # kse.TrackResult
+    index: ReferenceIndex
+
+    @property
+    def states(self) -> np.ndarray:
+        return np.asarray(self.track.states)
+
+    @property
+    def covs(self) -> np.ndarray:
+        return np.asarray(self.track.covs)
+
+
+def check_same_frame(idx_frame: Any, m: Manifest) -> None:
+    """ValueError when the index uses local x/y and the manifest gives lat/lon."""
+    if idx_frame is None and m.frame is not None:
+        raise ValueError(
+            f"{m.source}: the index was built from local x/y positions, the queries give "
+            "lat/lon: give the queries as x/y in the same frame"
+        )
+
+
+def query_traversals(m: Manifest) -> list[ManifestTraversal]:
+    travs = m.select("query")
+    if not travs:
+        raise ValueError(f"{m.source}: no query traversals")
+    return travs
+
+
+def list_images(folder: Path) -> list[str]:
+    """Image files under folder (recursively, sorted), relative to it."""
+    if not folder.is_dir():
+        raise FileNotFoundError(f"image folder not found: {folder}")
+    files = sorted(
+        str(p.relative_to(folder))
+        for p in folder.rglob("*")
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+    )
+    if not files:
+        raise ValueError(f"{folder}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+    return files
+
+
+def query_images(
+    index: ReferenceIndex,
+    images: str | os.PathLike[str] | None = None,
+    manifest: str | os.PathLike[str] | None = None,
+    fps: float = 10.0,
+) -> tuple[list[str], Path, np.ndarray, np.ndarray | None]:
+    """(paths, root, t, gps) of one query traversal: from a manifest (its time stamps and
+    positions, in the index's frame) or else from an image folder at ``fps``."""
+    if manifest is not None:
+        m = read_manifest(manifest, images, frame=index.frame)
+        check_same_frame(index.frame, m)
+        qs = query_traversals(m)
+        if len(qs) != 1:
+            raise ValueError(
+                f"{manifest}: kse localize runs one traversal, found {[q.name for q in qs]}"
+            )
+        return list(qs[0].paths), m.root, qs[0].t, qs[0].xy
+    if images is None:
+        raise ValueError("give --images (a folder) or --manifest")
+    if not fps > 0:
+        raise ValueError(f"--fps must be > 0, got {fps}")
+    root = Path(images)
+    paths = list_images(root)
+    return paths, root, np.arange(len(paths)) / fps, None
+
+
+def localize(
+    index: ReferenceIndex,
+    model: Any,
+    paths: Sequence[str],
+    root: str | os.PathLike[str],
+    t: np.ndarray,
+    track_config: Any = None,
+    gps: np.ndarray | None = None,
+    *,
+    matcher: Matcher | None = None,
+    labels: LabelSource | None = None,
+    top_n: int = 10,
+    checkpoint: str | os.PathLike[str] | None = None,
+    restart: bool = False,
+    progress: bool = True,
+) -> Localization:
+    """Localise the images against the index, predict their mixtures with ``model`` (a
+    kse.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
+    GSF with GM gating at 1 %). ``checkpoint``: a folder for partial results (``restart``
+    removes it first). ``gps`` (N, 2), if given, is the ground truth of the track's d_err."""
+    import kse
+
+    ck = Path(checkpoint) if checkpoint is not None else None
+    if restart and ck is not None and ck.exists():
+        shutil.rmtree(ck)
+    res = localize_images(
+        index,
+        paths,
+        Path(root),
+        matcher=matcher,
+        labels=labels,
+        top_n=top_n,
+        checkpoint=ck,
+        progress=progress,
+    )
+    size_r = np.array(
+        [index.traversals[int(index.refs.traversal[max(j, 0)])]["image_size"] for j in res.ref],
+        np.int32,
+    )
+    rows, mask, n_kpm = build_dkpm_batch(
+        res.offsets,
+        res.kp_q,
+        res.kp_r,
+        res.scores,
+        res.class_q,
+        res.class_r,
+        np.ascontiguousarray(res.image_size),
+        np.ascontiguousarray(size_r),
+        len=model.len,
+    )
+    mix = model.predict(rows, mask)  # (N, K, 4) car frame
+    if track_config is None:
+        track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
+    track = kse.run_track(t, res.fix_xy, mix, track_config, gps)
+    return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
+
+
+def _write_csv(path: Path, header: list[str], cols: list[Any]) -> None:
+    with atomic_write(path, "w", newline="") as fh:
+        wr = csv.writer(fh)
+        wr.writerow(header)
+        for r in zip(*cols, strict=True):
+            wr.writerow([v if isinstance(v, str) else repr(float(v)) for v in r])
+
+
+def _write_tables(loc: Localization, out: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """fixes.csv, mixtures.csv, track.csv; returns the (lat, lon) of fixes and track states."""
+    res, t, idx, states, covs = loc.results, loc.t, loc.index, loc.states, loc.covs
+    k = loc.mixtures.shape[1]
+    names = [f"{c}{i}" for i in range(k) for c in ("w", "sx", "sy", "rho")]
+    ll = idx.frame.to_latlon(res.fix_xy) if idx.frame is not None else None
+    fix_cols: list[Any] = [t, loc.paths, res.fix_xy[:, 0], res.fix_xy[:, 1], res.n_kpm]
+    fix_cols.append([idx.refs.paths[j] if j >= 0 else "" for j in res.ref])
+    fix_head = ["t", "path", "x", "y", "n_kpm", "reference"]
+    if ll is not None:
+        fix_cols += [ll[:, 0], ll[:, 1]]
+        fix_head += ["lat", "lon"]
+    _write_csv(out / "fixes.csv", fix_head, fix_cols)
+    _write_csv(out / "mixtures.csv", ["t", *names], [t, *loc.mixtures.reshape(len(t), -1).T])
+    tr_head = ["t", "x", "y", "theta", "v", "theta_dot", "p_xx", "p_xy", "p_yy", "rejected"]
+    tr_cols: list[Any] = [t, *states.T, covs[:, 0, 0], covs[:, 0, 1], covs[:, 1, 1]]
+    tr_cols.append(np.asarray(loc.track.rejected, float))
+    tl = idx.frame.to_latlon(states[:, :2]) if idx.frame is not None else None
+    if tl is not None:
+        tr_cols += [tl[:, 0], tl[:, 1]]
+        tr_head += ["lat", "lon"]
+    _write_csv(out / "track.csv", tr_head, tr_cols)
+    return ll, tl
+
+
+def _geojson(loc: Localization, ll: np.ndarray, tl: np.ndarray, filt: str) -> dict[str, Any]:
+    track, covs, t = loc.track, loc.covs, loc.t
+    ok = np.asarray(track.initialized, bool)
+    feats: list[dict[str, Any]] = [
+        {
+            "type": "Feature",
+            "geometry": {
+                "type": "LineString",
+                "coordinates": [[float(b), float(a)] for a, b in tl[ok]],
+            },
+            "properties": {"name": "filtered track", "filter": filt},
+        }
+    ]
+    for i in range(len(t)):
+        if not np.all(np.isfinite(ll[i])):
+            continue
+        feats.append(
+            {
+                "type": "Feature",
+                "geometry": {"type": "Point", "coordinates": [float(ll[i, 1]), float(ll[i, 0])]},
+                "properties": {
+                    "t": float(t[i]),
+                    "kind": "fix",
+                    "n_kpm": int(loc.results.n_kpm[i]),
+                    "rejected": bool(track.rejected[i]),
+                    "track_sigma_m": float(np.sqrt(max(covs[i, 0, 0] + covs[i, 1, 1], 0))),
+                },
+            }
+        )
+    return {"type": "FeatureCollection", "features": feats}
+
+
+def write_outputs(
+    loc: Localization, out: str | os.PathLike[str], filt: str, gating: str, every: int = 5
+) -> dict[str, Any]:
+    """Write the CLI's files into out (see the module doc); returns summary.json's content.
+    ``filt`` / ``gating`` label the outputs (the names the track configuration was made with)."""
+    from kse.plotting import plot_track
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ll, tl = _write_tables(loc, out)
+    if tl is not None and ll is not None:
+        write_json_atomic(out / "track.geojson", _geojson(loc, ll, tl, filt))
+    else:
+        print("kse localize: no geodetic origin (x/y manifest): track.geojson not written")
+    track = loc.track
+    plot_track(
+        out / "track.png",
+        loc.t,
+        loc.states,
+        loc.covs,
+        gt=loc.gps,
+        fixes=loc.results.fix_xy,
+        rejected=np.asarray(track.rejected, bool),
+        every=every,
+        title=f"kse localize ({filt}, gating {gating})",
+    )
+    summary: dict[str, Any] = {
+        "images": len(loc.paths),
+        "n_fixes": int(track.n_fixes),
+        "n_rejected": int(track.n_rejected),
+        "median_n_kpm": float(np.median(loc.n_kpm)) if len(loc.n_kpm) else 0.0,
+        "filter": filt,
+        "gating": gating,
+    }
+    if loc.gps is not None and track.d_err is not None:
+        summary["d_err_vs_manifest_gps_m"] = float(track.d_err)
+    write_json_atomic(out / "summary.json", summary)
+    return summary
