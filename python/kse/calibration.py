@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from kse.evaluation import LEVELS
+from kse.metrics import CREDIBILITY_LEVELS as LEVELS
 
 FORMAT = "kse-recalibration"
 VERSION = 1

@@ -26,7 +26,15 @@ import numpy as np
 import numpy.typing as npt
 from scipy import special, stats
 
-from kse.evaluation import LEVELS
+from kse.metrics import CREDIBILITY_LEVELS as LEVELS
+from kse.metrics import (
+    _check_window,
+    _covs2,
+    _eig2,
+    nees_band,
+    nees_position,
+    windowed_mean_nees,
+)
 
 __all__ = [
     "ConsistencyPanel",
@@ -55,120 +63,6 @@ _GH_W = _GH_W / np.sqrt(2.0 * np.pi)
 # isotropic closed form.
 _RHO_ZERO = 1e-15
 _RHO_ONE = 1e-12
-
-
-def _covs2(covs: npt.ArrayLike, name: str, n: int | None = None) -> _F64:
-    """The (N, 2, 2) position block of covs (N, d, d), d >= 2, as float64."""
-    p = np.asarray(covs, dtype=np.float64)
-    if p.ndim != 3 or p.shape[1] < 2 or p.shape[1] != p.shape[2] or (n is not None and len(p) != n):
-        want = "(N, 2, 2)" if n is None else f"({n}, 2, 2)"
-        raise ValueError(f"{name}: must have shape {want} (or (N, d, d), d >= 2), got {p.shape}")
-    return p[:, :2, :2]
-
-
-def _eig2(p: _F64) -> tuple[_F64, _F64, _F64]:
-    """Eigenvalues l1 >= l2 of the symmetrised 2x2 matrices p (N, 2, 2) in closed form, and the
-    unit eigenvector angle of l1. l2 = det / l1 keeps its relative accuracy when l2 << l1."""
-    a, c = p[:, 0, 0], p[:, 1, 1]
-    b = 0.5 * (p[:, 0, 1] + p[:, 1, 0])
-    m = 0.5 * (a + c)
-    d = np.hypot(0.5 * (a - c), b)
-    l1 = m + d
-    with np.errstate(divide="ignore", invalid="ignore"):
-        l2 = np.where(l1 > 0, (a * c - b * b) / np.where(l1 > 0, l1, 1.0), m - d)
-    ang = 0.5 * np.arctan2(2.0 * b, a - c)
-    return l1, l2, ang
-
-
-def nees_position(errors: npt.ArrayLike, covs: npt.ArrayLike) -> _F64:
-    """Position NEES e^T P^-1 e per step: errors (N, 2), covs (N, 2, 2) (or (N, d, d): the
-    leading 2x2 block). A consistent filter gives chi2_2 values (mean 2).
-
-    Rows with a non-finite error or covariance entry (no estimate) give NaN. Singular P never
-    raises: an eigen-direction with eigenvalue <= 1e-12 * the largest (negative ones, i.e. P not
-    positive semi-definite, included) counts as zero variance; the error component along it
-    contributes 0 when below 1e-9 * the largest standard deviation (the error lies in the range
-    of P: the pseudo-inverse NEES) and +inf otherwise (the filter claims zero variance where
-    there is an error)."""
-    e = np.asarray(errors, dtype=np.float64)
-    if e.ndim != 2 or e.shape[1] != 2:
-        raise ValueError(f"errors: must have shape (N, 2), got {e.shape}")
-    p = _covs2(covs, "covs", e.shape[0])
-    ok = np.isfinite(e).all(axis=1) & np.isfinite(p).all(axis=(1, 2))
-    out = np.full(e.shape[0], np.nan)
-    if not ok.any():
-        return out
-    e, p = e[ok], p[ok]
-    l1, l2, ang = _eig2(p)
-    cs, sn = np.cos(ang), np.sin(ang)
-    u1 = cs * e[:, 0] + sn * e[:, 1]  # component along the l1 eigenvector
-    u2 = -sn * e[:, 0] + cs * e[:, 1]
-    big = np.maximum(l1, 0.0)
-    tol_l = 1e-12 * big
-    tol_e = 1e-9 * np.sqrt(big)
-
-    def term(u: _F64, lam: _F64) -> _F64:
-        reg = lam > tol_l
-        with np.errstate(divide="ignore", invalid="ignore"):
-            q = np.where(reg, u * u / np.where(reg, lam, 1.0), 0.0)
-        return np.where(reg, q, np.where(np.abs(u) <= tol_e, 0.0, np.inf))
-
-    out[ok] = term(u1, l1) + term(u2, l2)
-    return out
-
-
-def windowed_mean_nees(nees: npt.ArrayLike, window: int) -> _F64:
-    """Centred moving average of nees (N,) over ``window`` valid (non-NaN) steps.
-
-    Invalid steps (NaN: no estimate) are skipped, so a window may span a gap; the value at valid
-    step i is the mean of the W valid values centred on it (W // 2 before it, W - 1 - W // 2
-    after). NaN at invalid steps and where a full window of W valid values does not fit (the
-    first W // 2 and last W - 1 - W // 2 valid steps): the band of ``nees_band`` holds for means
-    of exactly W values. A window containing +inf (see ``nees_position``) gives +inf."""
-    x = np.asarray(nees, dtype=np.float64)
-    if x.ndim != 1:
-        raise ValueError(f"nees: must have shape (N,), got {x.shape}")
-    w = _check_window(window)
-    out = np.full(x.shape, np.nan)
-    idx = np.flatnonzero(~np.isnan(x))
-    v = x[idx]
-    if np.any(v < 0):
-        raise ValueError("nees: must be >= 0 (or NaN for no estimate)")
-    if v.size < w:
-        return out
-    inf = np.isinf(v)
-    cs = np.concatenate([[0.0], np.cumsum(np.where(inf, 0.0, v))])
-    ci = np.concatenate([[0], np.cumsum(inf)])
-    before = w // 2
-    j = np.arange(before, v.size - (w - 1 - before))  # centres with a full window
-    lo, hi = j - before, j - before + w
-    mean = (cs[hi] - cs[lo]) / w
-    out[idx[j]] = np.where(ci[hi] - ci[lo] > 0, np.inf, mean)
-    return out
-
-
-def _check_window(window: int) -> int:
-    if isinstance(window, bool) or not isinstance(window, int | np.integer) or window < 1:
-        raise ValueError(f"window: must be a positive integer, got {window!r}")
-    return int(window)
-
-
-def nees_band(window: int, prob: float = 0.95) -> tuple[float, float]:
-    """Two-sided ``prob`` band (lo, hi) of the mean of ``window`` independent chi2_2 values:
-    chi2_{2W} quantiles at (1 -+ prob) / 2, divided by W. Mean 2.
-
-    Meaning: if the W steps' NEES values were independent chi2_2 draws (a consistent filter with
-    independent errors), their mean would fall inside [lo, hi] with probability ``prob``.
-    Consecutive steps of a filter are correlated (the estimate carries its errors from step to
-    step), so the windowed NEES of a consistent filter wanders outside the band more often than
-    1 - prob; the band is a yardstick for how far from 2 a mean of W values may fall by chance,
-    not an exact test. A windowed NEES persistently above hi: the covariance is too small
-    (overconfident); persistently below lo: too large (conservative)."""
-    w = _check_window(window)
-    if not 0.0 < prob < 1.0:
-        raise ValueError(f"prob: must lie in (0, 1), got {prob}")
-    lo, hi = stats.chi2.ppf([(1.0 - prob) / 2.0, (1.0 + prob) / 2.0], 2 * w) / w
-    return float(lo), float(hi)
 
 
 def _cdf_scaled(s: _F64, rho: _F64) -> _F64:
@@ -444,7 +338,7 @@ def plot_consistency(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
     ncol = len(checked)
     fig, axes = plt.subplots(
@@ -493,14 +387,11 @@ def plot_consistency(
         fig.suptitle(title)
     fig.tight_layout()
     path = Path(os.fspath(path))
-    tmp = atomic_path(path)
     try:
-        fig.savefig(tmp, dpi=110, format="png")
-        os.replace(tmp, path)
+        with atomic_write(path, "path") as tmp:
+            fig.savefig(tmp, dpi=110, format="png")
     finally:
         plt.close(fig)
-        if tmp.exists():
-            tmp.unlink()
     return path
 
 

@@ -21,18 +21,14 @@ outputs them; errors are (N, 2) car-frame e = r_gt - r_hat.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-LEVELS = (0.683, 0.954, 0.997)
-
-
-def _chi2_2_ppf(p: np.ndarray | float) -> np.ndarray:
-    """chi2 quantile with 2 degrees of freedom, -2 ln(1 - p) (closed form)."""
-    return -2.0 * np.log1p(-np.asarray(p, dtype=np.float64))
+from kse.metrics import CREDIBILITY_LEVELS as LEVELS  # noqa: F401 (kse.evaluation.LEVELS)
+from kse.metrics import chi2_2_ppf as _chi2_2_ppf
+from kse.metrics import coverage
 
 
 def params_from_covs(covs: np.ndarray) -> np.ndarray:
@@ -163,12 +159,6 @@ def d2_hpd(
     return _chi2_2_ppf(np.clip(p, 0.0, top))
 
 
-def coverage(d2: np.ndarray, levels: Sequence[float] = LEVELS) -> np.ndarray:
-    """Fraction of d^2 values inside the chi2_2 region of each level."""
-    d2 = np.asarray(d2)
-    return np.array([np.mean(d2 <= _chi2_2_ppf(p)) for p in levels])
-
-
 def constant_covariance(errors_val: np.ndarray, level: float = 0.683) -> np.ndarray:
     """Constant car-frame covariance tuned on validation errors (N, 2) -> (2, 2).
 
@@ -244,7 +234,7 @@ def plot_calibration(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kse.dataset import atomic_path
+    from kse._io import atomic_write
 
     models = list(dict.fromkeys(p.model for p in panels))
     conds = list(dict.fromkeys(p.condition for p in panels))
@@ -288,8 +278,6 @@ def plot_calibration(
         if models.index(p.model) == len(models) - 1:
             ax.set_xlabel(r"$d^2(\hat r)$")
     fig.tight_layout()
-    path = Path(path)
-    tmp = atomic_path(path)
-    fig.savefig(tmp, dpi=110, format="png")
+    with atomic_write(path, "path") as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
-    tmp.replace(path)
