@@ -91,3 +91,85 @@ def test_config_errors_name_the_key() -> None:
         ExperimentConfig.load(profile="huge")
     with pytest.raises(ValueError, match="levels"):
         ExperimentConfig.load(profile="quick", overrides={"levels": [0.0, 1.5]})
+
+
+def test_table_layout_is_the_papers() -> None:
+    """Table I's rows for K = 2 and levels 0 / 1 %, written out by hand from the paper's layout
+    (§IV-C) and the correlated-error rows (docs/experiment.md)."""
+    cfg = ExperimentConfig(components=[2], levels=[0.0, 0.01])
+    b, k = "baseline [chen2023]", "KSE-Net K=2"
+    cb, ck = f"{b}, correlated fix errors", f"{k}, correlated fix errors"
+    want = [
+        (b, "nkpm", "baseline SPF", "spf", "none", 0.0),
+        (b, "nkpm", "baseline SPF", "spf", "chi2", 0.01),
+        (k, "k2", "SPF", "spf", "none", 0.0),
+        (k, "k2", "GSF", "gsf", "none", 0.0),
+        (k, "k2", "SPF", "spf", "chi2", 0.01),
+        (k, "k2", "SPF w/ GM gating", "spf", "gm", 0.01),
+        (k, "k2", "GSF", "gsf", "gm", 0.01),
+        (cb, "nkpm", "SPF + corr.", "spf", "none", 0.0),
+        (cb, "nkpm", "SPF + corr.", "spf", "chi2", 0.01),
+        (ck, "k2", "SPF + corr.", "spf", "none", 0.0),
+        (ck, "k2", "SPF + corr.", "spf", "chi2", 0.01),
+        (ck, "k2", "GSF + corr.", "gsf", "none", 0.0),
+        (ck, "k2", "GSF + corr.", "gsf", "mixture_chi2", 0.01),
+    ]
+    rows = _table_rows(cfg)
+    got = [
+        (r["group"], r["mixture"], r["label"], r["filter"], r["gating"], r["level"]) for r in rows
+    ]
+    assert got == want
+    assert [r.get("error_model") for r in rows] == [None] * 7 + ["correlated"] * 6
+
+
+def test_uncertainty_models_follow_the_protocol(tmp_path: Path) -> None:
+    """The constant covariance and the n_kpm baseline fitted on synthetic rows give the
+    mixtures their definitions say (an oracle independent of kse.evaluation's fit code)."""
+    from types import SimpleNamespace
+
+    from kse.experiment import (
+        ConstantCovariance,
+        FitData,
+        KseNetModel,
+        NkpmBaseline,
+        UncertaintyModel,
+    )
+
+    rng = np.random.default_rng(7)
+    n = 400
+    err = rng.normal(0.0, 1.0, (n, 2)) * [2.0, 0.5]
+    n_kpm = np.where(np.arange(n) < n // 2, 10, 200)
+    err[n // 2 :] *= 0.1  # many matches: small errors
+
+    class Trav:  # what the models read of a kse.dataset.Traversal
+        condition, name = "sunny", "train_sunny"
+
+        def __len__(self) -> int:
+            return n
+
+    q = SimpleNamespace(tr=Trav(), err=err, n_kpm=n_kpm)
+    data = FitData([(q, np.arange(n))], [], None, SimpleNamespace(err=err.astype(np.float32)))
+    const, nk = ConstantCovariance(), NkpmBaseline(bins=2)
+    assert isinstance(const, UncertaintyModel) and isinstance(nk, UncertaintyModel)
+    const.fit(data)
+    nk.fit(data)
+    pc = const.params(q)
+    assert pc.shape == (n, 1, 4) and np.all(pc == pc[0])
+    # 68.3 % of the validation errors inside the constant covariance's 68.3 % ellipse
+    w, sx, sy, rho = pc[0, 0]
+    cov = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
+    d2 = np.einsum("ni,ij,nj->n", err, np.linalg.inv(cov), err)
+    assert w == 1.0 and abs(np.mean(d2 <= -2 * np.log(1 - 0.683)) - 0.683) < 0.01
+    pn = nk.params(q)
+    # per bin: the ML isotropic sigma, sqrt(mean |e|^2 / 2)
+    for sel in (n_kpm == 10, n_kpm == 200):
+        sigma = np.sqrt(np.mean(np.sum(err[sel] ** 2, axis=1)) / 2)
+        np.testing.assert_allclose(pn[sel, 0, 1:3], sigma, rtol=1e-12)
+        np.testing.assert_array_equal(pn[sel, 0, 3], 0.0)
+    from kse.experiment.steps import _State
+
+    cfg = ExperimentConfig()
+    net = KseNetModel(3, cfg, tmp_path, _State(tmp_path, cfg), progress=False)
+    assert isinstance(net, UncertaintyModel) and net.key == "k3"
+    net.predictions = {"train_sunny/k3": np.ones((n, 3, 4), np.float32)}
+    assert net.params(q).dtype == np.float64 and net.params(q).shape == (n, 3, 4)

@@ -1,0 +1,62 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The paper's experiment end to end (§IV, Table I, Fig. 3) on a kse dataset.
+
+Steps, each checkpointed in ``<out>/state.json`` so that an interrupted run resumes where it
+stopped (``kse experiment CONFIG --out DIR`` again, or ``kse demo`` again):
+
+1. ``dataset``   simulate the world (kse.sim) unless a dataset folder is given;
+2. ``train_k*``  train KSE-Net with each K on the training queries (a validation split of them
+                 picks the best epoch) and export it to TorchScript;
+3. ``predict``   predict the error mixtures of every evaluation query;
+4. ``baselines`` constant covariance (tuned on the validation split) and the per-condition
+                 n_kpm model of [chen2023] (fitted on the training traversal of that condition);
+5. ``fig3``      measurement-level calibration histograms, one row per uncertainty model;
+6. ``table1``    every row of Table I: n_kpm baseline with SPF at gating 0 / 1 % / 2.5 %, and
+                 for each K: SPF, GSF at 0; SPF, SPF with GM gating, GSF at 1 % and 2.5 %;
+7. ``report``    trajectory plots with uncertainty ellipses and report.md linking it all.
+
+Evaluation reports numbers as measured: nothing is tuned on the evaluation traversals.
+
+Modules: ``config`` (ExperimentConfig and the profiles), ``steps`` (state, data, the
+uncertainty models that follow ``UncertaintyModel``, the fix-error correlation), ``table``
+(Table I's layout as data, its filter runs and renderings), ``report`` (figures, report.md) and
+``run`` (run_experiment); the metrics themselves live in kse.metrics.
+"""
+
+from kse.experiment.config import CONFIG_DIR, PROFILES, ExperimentConfig
+from kse.experiment.run import run_experiment
+from kse.experiment.steps import (
+    ConstantCovariance,
+    FitData,
+    KseNetModel,
+    NkpmBaseline,
+    UncertaintyModel,
+)
+from kse.experiment.table import (
+    RECOMMENDED,
+    TABLE_SECTIONS,
+    RowTemplate,
+    Section,
+    _table_rows,
+    _track_config,
+    format_table,
+)
+
+__all__ = [
+    "CONFIG_DIR",
+    "PROFILES",
+    "RECOMMENDED",
+    "TABLE_SECTIONS",
+    "ConstantCovariance",
+    "ExperimentConfig",
+    "FitData",
+    "KseNetModel",
+    "NkpmBaseline",
+    "RowTemplate",
+    "Section",
+    "UncertaintyModel",
+    "_table_rows",
+    "_track_config",
+    "format_table",
+    "run_experiment",
+]

@@ -1,0 +1,210 @@
+# SPDX-License-Identifier: Apache-2.0
+"""The experiment's figures and report: Fig. 3 (measurement-level calibration), the filter
+consistency and trajectory plots, and report.md."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kse import _core
+from kse import evaluation as ev
+from kse._io import write_text_atomic
+from kse.dataset import Dataset
+from kse.experiment.config import ExperimentConfig
+from kse.experiment.steps import _Query, _State
+from kse.experiment.table import RECOMMENDED, _csv, _recommended_row, _track_config
+
+__all__ = ["plot_fig3"]
+
+
+def plot_fig3(
+    eval_q: list[_Query], mixtures: Any, cov_const: np.ndarray, cfg: ExperimentConfig, out: Path
+) -> list[dict[str, Any]]:
+    """Fig. 3: one row of calibration histograms per uncertainty model (the constant
+    covariance, the n_kpm baseline, and the largest KSE-Net mixture three ways); writes
+    fig3_calibration.png and fig3_coverage.csv and returns the coverage rows."""
+    kfig = max(cfg.components)
+    panels: list[ev.CalibrationPanel] = []
+    for q in eval_q:
+        ok = np.all(np.isfinite(q.err), axis=1)
+        e = q.err[ok]
+        panels.append(
+            ev.CalibrationPanel("constant covariance", q.tr.condition, ev.d2_gaussian(e, cov_const))
+        )
+        panels.append(
+            ev.CalibrationPanel(
+                "n_kpm baseline",
+                q.tr.condition,
+                _core.mahalanobis2_batch(mixtures(q, "nkpm")[ok], e),
+            )
+        )
+        gm = mixtures(q, f"k{kfig}")[ok]
+        panels.append(
+            ev.CalibrationPanel(
+                f"GM condensed (K={kfig})", q.tr.condition, _core.mahalanobis2_batch(gm, e)
+            )
+        )
+        panels.append(
+            ev.CalibrationPanel(
+                f"GM marginalised (K={kfig})", q.tr.condition, ev.d2_marginalised(e, gm)
+            )
+        )
+        panels.append(
+            ev.CalibrationPanel(f"GM 2-D HPD level (K={kfig})", q.tr.condition, ev.d2_hpd(e, gm))
+        )
+    ev.plot_calibration(panels, out / "fig3_calibration.png")
+    calib_rows = [
+        {
+            "model": p.model,
+            "condition": p.condition,
+            **{
+                f"cov_{lv}": round(float(c) * 100, 1)
+                for lv, c in zip(("68.3", "95.4", "99.7"), p.coverage, strict=True)
+            },
+        }
+        for p in panels
+    ]
+    write_text_atomic(out / "fig3_coverage.csv", _csv(calib_rows))
+    return calib_rows
+
+
+def _plot_consistency(
+    table: list[dict[str, Any]],
+    eval_q: list[_Query],
+    mixtures: Any,
+    corr: dict[str, Any],
+    cfg: ExperimentConfig,
+    out: Path,
+) -> list[str]:
+    """Per condition: error over time against the filter's 68.3 / 95.4 / 99.7 % radius and the
+    windowed NEES with its band, for the baseline (row 1), the paper's K=max row with the lowest
+    mean d_err, and the recommended row."""
+    import kse
+    from kse.consistency import ConsistencyPanel, plot_consistency
+
+    kmax = max(cfg.components)
+    paper = [r for r in table if r["mixture"] == f"k{kmax}" and "error_model" not in r]
+    best = min(paper, key=lambda r: np.mean([v["d_err"] for v in r["results"].values()]))
+    picks = [table[0], best]
+    rec = _recommended_row(table)
+    if rec is not None:
+        picks.append(table[rec - 1])
+    files = []
+    for q in eval_q:
+        assert q.tr.fix_xy is not None and q.tr.gt_xy is not None
+        panels = []
+        for r in picks:
+            res = kse.run_track(
+                q.tr.t,
+                q.tr.fix_xy,
+                mixtures(q, r["mixture"]),
+                _track_config(r, cfg, corr),
+                ground_truth=q.tr.gt_xy,
+            )
+            on = np.asarray(res.initialized)
+            gate = "" if r["level"] == 0 else f", {r['gating']} {r['level'] * 100:g}%"
+            panels.append(
+                ConsistencyPanel(
+                    label=f"row {r['row']}: {r['group']} {r['label']}{gate}",
+                    condition=q.tr.condition,
+                    t=q.tr.t[on],
+                    covs=np.asarray(res.covs)[on, :2, :2],
+                    error_xy=(q.tr.gt_xy - np.asarray(res.states)[:, :2])[on],
+                    rejected=np.asarray(res.rejected)[on],
+                    restarts=np.asarray(res.restarted)[on],
+                )
+            )
+        name = f"consistency_{q.tr.condition}.png"
+        plot_consistency(panels, out / name, title=f"{q.tr.condition}: filter consistency")
+        files.append(name)
+    return files
+
+
+def _plot_trajectories(
+    eval_q: list[_Query],
+    mixtures: Any,
+    method: str,
+    cfg: ExperimentConfig,
+    out: Path,
+    corr: dict[str, Any],
+) -> list[str]:
+    import kse
+    from kse.plotting import plot_track
+
+    files = []
+    for q in eval_q:
+        spec = {**RECOMMENDED, "mixture": method}
+        assert q.tr.fix_xy is not None
+        res = kse.run_track(
+            q.tr.t,
+            q.tr.fix_xy,
+            mixtures(q, method),
+            _track_config(spec, cfg, corr),
+            ground_truth=q.tr.gt_xy,
+        )
+        name = f"trajectory_{q.tr.condition}.png"
+        plot_track(
+            out / name,
+            q.tr.t,
+            np.asarray(res.states),
+            np.asarray(res.covs),
+            gt=q.tr.gt_xy,
+            fixes=q.tr.fix_xy,
+            rejected=np.asarray(res.rejected),
+            every=cfg.plot_every,
+            title=f"{q.tr.condition}: recommended GSF + corr. with KSE-Net {method.upper()} "
+            f"(d_err {res.d_err:.2f} m)",
+        )
+        files.append(name)
+    return files
+
+
+def _report(
+    cfg: ExperimentConfig,
+    table_md: str,
+    calib: list[dict[str, Any]],
+    traj: list[str],
+    consistency: list[str],
+    state: _State,
+    ds: Dataset,
+) -> str:
+    cal = "| model | condition | 68.3 % | 95.4 % | 99.7 % |\n|---|---|---|---|---|\n" + "".join(
+        f"| {r['model']} | {r['condition']} | {r['cov_68.3']} | {r['cov_95.4']} | "
+        f"{r['cov_99.7']} |\n"
+        for r in calib
+    )
+    cfg_json = json.dumps(asdict(cfg), indent=2)
+    timings = ", ".join(f"{k} {v:.0f} s" for k, v in state.d["timings"].items())
+    return f"""# kse experiment `{cfg.name}` (seed {cfg.seed})
+
+Dataset: `{ds.root}`. Step timings: {timings}.
+
+## Table I
+
+{table_md}
+## Fig. 3: measurement-level calibration
+
+![Fig. 3](fig3_calibration.png)
+
+Observed coverage of the 68.3 / 95.4 / 99.7 % regions (ideal: 68.3 / 95.4 / 99.7):
+
+{cal}
+## Trajectories
+
+{"".join(f"![{t}]({t})" + chr(10) for t in traj)}
+## Filter consistency
+
+{"".join(f"![{c}]({c})" + chr(10) for c in consistency)}
+Raw fix errors of the dataset: ![raw fix errors](raw_fix_errors.png)
+
+## Config
+
+```json
+{cfg_json}
+```
+"""

@@ -1,0 +1,128 @@
+# SPDX-License-Identifier: Apache-2.0
+"""run_experiment: the steps of kse.experiment in order (see the package doc)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kse._io import write_json_atomic, write_text_atomic
+from kse.dataset import Dataset
+from kse.experiment.config import ExperimentConfig
+from kse.experiment.report import _plot_consistency, _plot_trajectories, _report, plot_fig3
+from kse.experiment.steps import (
+    ConstantCovariance,
+    KseNetModel,
+    NkpmBaseline,
+    UncertaintyModel,
+    _error_correlations,
+    _fit_data,
+    _prepare,
+    _Query,
+    _simulate,
+    _State,
+    predict_all,
+)
+from kse.experiment.table import _recommended_row, _run_table, _table_csv, _table_rows, format_table
+
+__all__ = ["run_experiment"]
+
+
+def _table1(
+    eval_q: list[_Query],
+    mixtures: Any,
+    corr: dict[str, Any],
+    cfg: ExperimentConfig,
+    state: _State,
+    out: Path,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    """Step 6: every row of Table I (table1.json; resumed when done)."""
+    table_path = out / "table1.json"
+    if state.done("table1") and table_path.is_file():
+        return list(json.loads(table_path.read_text()))
+    t0 = time.time()
+    table = _run_table(_table_rows(cfg), eval_q, mixtures, corr, cfg, progress)
+    write_json_atomic(table_path, table)
+    state.mark("table1", time.time() - t0)
+    return table
+
+
+def run_experiment(
+    cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True
+) -> dict[str, Any]:
+    """Run (or resume) the experiment into out_dir; returns the summary written to
+    out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time)."""
+    import torch
+
+    cfg.validate()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state = _State(out, cfg)
+    t_start = time.time()
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+
+    # 1. dataset, and the training / evaluation queries
+    ds_dir = Path(cfg.dataset) if cfg.dataset else out / "dataset"
+    _simulate(cfg, state, ds_dir, out, progress)
+    ds = Dataset.open(ds_dir)
+    train_q = _prepare(ds, "train", cfg.len)
+    eval_q = _prepare(ds, "eval", cfg.len)
+    conditions = [q.tr.condition for q in eval_q]
+    data = _fit_data(train_q, cfg)
+
+    # 2.-4. the uncertainty models: KSE-Net per K (trained, then predicted in one step), the
+    # constant covariance and the n_kpm baseline
+    nets = [KseNetModel(k, cfg, out, state, progress) for k in cfg.components]
+    for net in nets:
+        net.fit(data)
+    predict_all(nets, eval_q + train_q, state, out)  # training traversals: error correlation
+    const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
+    every: list[UncertaintyModel] = [*nets, const, nkpm]
+    models = {m.key: m for m in every}
+    const.fit(data)
+    nkpm.fit(data)
+
+    def mixtures(q: _Query, method: str) -> np.ndarray:
+        return models[method].params(q)
+
+    # 4b. time correlation of the fix errors, per uncertainty model, from training data only
+    corr = _error_correlations(train_q, mixtures, cfg, out)
+    # 5. Fig. 3
+    assert const.cov is not None
+    calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out)
+    # 6. Table I
+    table = _table1(eval_q, mixtures, corr, cfg, state, out, progress)
+    md = format_table(table, conditions, eval_q, const.cov)
+    write_text_atomic(out / "table1.md", md)
+    write_text_atomic(out / "table1.csv", _table_csv(table, conditions))
+
+    # 7. trajectories + report
+    kfig = max(cfg.components)
+    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr)
+    consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out)
+    summary = {
+        "config": asdict(cfg),
+        "conditions": conditions,
+        "table1": table,
+        "calibration": calib_rows,
+        "error_correlation": corr,
+        "recommended_row": _recommended_row(table),
+        "figures": {
+            "fig3": "fig3_calibration.png",
+            "trajectories": traj,
+            "consistency": consistency,
+        },
+        "timings": state.d["timings"],
+        "wall_s": round(time.time() - t_start, 1),
+        "dataset": str(ds_dir),
+    }
+    write_json_atomic(out / "summary.json", summary)
+    write_text_atomic(out / "report.md", _report(cfg, md, calib_rows, traj, consistency, state, ds))
+    return summary

@@ -1,0 +1,264 @@
+# SPDX-License-Identifier: Apache-2.0
+"""Table I: its layout as data (``TABLE_SECTIONS``), the filter runs of every row, and the
+Markdown / CSV renderings.
+
+A section names the uncertainty models it covers (the n_kpm baseline and/or KSE-Net per K), its
+group title and its row templates; a template is (label, filter, gating at level 0, gating at a
+level > 0), None where the row is not run at that level. ``order`` says how rows are laid out:
+``"level"`` = for each level, every template that applies; ``"template"`` = for each template,
+every level. The result is the paper's Table I (§IV-C) followed by the same models with the
+time-correlated fix-error state (docs/filters.md).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from kse.experiment.config import ExperimentConfig
+from kse.experiment.steps import _Query
+from kse.metrics import track_metrics
+
+__all__ = ["RECOMMENDED", "TABLE_SECTIONS", "RowTemplate", "Section", "format_table"]
+
+
+@dataclass(frozen=True)
+class RowTemplate:
+    label: str
+    filter: str  # "spf" | "gsf"
+    gating_at_zero: str | None  # gating of the row at level 0 (None: no such row)
+    gating_gated: str | None  # gating of the row at a level > 0 (None: no such row)
+    multi_component: bool = False  # only for mixtures of several components (the GSF of one
+    # Gaussian is the SPF)
+
+
+@dataclass(frozen=True)
+class Section:
+    models: tuple[str, ...]  # "nkpm" (the baseline) and/or "kse" (KSE-Net, every K)
+    group: str  # title; {model} = the model's group name
+    rows: tuple[RowTemplate, ...]
+    order: str = "level"  # "level" or "template" (see the module doc)
+    error_model: str | None = None  # "correlated": the rows carry the fix-error state
+
+
+TABLE_SECTIONS: tuple[Section, ...] = (
+    Section(("nkpm",), "{model}", (RowTemplate("baseline SPF", "spf", "none", "chi2"),)),
+    Section(
+        ("kse",),
+        "{model}",
+        (
+            RowTemplate("SPF", "spf", "none", None),
+            RowTemplate("GSF", "gsf", "none", None),
+            RowTemplate("SPF", "spf", None, "chi2"),
+            RowTemplate("SPF w/ GM gating", "spf", None, "gm"),
+            RowTemplate("GSF", "gsf", None, "gm"),
+        ),
+    ),
+    # Beyond the paper: the same uncertainty models with the time-correlated fix-error state,
+    # SPF with chi2 gating and GSF with the mixture chi2 gate.
+    Section(
+        ("nkpm", "kse"),
+        "{model}, correlated fix errors",
+        (
+            RowTemplate("SPF + corr.", "spf", "none", "chi2"),
+            RowTemplate("GSF + corr.", "gsf", "none", "mixture_chi2", multi_component=True),
+        ),
+        order="template",
+        error_model="correlated",
+    ),
+)
+
+
+def _section_models(section: Section, cfg: ExperimentConfig) -> list[tuple[str, str]]:
+    """(group name, mixture key) of each uncertainty model the section covers."""
+    out: list[tuple[str, str]] = []
+    for m in section.models:
+        if m == "nkpm":
+            out.append(("baseline [chen2023]", "nkpm"))
+        else:
+            out += [(f"KSE-Net K={k}", f"k{k}") for k in cfg.components]
+    return out
+
+
+def _table_rows(cfg: ExperimentConfig) -> list[dict[str, Any]]:
+    """Table I's layout: one spec (group, mixture, label, filter, gating, level[, error_model])
+    per row, from TABLE_SECTIONS."""
+    rows: list[dict[str, Any]] = []
+    for section in TABLE_SECTIONS:
+        for group, mix in _section_models(section, cfg):
+            cells = [(t, lv) for lv in cfg.levels for t in section.rows]
+            if section.order == "template":
+                cells = [(t, lv) for t in section.rows for lv in cfg.levels]
+            for t, lv in cells:
+                gating = t.gating_at_zero if lv == 0 else t.gating_gated
+                if gating is None or (t.multi_component and mix == "nkpm"):
+                    continue
+                row = {
+                    "group": section.group.format(model=group),
+                    "mixture": mix,
+                    "label": t.label,
+                    "filter": t.filter,
+                    "gating": gating,
+                    "level": lv,
+                }
+                if section.error_model is not None:
+                    row["error_model"] = section.error_model
+                rows.append(row)
+    return rows
+
+
+def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None) -> Any:
+    import kse
+
+    tc = kse.TrackConfig(filter=spec["filter"], gating=spec["gating"], reject_level=spec["level"])
+    if spec.get("error_model") == "correlated" and corr is not None:
+        c = corr[spec["mixture"]]
+        tc.error_share = c["share"]
+        tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
+        if c.get("max_sigma"):
+            tc.error_max_sigma = c["max_sigma"]
+    for key, value in cfg.track.items():
+        if key == "process_noise":
+            for pk, pv in value.items():
+                setattr(tc.process_noise, pk, pv)
+        elif key == "gsf":
+            for gk, gv in value.items():
+                setattr(tc.gsf, gk, gv)
+        else:
+            setattr(tc, key, value)
+    return tc
+
+
+def _run_table(
+    rows_spec: list[dict[str, Any]],
+    eval_q: list[_Query],
+    mixtures: Any,
+    corr: dict[str, Any],
+    cfg: ExperimentConfig,
+    progress: bool,
+) -> list[dict[str, Any]]:
+    from tqdm import tqdm
+
+    import kse
+
+    table = []
+    bar = tqdm(
+        total=len(rows_spec) * len(eval_q),
+        desc="table I: filters",
+        unit="run",
+        disable=not progress,
+    )
+    for i, spec in enumerate(rows_spec, start=1):
+        row = {"row": i, **spec, "results": {}}
+        for q in eval_q:
+            assert q.tr.fix_xy is not None
+            res = kse.run_track(
+                q.tr.t,
+                q.tr.fix_xy,
+                mixtures(q, spec["mixture"]),
+                _track_config(spec, cfg, corr),
+                ground_truth=q.tr.gt_xy,
+            )
+            row["results"][q.tr.condition] = track_metrics(res)
+            bar.update(1)
+        table.append(row)
+    bar.close()
+    return table
+
+
+# The recommended configuration, fixed before any evaluation (docs/experiment.md): the largest
+# KSE-Net mixture in the GSF with the correlated fix-error state and the mixture chi2 gate at 1 %
+# (a gate whose false-rejection rate is at most its level, plus the lost-track restart).
+RECOMMENDED = {
+    "filter": "gsf",
+    "gating": "mixture_chi2",
+    "level": 0.01,
+    "error_model": "correlated",
+}
+
+
+def _recommended_row(table: list[dict[str, Any]]) -> int | None:
+    kmax = max((int(r["mixture"][1:]) for r in table if r["mixture"].startswith("k")), default=0)
+    for r in table:
+        if r["mixture"] == f"k{kmax}" and all(r.get(k) == v for k, v in RECOMMENDED.items()):
+            return int(r["row"])
+    return None
+
+
+def _mean_fix_error(q: _Query) -> float:
+    e = q.err[np.all(np.isfinite(q.err), axis=1)]
+    return float(np.mean(np.linalg.norm(e, axis=1)))
+
+
+def format_table(
+    table: list[dict[str, Any]],
+    conditions: list[str],
+    eval_q: list[_Query],
+    cov_const: np.ndarray | None = None,
+) -> str:
+    """Table I as Markdown: one line per row, per condition d_err / credibility / n_r."""
+    head = "| Row | Method | Gating (1-α) | " + " | ".join(
+        f"{c} d_err (m) | {c} Cov-cred. 68.3/95.4/99.7 (%) | {c} exact cred. (%) | {c} ANEES | "
+        f"{c} n_r (%)"
+        for c in conditions
+    )
+    sep = "|" + "---|" * (3 + 5 * len(conditions))
+    errs = " / ".join(f"{q.tr.condition} {_mean_fix_error(q):.3f} m" for q in eval_q)
+    lines = [f"Average measurement error: {errs}.", "", head, sep]
+    group = None
+    for r in table:
+        if r["group"] != group:
+            group = r["group"]
+            lines.append(f"| | **{group}** |" + " |" * (1 + 5 * len(conditions)))
+        cells = []
+        for c in conditions:
+            res = r["results"][c]
+            cred = "/".join(f"{x:.1f}" for x in res["credibility"])
+            exact = "/".join(f"{x:.1f}" for x in res.get("credibility_exact", [np.nan] * 3))
+            anees = f"{res.get('anees', np.nan):.2f}"
+            cells += [f"{res['d_err']:.3f}", cred, exact, anees, f"{res['n_r']:.1f}"]
+        gate = "0" if r["level"] == 0 else f"{r['level'] * 100:g}%"
+        lines.append(f"| {r['row']} | {r['label']} | {gate} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _csv(rows: list[dict[str, Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    return buf.getvalue()
+
+
+def _table_csv(table: list[dict[str, Any]], conditions: list[str]) -> str:
+    rows = []
+    for r in table:
+        for c in conditions:
+            res = r["results"][c]
+            rows.append(
+                {
+                    "row": r["row"],
+                    "group": r["group"],
+                    "method": r["label"],
+                    "filter": r["filter"],
+                    "gating": r["gating"],
+                    "level": r["level"],
+                    "error_model": r.get("error_model", "white"),
+                    "condition": c,
+                    "d_err_m": round(res["d_err"], 4),
+                    "cred_68.3": res["credibility"][0],
+                    "cred_95.4": res["credibility"][1],
+                    "cred_99.7": res["credibility"][2],
+                    "exact_68.3": res["credibility_exact"][0],
+                    "exact_95.4": res["credibility_exact"][1],
+                    "exact_99.7": res["credibility_exact"][2],
+                    "anees": res["anees"],
+                    "n_r_pct": res["n_r"],
+                    "n_restarts": res["n_restarts"],
+                }
+            )
+    return _csv(rows)
