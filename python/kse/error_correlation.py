@@ -20,7 +20,7 @@ from __future__ import annotations
 import functools
 import math
 import numbers
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, overload
 
@@ -204,6 +204,81 @@ def gate_map(r: np.ndarray, inlier_d2: float) -> np.ndarray:
     return np.sign(r) * np.interp(np.abs(r), grid, g)
 
 
+def _check_options(
+    segments: Sequence[Segment],
+    max_lag: float,
+    inlier_d2: float,
+    n_bins: int,
+    max_pairs_per_bin: int,
+) -> None:
+    if isinstance(segments, np.ndarray) or not isinstance(segments, Sequence) or not segments:
+        raise ValueError("segments must be a non-empty list of (t, errors, params) triples")
+    if not (math.isfinite(max_lag) and max_lag > 0):
+        raise ValueError(f"max_lag must be a finite number of seconds > 0, got {max_lag}")
+    if math.isnan(inlier_d2) or not inlier_d2 > 0:
+        raise ValueError(f"inlier_d2 must be > 0 (inf = no gate), got {inlier_d2}")
+    if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 3:
+        raise ValueError(f"n_bins must be an integer >= 3, got {n_bins!r}")
+    if not isinstance(max_pairs_per_bin, int) or max_pairs_per_bin < 10:
+        raise ValueError(f"max_pairs_per_bin must be an integer >= 10, got {max_pairs_per_bin!r}")
+
+
+def _lag_sums(
+    checked: list[tuple[np.ndarray, np.ndarray]],
+    inlier: list[np.ndarray],
+    edges: np.ndarray,
+    stride: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per lag bin: the sum of eta_i.eta_j / 2, the sum of dt and the number of inlier pairs
+    (step 3 of estimate_error_correlation)."""
+    n_bins = edges.shape[0] - 1
+    sum_p = np.zeros(n_bins)
+    sum_dt = np.zeros(n_bins)
+    count = np.zeros(n_bins, dtype=np.int64)
+    for (t, eta), m in zip(checked, inlier, strict=True):
+        # Partners are looked up among all fixes and the pair is kept only if both are inliers:
+        # substituting the next inlier for a gated-out partner would select on its error.
+        origin = np.flatnonzero(m)[::stride]
+        t0 = t[origin]
+        for b in range(n_bins):
+            j = np.searchsorted(t, t0 + edges[b], side="left")
+            inside = j < t.shape[0]
+            i_ok, j_ok = origin[inside], j[inside]
+            dt = t[j_ok] - t[i_ok]
+            sel = (dt < edges[b + 1]) & m[j_ok]
+            i_ok, j_ok, dt = i_ok[sel], j_ok[sel], dt[sel]
+            sum_p[b] += np.einsum("ni,ni->", eta[i_ok], eta[j_ok]) / 2.0
+            sum_dt[b] += dt.sum()
+            count[b] += dt.size
+    return sum_p, sum_dt, count
+
+
+def _fit_share_rate(
+    lag: np.ndarray, rho: np.ndarray, w: np.ndarray, inlier_d2: float, max_lag: float
+) -> tuple[Any, Callable[[np.ndarray], np.ndarray]]:
+    """Step 4 of estimate_error_correlation: the least-squares fit of x = (c, 1 / tau) and the
+    model rho(lag) = g(c exp(-lag / tau)) it fitted."""
+    from scipy.optimize import least_squares
+
+    def model(x: np.ndarray) -> np.ndarray:
+        return gate_map(x[0] * np.exp(-lag * x[1]), inlier_d2)
+
+    # x = (c, 1 / tau); rate 0 is tau = inf. Start from the shortest lag and the 1/e point.
+    c0 = float(np.clip(rho[0], 0.05, 0.95))
+    below = np.nonzero(rho < rho[0] / math.e)[0]
+    a0 = 1.0 / float(lag[below[0]]) if below.size else 1.0 / float(lag[-1])
+    # tau >= the shortest lag: a correlation that dies out between consecutive fixes is white
+    # noise at the fix times (and c exp(-dt / tau) with tau -> 0 would fit white data with any c)
+    a_max = 1.0 / float(lag[0])
+    fit = least_squares(
+        lambda x: w * (model(x) - rho),
+        x0=[c0, min(a0, a_max)],
+        bounds=([0.0, 0.0], [_SHARE_MAX, a_max]),
+        x_scale=[0.1, max(a0, 1.0 / max_lag)],
+    )
+    return fit, model
+
+
 @overload
 def estimate_error_correlation(
     segments: Sequence[Segment],
@@ -264,19 +339,7 @@ def estimate_error_correlation(
 
     Returns the ErrorCorrelation, or (it, CorrelationDiagnostics) with diagnostics=True.
     """
-    from scipy.optimize import least_squares
-
-    if isinstance(segments, np.ndarray) or not isinstance(segments, Sequence) or not segments:
-        raise ValueError("segments must be a non-empty list of (t, errors, params) triples")
-    if not (math.isfinite(max_lag) and max_lag > 0):
-        raise ValueError(f"max_lag must be a finite number of seconds > 0, got {max_lag}")
-    if math.isnan(inlier_d2) or not inlier_d2 > 0:
-        raise ValueError(f"inlier_d2 must be > 0 (inf = no gate), got {inlier_d2}")
-    if isinstance(n_bins, bool) or not isinstance(n_bins, int) or n_bins < 3:
-        raise ValueError(f"n_bins must be an integer >= 3, got {n_bins!r}")
-    if not isinstance(max_pairs_per_bin, int) or max_pairs_per_bin < 10:
-        raise ValueError(f"max_pairs_per_bin must be an integer >= 10, got {max_pairs_per_bin!r}")
-
+    _check_options(segments, max_lag, inlier_d2, n_bins, max_pairs_per_bin)
     checked = [_check_segment(i, seg) for i, seg in enumerate(segments)]
     n_fixes = sum(t.shape[0] for t, _ in checked)
     inlier = [np.einsum("ni,ni->n", eta, eta) < inlier_d2 for _, eta in checked]
@@ -297,24 +360,7 @@ def estimate_error_correlation(
     variance /= 2.0 * n_in
     stride = max(1, -(-n_in // max_pairs_per_bin))
 
-    sum_p = np.zeros(n_bins)
-    sum_dt = np.zeros(n_bins)
-    count = np.zeros(n_bins, dtype=np.int64)
-    for (t, eta), m in zip(checked, inlier, strict=True):
-        # Partners are looked up among all fixes and the pair is kept only if both are inliers:
-        # substituting the next inlier for a gated-out partner would select on its error.
-        origin = np.flatnonzero(m)[::stride]
-        t0 = t[origin]
-        for b in range(n_bins):
-            j = np.searchsorted(t, t0 + edges[b], side="left")
-            inside = j < t.shape[0]
-            i_ok, j_ok = origin[inside], j[inside]
-            dt = t[j_ok] - t[i_ok]
-            sel = (dt < edges[b + 1]) & m[j_ok]
-            i_ok, j_ok, dt = i_ok[sel], j_ok[sel], dt[sel]
-            sum_p[b] += np.einsum("ni,ni->", eta[i_ok], eta[j_ok]) / 2.0
-            sum_dt[b] += dt.sum()
-            count[b] += dt.size
+    sum_p, sum_dt, count = _lag_sums(checked, inlier, edges, stride)
     filled = count > 0
     if np.count_nonzero(filled) < 3:
         raise ValueError(
@@ -325,22 +371,7 @@ def estimate_error_correlation(
     rho = sum_p[filled] / count[filled] / variance
     w = np.sqrt(count[filled].astype(np.float64))
 
-    def model(x: np.ndarray) -> np.ndarray:
-        return gate_map(x[0] * np.exp(-lag * x[1]), inlier_d2)
-
-    # x = (c, 1 / tau); rate 0 is tau = inf. Start from the shortest lag and the 1/e point.
-    c0 = float(np.clip(rho[0], 0.05, 0.95))
-    below = np.nonzero(rho < rho[0] / math.e)[0]
-    a0 = 1.0 / float(lag[below[0]]) if below.size else 1.0 / float(lag[-1])
-    # tau >= the shortest lag: a correlation that dies out between consecutive fixes is white
-    # noise at the fix times (and c exp(-dt / tau) with tau -> 0 would fit white data with any c)
-    a_max = 1.0 / float(lag[0])
-    fit = least_squares(
-        lambda x: w * (model(x) - rho),
-        x0=[c0, min(a0, a_max)],
-        bounds=([0.0, 0.0], [_SHARE_MAX, a_max]),
-        x_scale=[0.1, max(a0, 1.0 / max_lag)],
-    )
+    fit, model = _fit_share_rate(lag, rho, w, inlier_d2, max_lag)
     share, rate = float(fit.x[0]), float(fit.x[1])
     result = ErrorCorrelation(share=min(share, _SHARE_MAX), tau=math.inf if rate <= 0 else 1 / rate)
     if not diagnostics:

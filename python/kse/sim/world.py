@@ -268,37 +268,44 @@ def _along(a: float, b: float, spacing: float, rng: np.random.Generator, jitter:
     return np.clip(x + rng.uniform(-jitter, jitter, len(x)) * spacing, a, b)
 
 
-def build_world(cfg: SimConfig) -> World:
-    """Build the world (route, objects, landmarks, traversal plans) from a config, seeded."""
-    seed_seq = np.random.SeedSequence(cfg.seed)
-    rng_route, rng_obj, rng_dyn, rng_trav, rng_change = (
-        np.random.default_rng(s) for s in seed_seq.spawn(5)
-    )
-    rt = _route(cfg, rng_route)
-    s_grid, xy_grid, th_grid = rt["s"], rt["xy"], rt["heading"]
+class _Placer:
+    """Places prototypes by arc length s and lateral offset along the route."""
 
-    def pose(s: np.ndarray, lat: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        x = np.interp(s, s_grid, xy_grid[:, 0])
-        y = np.interp(s, s_grid, xy_grid[:, 1])
-        th = np.interp(s, s_grid, th_grid)
+    def __init__(
+        self, b: _Builder, s_grid: np.ndarray, xy_grid: np.ndarray, th_grid: np.ndarray
+    ) -> None:
+        self.b = b
+        self.s_grid, self.xy_grid, self.th_grid = s_grid, xy_grid, th_grid
+
+    def pose(self, s: np.ndarray, lat: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
+        x = np.interp(s, self.s_grid, self.xy_grid[:, 0])
+        y = np.interp(s, self.s_grid, self.xy_grid[:, 1])
+        th = np.interp(s, self.s_grid, self.th_grid)
         lat = np.asarray(lat, np.float64)
         return np.stack([x + lat * np.sin(th), y - lat * np.cos(th)], -1), th
 
-    lc = cfg.landmarks
-    hw = cfg.route.road_half_width_m
-    rng = rng_obj
-    b = _Builder(rng)
-
-    def put(proto, s, lat, cls, z=0.0, trav=-1, face_road=True, lit=None):
+    def put(self, proto, s, lat, cls, z=0.0, trav=-1, face_road=True, lit=None):  # type: ignore[no-untyped-def]
         s = np.asarray(s, np.float64)
         lat = np.broadcast_to(np.asarray(lat, np.float64), s.shape)
-        xy, th = pose(s, lat)
+        xy, th = self.pose(s, lat)
         # face the road: right side (lat > 0) looks left of the heading (+90°) and vice versa
         yaw = np.where(lat > 0, th + np.pi / 2, th - np.pi / 2) if face_road else th
         center = np.column_stack([xy, np.broadcast_to(z, s.shape)])
-        b.place(np.asarray(proto), center, yaw, cls, s, trav, lit)
+        self.b.place(np.asarray(proto), center, yaw, cls, s, trav, lit)
 
-    # prototype pools ------------------------------------------------------------------------
+    def blob(
+        self, rng: np.random.Generator, n: int, r: float, zc: float, size: tuple[float, ...]
+    ) -> int:
+        off = np.column_stack(
+            [rng.normal(0, r, n), rng.normal(0, r, n), zc + rng.normal(0, r / 2, n)]
+        )
+        off[:, 2] = np.maximum(off[:, 2], 0.0)
+        return self.b.proto(off, size)
+
+
+def _prototype_pools(pl: _Placer, rng: np.random.Generator, lc: Any) -> dict[str, Any]:
+    """The prototype pools of every object kind (in this order: the random stream)."""
+
     def facade_proto(typ: str) -> int:
         w = _u(rng, lc.facade_width_m)
         h = _u(rng, lc.facade_height_m[typ])
@@ -306,55 +313,76 @@ def build_world(cfg: SimConfig) -> World:
         off = np.column_stack(
             [rng.uniform(-w / 2, w / 2, n), np.full(n, 5.0), rng.uniform(0.5, h, n)]
         )
-        return b.proto(off, (w, 10.0, h), rng.random(n) < lc.lit_window_fraction)
+        return pl.b.proto(off, (w, 10.0, h), rng.random(n) < lc.lit_window_fraction)
 
     facade_pool = {t: [facade_proto(t) for _ in range(lc.facade_prototypes)] for t in STRETCH_TYPES}
     lamp_pool = [
-        b.proto([[0, 0, 0.3], [0, 0, 3.0], [0, -0.8, 8.0]], (0.3, 0.3, 8.5), [False, False, True])
+        pl.b.proto(
+            [[0, 0, 0.3], [0, 0, 3.0], [0, -0.8, 8.0]], (0.3, 0.3, 8.5), [False, False, True]
+        )
         for _ in range(lc.lamp_prototypes)
     ]
     sign_pool = [
-        b.proto([[-0.3, 0, 2.0], [0.3, 0, 2.0], [0, 0, 2.6]], (0.8, 0.1, 2.8), [True] * 3)
+        pl.b.proto([[-0.3, 0, 2.0], [0.3, 0, 2.0], [0, 0, 2.6]], (0.8, 0.1, 2.8), [True] * 3)
         for _ in range(lc.sign_prototypes)
     ]
-    tl_proto = b.proto(
+    tl_proto = pl.b.proto(
         [[0, 0, 4.6], [0, 0, 5.0], [0, 0, 5.4], [0, 0, 0.5]], (0.4, 0.4, 5.8), [1, 1, 1, 0]
     )
 
-    def blob(n: int, r: float, zc: float, size: tuple[float, float, float]) -> int:
-        off = np.column_stack(
-            [rng.normal(0, r, n), rng.normal(0, r, n), zc + rng.normal(0, r / 2, n)]
-        )
-        off[:, 2] = np.maximum(off[:, 2], 0.0)
-        return b.proto(off, size)
-
-    tree_pool = [blob(6, 1.5, 4.5, (4.0, 4.0, 7.0)) for _ in range(lc.tree_prototypes)]
-    terrain_pool = [blob(2, 0.8, 0.0, (2.0, 2.0, 0.2)) for _ in range(lc.terrain_prototypes)]
+    tree_pool = [pl.blob(rng, 6, 1.5, 4.5, (4.0, 4.0, 7.0)) for _ in range(lc.tree_prototypes)]
+    terrain_pool = [
+        pl.blob(rng, 2, 0.8, 0.0, (2.0, 2.0, 0.2)) for _ in range(lc.terrain_prototypes)
+    ]
     fence_pool = [
-        b.proto(
+        pl.b.proto(
             np.column_stack([np.linspace(-4, 4, 4), np.zeros(4), rng.uniform(0.4, 1.1, 4)]),
             (9, 0.2, 1.2),
         )
         for _ in range(lc.fence_prototypes)
     ]
-    sidewalk_pool = [blob(1, 0.3, 0.0, (1.0, 1.0, 0.05)) for _ in range(lc.sidewalk_prototypes)]
+    sidewalk_pool = [
+        pl.blob(rng, 1, 0.3, 0.0, (1.0, 1.0, 0.05)) for _ in range(lc.sidewalk_prototypes)
+    ]
     dash_pool = [
-        b.proto(
+        pl.b.proto(
             [[0, -lc.dash_length_m / 2, 0], [0, lc.dash_length_m / 2, 0]],
             (0.15, lc.dash_length_m, 0.01),
         )
         for _ in range(lc.dash_prototypes)
     ]
-    patch_pool = [blob(2, 0.4, 0.0, (1.0, 1.0, 0.02)) for _ in range(lc.road_patch_prototypes)]
+    patch_pool = [
+        pl.blob(rng, 2, 0.4, 0.0, (1.0, 1.0, 0.02)) for _ in range(lc.road_patch_prototypes)
+    ]
     car_off = np.array(
         [[-0.7, 2.25, 0.7], [0.7, 2.25, 0.7], [-0.7, -2.25, 0.8], [0.7, -2.25, 0.8],
          [-0.9, 1.4, 0.3], [0.9, -1.4, 0.3], [-0.6, 0.3, 1.45], [0.6, -0.8, 1.45]]
     )  # fmt: skip
     car_lit = np.array([1, 1, 1, 1, 0, 0, 0, 0], bool)
     # car frame for a car: a across, b along its length (front); lights at the ends
-    car_models = [b.proto(car_off, (1.8, 4.5, 1.5), car_lit) for _ in range(lc.car_models)]
+    car_models = [pl.b.proto(car_off, (1.8, 4.5, 1.5), car_lit) for _ in range(lc.car_models)]
 
-    # static placement ------------------------------------------------------------------------
+    return {
+        "facade_pool": facade_pool,
+        "lamp_pool": lamp_pool,
+        "sign_pool": sign_pool,
+        "tl_proto": tl_proto,
+        "tree_pool": tree_pool,
+        "terrain_pool": terrain_pool,
+        "fence_pool": fence_pool,
+        "sidewalk_pool": sidewalk_pool,
+        "dash_pool": dash_pool,
+        "patch_pool": patch_pool,
+        "car_models": car_models,
+    }
+
+
+def _place_static(
+    pl: _Placer, rt: dict[str, Any], pools: dict[str, Any], rng: np.random.Generator, cfg: SimConfig
+) -> None:
+    """Façades, poles, vegetation, signs, lights, lane dashes, road patches: every traversal."""
+    lc = cfg.landmarks
+    hw = cfg.route.road_half_width_m
     for a, e, typ in rt["st"]:
         w = hw[typ]
         for side in (1.0, -1.0):
@@ -362,8 +390,8 @@ def build_world(cfg: SimConfig) -> World:
             pos = a + rng.uniform(0, 5)
             fs, fp, fl = [], [], []
             while pos < e:
-                p = int(rng.choice(facade_pool[typ]))
-                width = b.proto_size[p][0]
+                p = int(rng.choice(pools["facade_pool"][typ]))
+                width = pl.b.proto_size[p][0]
                 if rng.random() < lc.facade_fill[typ] and pos + width <= e + 5:
                     setback = _u(rng, lc.facade_setback_m[typ])
                     fs.append(pos + width / 2)
@@ -371,47 +399,53 @@ def build_world(cfg: SimConfig) -> World:
                     fl.append(side * (setback + 5.0))
                 pos += width + rng.uniform(0.0, 6.0)
             if fs:
-                put(fp, fs, fl, C["building"])
+                pl.put(fp, fs, fl, C["building"])
             ss = _along(a, e, lc.lamp_spacing_m[typ], rng, 0.05)
-            put(
-                np.full(len(ss), lamp_pool[int(rng.integers(len(lamp_pool)))]),
+            pl.put(
+                np.full(len(ss), pools["lamp_pool"][int(rng.integers(len(pools["lamp_pool"])))]),
                 ss,
                 side * (w + 0.6),
                 C["pole"],
             )
             ss = _along(a, e, lc.tree_spacing_m[typ], rng)
-            put(
-                rng.choice(tree_pool, len(ss)),
+            pl.put(
+                rng.choice(pools["tree_pool"], len(ss)),
                 ss,
                 side * (w + rng.uniform(2, 7, len(ss))),
                 C["vegetation"],
             )
             ss = _along(a, e, lc.terrain_spacing_m[typ], rng)
-            put(
-                rng.choice(terrain_pool, len(ss)),
+            pl.put(
+                rng.choice(pools["terrain_pool"], len(ss)),
                 ss,
                 side * (w + rng.uniform(1, 9, len(ss))),
                 C["terrain"],
             )
             ss = _along(a, e, lc.fence_spacing_m[typ], rng, 0.0)
-            put(rng.choice(fence_pool, len(ss)), ss, side * (w + 1.5), C["fence"], face_road=True)
+            pl.put(
+                rng.choice(pools["fence_pool"], len(ss)),
+                ss,
+                side * (w + 1.5),
+                C["fence"],
+                face_road=True,
+            )
             ss = _along(a, e, lc.sidewalk_spacing_m[typ], rng)
-            put(
-                rng.choice(sidewalk_pool, len(ss)),
+            pl.put(
+                rng.choice(pools["sidewalk_pool"], len(ss)),
                 ss,
                 side * (w + rng.uniform(0.5, 3.0, len(ss))),
                 C["sidewalk"],
             )
         ss = _along(a, e, lc.sign_spacing_m[typ], rng)
-        put(rng.choice(sign_pool, len(ss)), ss, w + 1.0, C["traffic_sign"])
+        pl.put(rng.choice(pools["sign_pool"], len(ss)), ss, w + 1.0, C["traffic_sign"])
         ss = _along(a, e, lc.traffic_light_spacing_m[typ], rng, 0.1)
-        put(np.full(len(ss), tl_proto), ss, w + 0.8, C["traffic_light"])
+        pl.put(np.full(len(ss), pools["tl_proto"]), ss, w + 0.8, C["traffic_light"])
         # lane lines: dashes every dash_period on interior lane boundaries (3.5 m lanes)
         n_b = int(np.floor((w - 1.0) / 3.5))
         for k in range(-n_b, n_b + 1):
             ss = np.arange(a + rng.uniform(0, lc.dash_period_m), e, lc.dash_period_m)
-            put(
-                rng.choice(dash_pool, len(ss)),  # worn paint: a few looks, drawn per dash
+            pl.put(
+                rng.choice(pools["dash_pool"], len(ss)),  # worn paint: a few looks, drawn per dash
                 ss,
                 k * 3.5 + 1e-3,
                 C["road"],
@@ -419,17 +453,23 @@ def build_world(cfg: SimConfig) -> World:
             )
         ss = _along(a, e, lc.road_patch_spacing_m[typ], rng)
         uniq = rng.random(len(ss)) < lc.road_patch_unique_fraction
-        protos = rng.choice(patch_pool, len(ss))
+        protos = rng.choice(pools["patch_pool"], len(ss))
         for i in np.flatnonzero(uniq):
-            protos[i] = blob(2, 0.4, 0.0, (1.0, 1.0, 0.02))
-        put(protos, ss, rng.uniform(-w + 0.5, w - 0.5, len(ss)), C["road"], face_road=False)
+            protos[i] = pl.blob(rng, 2, 0.4, 0.0, (1.0, 1.0, 0.02))
+        pl.put(protos, ss, rng.uniform(-w + 0.5, w - 0.5, len(ss)), C["road"], face_road=False)
 
-    # traversal plans -------------------------------------------------------------------------
-    plans = _plan_traversals(cfg, rt, pose, rng_trav)
 
-    # dynamic objects, per traversal ----------------------------------------------------------
-    rng = rng_dyn
-    b.rng = rng
+def _place_dynamic(
+    pl: _Placer,
+    plans: list[Any],
+    rt: dict[str, Any],
+    pools: dict[str, Any],
+    rng: np.random.Generator,
+    cfg: SimConfig,
+) -> None:
+    """Parked cars, people and traffic, drawn per traversal."""
+    lc = cfg.landmarks
+    hw = cfg.route.road_half_width_m
     slots = {  # parking slots are fixed; which are occupied, and by which model, is not
         (a, side): _along(a, e, lc.parking_slot_spacing_m[typ], rng, 0.0)
         for a, e, typ in rt["st"]
@@ -443,10 +483,10 @@ def build_world(cfg: SimConfig) -> World:
                 occ = rng.random(len(ss)) < lc.parking_occupancy
                 ss = ss[occ] + rng.normal(0, lc.parked_car_jitter_m, int(occ.sum()))
                 lat = side * (w - 1.0) + rng.normal(0, 0.2, len(ss))
-                xy, th = pose(ss, lat)
+                xy, th = pl.pose(ss, lat)
                 yaw = th if side > 0 else th + np.pi
-                b.place(
-                    rng.choice(car_models, len(ss)),
+                pl.b.place(
+                    rng.choice(pools["car_models"], len(ss)),
                     np.column_stack([xy, np.zeros(len(ss))]),
                     yaw,
                     C["car"],
@@ -455,20 +495,24 @@ def build_world(cfg: SimConfig) -> World:
                     lit_override=False,
                 )
                 ss = _along(a, e, lc.person_spacing_m[typ], rng, 0.5)
-                people = [blob(3, 0.15, 1.0, (0.6, 0.6, 1.8)) for _ in range(len(ss))]
+                people = [pl.blob(rng, 3, 0.15, 1.0, (0.6, 0.6, 1.8)) for _ in range(len(ss))]
                 lat = side * (w + rng.uniform(0.5, 3, len(ss)))
-                put(np.asarray(people, np.int64), ss, lat, C["person"], trav=tp.index)
+                pl.put(np.asarray(people, np.int64), ss, lat, C["person"], trav=tp.index)
             ss = _along(a, e, lc.traffic_car_spacing_m[typ], rng, 0.5)
             lanes = np.asarray(cfg.route.lane_offsets_m[typ])
             lat = rng.choice(np.concatenate([lanes, -lanes]), len(ss))
-            xy, th = pose(ss, lat)
+            xy, th = pl.pose(ss, lat)
             yaw = np.where(lat > 0, th, th + np.pi)
             car_xyz = np.column_stack([xy, np.zeros(len(ss))])
-            b.place(rng.choice(car_models, len(ss)), car_xyz, yaw, C["car"], ss, tp.index)
+            pl.b.place(
+                rng.choice(pools["car_models"], len(ss)), car_xyz, yaw, C["car"], ss, tp.index
+            )
 
-    cat = {k: np.concatenate(v) for k, v in b.lms.items()}
-    objs = {k: np.concatenate(v) for k, v in b.objs.items()}
-    cls = cat["cls"]
+
+def _condition_masks(
+    cfg: SimConfig, cls: np.ndarray, lit: np.ndarray, rng_change: np.random.Generator
+) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per condition: which landmarks changed and which are salient (detectable)."""
     changed: dict[str, np.ndarray] = {}
     for name, cc in cfg.conditions.items():
         pc = np.zeros(len(cls))
@@ -481,8 +525,30 @@ def build_world(cfg: SimConfig) -> World:
         for cname, v in cc.detect_prob.items():
             pd[cls == C[cname]] = v
         if cc.lit_detect_prob is not None:
-            pd[cat["lit"]] = cc.lit_detect_prob
+            pd[lit] = cc.lit_detect_prob
         salient[name] = rng_change.random(len(cls)) < pd
+    return changed, salient
+
+
+def build_world(cfg: SimConfig) -> World:
+    """Build the world (route, objects, landmarks, traversal plans) from a config, seeded."""
+    seed_seq = np.random.SeedSequence(cfg.seed)
+    rng_route, rng_obj, rng_dyn, rng_trav, rng_change = (
+        np.random.default_rng(s) for s in seed_seq.spawn(5)
+    )
+    rt = _route(cfg, rng_route)
+    s_grid, xy_grid, th_grid = rt["s"], rt["xy"], rt["heading"]
+    pl = _Placer(_Builder(rng_obj), s_grid, xy_grid, th_grid)
+    pools = _prototype_pools(pl, rng_obj, cfg.landmarks)
+    _place_static(pl, rt, pools, rng_obj, cfg)
+    plans = _plan_traversals(cfg, rt, pl.pose, rng_trav)
+    pl.b.rng = rng_dyn
+    _place_dynamic(pl, plans, rt, pools, rng_dyn, cfg)
+    b = pl.b
+    cat = {k: np.concatenate(v) for k, v in b.lms.items()}
+    objs = {k: np.concatenate(v) for k, v in b.objs.items()}
+    cls = cat["cls"]
+    changed, salient = _condition_masks(cfg, cls, cat["lit"], rng_change)
     world = World(
         config=cfg,
         route_s=s_grid,
