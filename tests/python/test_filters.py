@@ -55,7 +55,7 @@ def simulate(rng: np.random.Generator, n: int, dt: float, sa: float, sw: float, 
 
 
 def car_cov(row: np.ndarray, th: float) -> np.ndarray:
-    """Car-frame (sx, sy, rho) -> inertial covariance (DESIGN.md: M = [[s, c], [-c, s]])."""
+    """Car-frame (sx, sy, rho) -> inertial covariance (docs/design.md: M = [[s, c], [-c, s]])."""
     _, sx, sy, rho = row
     rc = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
     m = np.array([[np.sin(th), np.cos(th)], [-np.cos(th), np.sin(th)]])

@@ -210,7 +210,7 @@ def test_condense_general_form_and_k1_identity(rng: np.random.Generator) -> None
 
 
 def test_rotation_preserves_det_and_trace_and_follows_design(rng: np.random.Generator) -> None:
-    # DESIGN.md: car (ex, ey) -> ex (sin t, -cos t) + ey (cos t, sin t).
+    # docs/design.md: car (ex, ey) -> ex (sin t, -cos t) + ey (cos t, sin t).
     t = 0.7
     M = kse.inertial_from_car(t)
     np.testing.assert_allclose(M @ [1, 0], [math.sin(t), -math.cos(t)], atol=1e-16)

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Forward-looking pinhole camera mounted on the car (DESIGN.md conventions).
+"""Forward-looking pinhole camera mounted on the car (docs/design.md conventions).
 
 Car frame: x lateral right, y forward, z up; a car-frame vector (ex, ey) is
 ex·(sin θ, −cos θ) + ey·(cos θ, sin θ) in ENU. Camera frame (OpenCV): X right, Y down,

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-#: Cityscapes trainIds 0..18 (DESIGN.md); 255 = unknown.
+#: Cityscapes trainIds 0..18 (docs/design.md); 255 = unknown.
 CLASS_NAMES: tuple[str, ...] = (
     "road",
     "sidewalk",
