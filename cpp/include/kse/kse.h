@@ -6,5 +6,6 @@
 #include "kse/errors.h"
 #include "kse/filter.h"
 #include "kse/gmm.h"
+#include "kse/names.h"
 #include "kse/semantics.h"
 #include "kse/version.h"
