@@ -17,15 +17,21 @@
 
 #include "kse/filter.h"
 #include "kse/kse.h"
+#include "kse/names.h"
 
 namespace {
 
-const char* kUsage =
-    "usage: kse_track INPUT.csv OUTPUT.csv [--filter spf|gsf] [--gating "
-    "none|chi2|gm|mixture_chi2]\n"
-    "       [--level 1-alpha] [--sigma-accel A] [--sigma-yaw-accel W] [--alpha A] [--beta B]\n"
-    "       [--kappa K] [--max-components C] [--prune-weight P]\n"
-    "Input columns: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y] (empty x,y = no fix).\n";
+std::string usage() {
+  return "usage: kse_track INPUT.csv OUTPUT.csv [--filter " +
+         kse::join_names(kse::kFilterKindNames, "|") + "] [--gating " +
+         kse::join_names(kse::kGatingModeNames, "|") +
+         "]\n"
+         "       [--level 1-alpha] [--sigma-accel A] [--sigma-yaw-accel W] [--alpha A] [--beta B]\n"
+         "       [--kappa K] [--max-components C] [--prune-weight P] [--merge " +
+         kse::join_names(kse::kMergeCriterionNames, "|") +
+         "]\n"
+         "Input columns: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y] (empty x,y = no fix).\n";
+}
 
 std::vector<std::string> split(const std::string& line) {
   std::vector<std::string> out;
@@ -57,28 +63,24 @@ double number_arg(int& i, int argc, char** argv) {
   return v;
 }
 
-int run(int argc, char** argv) {
-  std::vector<std::string> pos;
-  kse::TrackConfig cfg;
+const char* string_arg(int& i, int argc, char** argv) {
+  KSE_CHECK(i + 1 < argc, argv[i] << ": needs a value");
+  return argv[++i];
+}
+
+/// Options into cfg, the two file names into pos; false after --help.
+bool parse_args(int argc, char** argv, kse::TrackConfig& cfg, std::vector<std::string>& pos) {
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     if (a == "-h" || a == "--help") {
-      std::cout << kUsage;
-      return 0;
+      std::cout << usage();
+      return false;
     } else if (a == "--filter") {
-      KSE_CHECK(i + 1 < argc, "--filter: needs a value");
-      const std::string v = argv[++i];
-      KSE_CHECK(v == "spf" || v == "gsf", "--filter: must be spf or gsf, got " << v);
-      cfg.filter = v == "gsf" ? kse::FilterKind::kGsf : kse::FilterKind::kSpf;
+      cfg.filter = kse::parse_filter_kind(string_arg(i, argc, argv));
     } else if (a == "--gating") {
-      KSE_CHECK(i + 1 < argc, "--gating: needs a value");
-      const std::string v = argv[++i];
-      KSE_CHECK(v == "none" || v == "chi2" || v == "gm" || v == "mixture_chi2",
-                "--gating: must be none, chi2, gm or mixture_chi2, got " << v);
-      cfg.gating = v == "chi2"           ? kse::GatingMode::kChi2
-                   : v == "gm"           ? kse::GatingMode::kGm
-                   : v == "mixture_chi2" ? kse::GatingMode::kMixtureChi2
-                                         : kse::GatingMode::kNone;
+      cfg.gating = kse::parse_gating_mode(string_arg(i, argc, argv));
+    } else if (a == "--merge") {
+      cfg.gsf.merge = kse::parse_merge_criterion(string_arg(i, argc, argv));
     } else if (a == "--level") {
       cfg.reject_level = number_arg(i, argc, argv);
     } else if (a == "--sigma-accel") {
@@ -100,70 +102,93 @@ int run(int argc, char** argv) {
       pos.push_back(a);
     }
   }
-  if (pos.size() != 2) {
-    std::cerr << kUsage;
-    return 2;
-  }
-  std::ifstream in(pos[0]);
-  KSE_CHECK(in, pos[0] << ": cannot open");
+  return true;
+}
+
+/// The input CSV: time stamps, fixes (x, y), k mixture components per row, ground truth.
+struct Input {
+  std::vector<double> t, fix, mix, gt;
+  std::size_t k = 0;
+  bool has_gt = false;
+};
+
+Input read_input(const std::string& path) {
+  std::ifstream in(path);
+  KSE_CHECK(in, path << ": cannot open");
   std::string line;
-  KSE_CHECK(std::getline(in, line), pos[0] << ": empty file");
+  KSE_CHECK(std::getline(in, line), path << ": empty file");
   const std::vector<std::string> head = split(line);
   KSE_CHECK(head.size() >= 7 && head[0] == "t" && head[1] == "x" && head[2] == "y",
-            pos[0] << ": header must start with t,x,y,w0,sx0,sy0,rho0");
-  const bool has_gt = head.size() >= 9 && head[head.size() - 2] == "gt_x" && head.back() == "gt_y";
-  const size_t mix_cols = head.size() - 3 - (has_gt ? 2 : 0);
+            path << ": header must start with t,x,y,w0,sx0,sy0,rho0");
+  Input d;
+  d.has_gt = head.size() >= 9 && head[head.size() - 2] == "gt_x" && head.back() == "gt_y";
+  const size_t mix_cols = head.size() - 3 - (d.has_gt ? 2 : 0);
   KSE_CHECK(mix_cols % 4 == 0 && mix_cols >= 4,
-            pos[0] << ": after t,x,y there must be 4 columns (w,sx,sy,rho) per component");
-  const size_t k = mix_cols / 4;
-  std::vector<double> t, fix, mix, gt;
+            path << ": after t,x,y there must be 4 columns (w,sx,sy,rho) per component");
+  d.k = mix_cols / 4;
   int lineno = 1;
   while (std::getline(in, line)) {
     ++lineno;
     if (line.empty() || line == "\r") continue;
     const std::vector<std::string> c = split(line);
-    KSE_CHECK(c.size() == head.size(), pos[0] << ": line " << lineno << " has " << c.size()
-                                              << " columns, the header " << head.size());
-    t.push_back(parse(c[0], lineno, head[0]));
-    fix.push_back(parse(c[1], lineno, head[1]));
-    fix.push_back(parse(c[2], lineno, head[2]));
-    for (size_t j = 0; j < mix_cols; ++j) mix.push_back(parse(c[3 + j], lineno, head[3 + j]));
-    if (has_gt) {
-      gt.push_back(parse(c[3 + mix_cols], lineno, "gt_x"));
-      gt.push_back(parse(c[4 + mix_cols], lineno, "gt_y"));
+    KSE_CHECK(c.size() == head.size(), path << ": line " << lineno << " has " << c.size()
+                                            << " columns, the header " << head.size());
+    d.t.push_back(parse(c[0], lineno, head[0]));
+    d.fix.push_back(parse(c[1], lineno, head[1]));
+    d.fix.push_back(parse(c[2], lineno, head[2]));
+    for (size_t j = 0; j < mix_cols; ++j) d.mix.push_back(parse(c[3 + j], lineno, head[3 + j]));
+    if (d.has_gt) {
+      d.gt.push_back(parse(c[3 + mix_cols], lineno, "gt_x"));
+      d.gt.push_back(parse(c[4 + mix_cols], lineno, "gt_y"));
     }
   }
-  const auto n = static_cast<Eigen::Index>(t.size());
-  KSE_CHECK(n >= 1, pos[0] << ": no data rows");
-  using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
-  using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
-  const Eigen::Map<const Eigen::VectorXd> tm(t.data(), n);
-  const Eigen::Map<const RowsX2> fm(fix.data(), n, 2);
-  const Eigen::Map<const RowsX4> mm(mix.data(), n * static_cast<Eigen::Index>(k), 4);
-  const Eigen::Map<const RowsX2> gm(has_gt ? gt.data() : nullptr, has_gt ? n : 0, 2);
-  const kse::TrackResult r = kse::run_track(tm, fm, mm, cfg, gm);
+  KSE_CHECK(!d.t.empty(), path << ": no data rows");
+  return d;
+}
 
-  const std::string tmp = pos[1] + ".tmp";
+/// Writes the track CSV atomically (a temporary file renamed over path).
+void write_output(const std::string& path, const Input& d, const kse::TrackResult& r) {
+  const std::string tmp = path + ".tmp";
   {
     std::ofstream out(tmp);
-    KSE_CHECK(out, pos[1] << ": cannot write");
+    KSE_CHECK(out, path << ": cannot write");
     out << "t,x,y,theta,v,theta_dot,p_xx,p_xy,p_yy,rejected,initialized"
-        << (has_gt ? ",error,level" : "") << "\n";
+        << (d.has_gt ? ",error,level" : "") << "\n";
     out << std::setprecision(17);
-    for (Eigen::Index i = 0; i < n; ++i) {
-      out << t[i];
+    for (Eigen::Index i = 0; i < static_cast<Eigen::Index>(d.t.size()); ++i) {
+      out << d.t[i];
       for (int j = 0; j < 5; ++j) out << "," << r.states(i, j);
       out << "," << r.covs[i](0, 0) << "," << r.covs[i](0, 1) << "," << r.covs[i](1, 1) << ","
           << int(r.rejected[i]) << "," << int(r.initialized[i]);
-      if (has_gt) out << "," << r.error(i) << "," << r.level(i);
+      if (d.has_gt) out << "," << r.error(i) << "," << r.level(i);
       out << "\n";
     }
-    KSE_CHECK(out.good(), pos[1] << ": write failed");
+    KSE_CHECK(out.good(), path << ": write failed");
   }
-  KSE_CHECK(std::rename(tmp.c_str(), pos[1].c_str()) == 0, pos[1] << ": cannot rename");
+  KSE_CHECK(std::rename(tmp.c_str(), path.c_str()) == 0, path << ": cannot rename");
+}
+
+int run(int argc, char** argv) {
+  std::vector<std::string> pos;
+  kse::TrackConfig cfg;
+  if (!parse_args(argc, argv, cfg, pos)) return 0;
+  if (pos.size() != 2) {
+    std::cerr << usage();
+    return 2;
+  }
+  const Input d = read_input(pos[0]);
+  const auto n = static_cast<Eigen::Index>(d.t.size());
+  using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
+  using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
+  const Eigen::Map<const Eigen::VectorXd> tm(d.t.data(), n);
+  const Eigen::Map<const RowsX2> fm(d.fix.data(), n, 2);
+  const Eigen::Map<const RowsX4> mm(d.mix.data(), n * static_cast<Eigen::Index>(d.k), 4);
+  const Eigen::Map<const RowsX2> gm(d.has_gt ? d.gt.data() : nullptr, d.has_gt ? n : 0, 2);
+  const kse::TrackResult r = kse::run_track(tm, fm, mm, cfg, gm);
+  write_output(pos[1], d, r);
   std::cout << "kse_track " << kse::version() << ": " << n << " steps, " << r.n_fixes
             << " fixes, n_r = " << r.n_r;
-  if (has_gt) {
+  if (d.has_gt) {
     std::cout << ", d_err = " << r.d_err << " m, credibility 68.3/95.4/99.7 = " << r.credibility(0)
               << "/" << r.credibility(1) << "/" << r.credibility(2);
   }
