@@ -1,28 +1,18 @@
 // SPDX-License-Identifier: Apache-2.0
-// Bindings of kse/semantics.h and kse/dkpm.h.
+// Bindings of kse/dkpm.h: the D_kpm builders (one pair, a labelled pair, a CSR batch).
 #include "kse/dkpm.h"
 
 #include <sstream>
 
 #include "common.h"
+#include "image_arrays.h"
 #include "kse/errors.h"
-#include "kse/semantics.h"
 
 namespace kse::py {
 namespace {
 
-using F32 = py::array_t<float, py::array::c_style | py::array::forcecast>;
-using U8 = py::array_t<std::uint8_t, py::array::c_style>;
 using I64 = py::array_t<std::int64_t, py::array::c_style | py::array::forcecast>;
 using I32 = py::array_t<std::int32_t, py::array::c_style | py::array::forcecast>;
-
-Keypoints to_keypoints(const F32& a, const char* name) {
-  KSE_CHECK(a.ndim() == 2 && a.shape(1) == 2,
-            name << " must have shape (n, 2), got ndim " << a.ndim());
-  Keypoints k(a.shape(0), 2);
-  std::copy(a.data(), a.data() + a.size(), k.data());
-  return k;
-}
 
 const float* check_1d(const F32& a, py::ssize_t n, const char* name) {
   KSE_CHECK(a.ndim() == 1 && a.shape(0) == n, name << " must have shape (" << n << ",), got ndim "
@@ -37,13 +27,6 @@ const std::uint8_t* check_u8(const U8& a, py::ssize_t n, const char* name) {
 }
 
 ImageSize to_size(const std::array<int, 2>& wh) { return ImageSize{wh[0], wh[1]}; }
-
-cv::Mat to_mat(const U8& a, const char* name) {
-  KSE_CHECK(a.ndim() == 2, name << " must be a 2-D (H, W) uint8 array, got ndim " << a.ndim());
-  // Wraps the numpy buffer (no copy); the Mat never outlives the call.
-  return cv::Mat(static_cast<int>(a.shape(0)), static_cast<int>(a.shape(1)), CV_8UC1,
-                 const_cast<std::uint8_t*>(a.data()));
-}
 
 std::vector<ImageSize> sizes_for(const I32& a, py::ssize_t b, const char* name) {
   std::vector<ImageSize> out(static_cast<std::size_t>(b));
@@ -70,56 +53,8 @@ py::tuple dkpm_tuple(Dkpm&& d) {
 }  // namespace
 
 void bind_dkpm(py::module_& m) {
-  m.attr("NUM_CLASSES") = kNumClasses;
-  m.attr("UNKNOWN_CLASS") = int(kUnknownClass);
-  m.attr("NUM_CLASS_ENCODINGS") = kNumClassEncodings;
-  m.attr("CLASS_TABLE_VERSION") = kClassTableVersion;
   m.attr("DKPM_COLUMNS") = py::make_tuple("xq", "yq", "xr", "yr", "ms", "class_q", "class_r");
   m.attr("DEFAULT_DKPM_LEN") = kDefaultDkpmLen;
-
-  py::class_<SemanticClass>(m, "SemanticClass", "One Cityscapes class: trainId, name, colour.")
-      .def_readonly("train_id", &SemanticClass::train_id)
-      .def_readonly("name", &SemanticClass::name)
-      .def_property_readonly(
-          "color",
-          [](const SemanticClass& c) { return py::make_tuple(c.color[0], c.color[1], c.color[2]); })
-      .def_readonly("dynamic", &SemanticClass::dynamic)
-      .def("__repr__", [](const SemanticClass& c) {
-        std::ostringstream os;
-        os << "SemanticClass(train_id=" << c.train_id << ", name='" << c.name << "', color=("
-           << int(c.color[0]) << ", " << int(c.color[1]) << ", " << int(c.color[2])
-           << "), dynamic=" << (c.dynamic ? "True" : "False") << ")";
-        return os.str();
-      });
-  m.def("cityscapes_classes", &cityscapes_classes,
-        "The 19 Cityscapes classes (trainIds 0..18) in order; 255 is unknown.");
-  m.def("is_dynamic_class", &is_dynamic_class, py::arg("label"),
-        "True for the dynamic classes, trainIds 11..18.");
-  m.def("class_encoding_index", &class_encoding_index, py::arg("label"),
-        "Index into the encoding table se[]: 0..18 -> itself, 255 -> 19.");
-
-  py::class_<LookupOptions>(m, "LookupOptions", "Options of the semantic lookup.")
-      .def(py::init([](int window) { return LookupOptions{window}; }), py::kw_only(),
-           py::arg("window") = 1)
-      .def_readwrite("window", &LookupOptions::window)
-      .def("__repr__", [](const LookupOptions& o) {
-        return "LookupOptions(window=" + std::to_string(o.window) + ")";
-      });
-
-  m.def(
-      "lookup_classes",
-      [](const U8& labels, const F32& keypoints, std::array<int, 2> image_size,
-         const LookupOptions& lookup) {
-        const cv::Mat mat = to_mat(labels, "labels");
-        const Keypoints k = to_keypoints(keypoints, "keypoints");
-        const auto c = lookup_classes(mat, k, image_size[0], image_size[1], lookup);
-        py::array_t<std::uint8_t> out(static_cast<py::ssize_t>(c.size()));
-        std::copy(c.begin(), c.end(), out.mutable_data());
-        return out;
-      },
-      py::arg("labels"), py::arg("keypoints"), py::arg("image_size"),
-      py::arg("lookup") = LookupOptions{},
-      "Class (uint8 trainId, 255 unknown) of each keypoint (n, 2) in an image of size (W, H).");
 
   m.def(
       "_build_dkpm_classes",

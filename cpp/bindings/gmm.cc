@@ -13,41 +13,8 @@
 namespace kse::py {
 namespace {
 
-void check_finite(const Array& a, const char* name) {
-  const double* p = a.data();
-  for (py::ssize_t i = 0; i < a.size(); ++i)
-    KSE_CHECK(std::isfinite(p[i]),
-              name << ": must be finite, got " << p[i] << " at flat index " << i);
-}
-
-Vec2 to_vec2(const py::handle& h, const char* name) {
-  const Array a = as_array(h, name);
-  KSE_CHECK(a.ndim() == 1 && a.shape(0) == 2,
-            name << ": must have shape (2,), got " << shape_str(a));
-  check_finite(a, name);
-  return Vec2(a.data()[0], a.data()[1]);
-}
-
-Mat2 to_mat2(const py::handle& h, const char* name) {
-  const Array a = as_array(h, name);
-  KSE_CHECK(a.ndim() == 2 && a.shape(0) == 2 && a.shape(1) == 2,
-            name << ": must have shape (2, 2), got " << shape_str(a));
-  check_finite(a, name);
-  Mat2 m;
-  m << a.data()[0], a.data()[1], a.data()[2], a.data()[3];
-  return m;
-}
-
-std::vector<double> to_vector(const py::handle& h, const char* name) {
-  const Array a = as_array(h, name);
-  KSE_CHECK(a.ndim() == 1, name << ": must have shape (K,), got " << shape_str(a));
-  return std::vector<double>(a.data(), a.data() + a.size());
-}
-
-// A row-major (rows, cols) view of an array (no copy).
-Eigen::Map<const RowMatrixXd> as_matrix(const Array& a, Eigen::Index rows, Eigen::Index cols) {
-  return Eigen::Map<const RowMatrixXd>(a.data(), rows, cols);
-}
+Vec2 to_vec2(const py::handle& h, const char* name) { return fixed_arg<2>(h, name); }
+Mat2 to_mat2(const py::handle& h, const char* name) { return fixed_arg<2, 2>(h, name); }
 
 // params (N, K, 4) -> array viewed as (N, 4K).
 Array params_array(const py::handle& h, Eigen::Index* n, Eigen::Index* k) {
@@ -65,24 +32,6 @@ Array points_array(const py::handle& h, const char* name, Eigen::Index n) {
   KSE_CHECK(a.ndim() == 2 && a.shape(0) == n && a.shape(1) == 2,
             name << ": must have shape (" << n << ", 2), got " << shape_str(a));
   return a;
-}
-
-py::array_t<double> to_numpy(const Eigen::VectorXd& v) {
-  py::array_t<double> out(v.size());
-  std::copy(v.data(), v.data() + v.size(), out.mutable_data());
-  return out;
-}
-
-py::array_t<double> to_numpy(const RowMatrixXd& m, std::vector<py::ssize_t> shape) {
-  py::array_t<double> out(shape);
-  std::copy(m.data(), m.data() + m.size(), out.mutable_data());
-  return out;
-}
-
-py::array_t<double> vec_numpy(const std::vector<double>& v) {
-  py::array_t<double> out(static_cast<py::ssize_t>(v.size()));
-  std::copy(v.begin(), v.end(), out.mutable_data());
-  return out;
 }
 
 // f applied to a float (-> float) or to every element of an array (-> array of its shape).
@@ -116,23 +65,6 @@ std::string mat2_str(const Mat2& m) {
          "]]";
 }
 
-py::array_t<double> vec2_numpy(const Vec2& v) {
-  py::array_t<double> out(2);
-  out.mutable_data()[0] = v.x();
-  out.mutable_data()[1] = v.y();
-  return out;
-}
-
-py::array_t<double> mat2_numpy(const Mat2& m) {
-  py::array_t<double> out({2, 2});
-  double* p = out.mutable_data();
-  p[0] = m(0, 0);
-  p[1] = m(0, 1);
-  p[2] = m(1, 0);
-  p[3] = m(1, 1);
-  return out;
-}
-
 Gaussian2 make_gaussian(const py::handle& mean, const py::handle& cov) {
   Gaussian2 g;
   if (!mean.is_none()) g.mean = to_vec2(mean, "mean");
@@ -149,23 +81,22 @@ Gaussian2 make_gaussian(const py::handle& mean, const py::handle& cov) {
 }
 
 Gmm2 make_gmm2(const py::handle& weights, const py::handle& covs, const py::handle& means) {
-  std::vector<double> w = to_vector(weights, "weights");
+  std::vector<double> w = vector_arg(weights, "weights");
   const Array c = as_array(covs, "covs");
   KSE_CHECK(c.ndim() == 3 && c.shape(1) == 2 && c.shape(2) == 2,
             "covs: must have shape (K, 2, 2), got " << shape_str(c));
   KSE_CHECK(c.shape(0) == static_cast<py::ssize_t>(w.size()),
             "covs: must have one matrix per weight (" << w.size() << "), got " << c.shape(0));
   std::vector<Mat2> cv(w.size());
-  for (size_t i = 0; i < w.size(); ++i) {
-    const double* p = c.data() + 4 * i;
-    cv[i] << p[0], p[1], p[2], p[3];
-  }
+  using RowMat2 = Eigen::Matrix<double, 2, 2, Eigen::RowMajor>;
+  for (size_t i = 0; i < w.size(); ++i) cv[i] = Eigen::Map<const RowMat2>(c.data() + 4 * i);
   if (means.is_none()) return Gmm2(std::move(w), std::move(cv));
   const Array m = as_array(means, "means");
   KSE_CHECK(m.ndim() == 2 && m.shape(0) == static_cast<py::ssize_t>(w.size()) && m.shape(1) == 2,
             "means: must have shape (" << w.size() << ", 2), got " << shape_str(m));
   std::vector<Vec2> mv(w.size());
-  for (size_t i = 0; i < w.size(); ++i) mv[i] = Vec2(m.data()[2 * i], m.data()[2 * i + 1]);
+  const auto mm = rows_view(m, m.shape(0), 2);
+  for (size_t i = 0; i < w.size(); ++i) mv[i] = mm.row(static_cast<Eigen::Index>(i)).transpose();
   return Gmm2(std::move(w), std::move(mv), std::move(cv));
 }
 
@@ -196,8 +127,8 @@ void bind_gmm(py::module_& m) {
            }),
            py::kw_only(), py::arg("mean") = py::none(), py::arg("cov") = py::none(),
            "Defaults: mean 0, cov identity. Raises ValueError unless cov is SPD and all finite.")
-      .def_property_readonly("mean", [](const Gaussian2& g) { return vec2_numpy(g.mean); })
-      .def_property_readonly("cov", [](const Gaussian2& g) { return mat2_numpy(g.cov); })
+      .def_property_readonly("mean", [](const Gaussian2& g) { return to_numpy(g.mean); })
+      .def_property_readonly("cov", [](const Gaussian2& g) { return to_numpy(g.cov); })
       .def("__repr__", [](const Gaussian2& g) {
         return "Gaussian2(mean=" + vec2_str(g.mean) + ", cov=" + mat2_str(g.cov) + ")";
       });
@@ -205,19 +136,19 @@ void bind_gmm(py::module_& m) {
   // ---- Gmm1 -------------------------------------------------------------------------------------
   py::class_<Gmm1>(m, "Gmm1", "1-D Gaussian mixture sum_k w_k N(mean_k, sigma_k^2) (eq. 13).")
       .def(py::init([](const py::object& w, const py::object& mu, const py::object& s) {
-             std::vector<double> wv = to_vector(w, "weights");
-             std::vector<double> sv = to_vector(s, "sigmas");
+             std::vector<double> wv = vector_arg(w, "weights");
+             std::vector<double> sv = vector_arg(s, "sigmas");
              std::vector<double> mv =
-                 mu.is_none() ? std::vector<double>(wv.size(), 0.0) : to_vector(mu, "means");
+                 mu.is_none() ? std::vector<double>(wv.size(), 0.0) : vector_arg(mu, "means");
              return Gmm1(std::move(wv), std::move(mv), std::move(sv));
            }),
            py::kw_only(), py::arg("weights"), py::arg("means") = py::none(), py::arg("sigmas"),
            "Means default to 0. Raises ValueError on invalid weights, sigmas or sizes.")
       .def_property_readonly("size", &Gmm1::size)
       .def("__len__", &Gmm1::size)
-      .def_property_readonly("weights", [](const Gmm1& g) { return vec_numpy(g.weights()); })
-      .def_property_readonly("means", [](const Gmm1& g) { return vec_numpy(g.means()); })
-      .def_property_readonly("sigmas", [](const Gmm1& g) { return vec_numpy(g.sigmas()); })
+      .def_property_readonly("weights", [](const Gmm1& g) { return to_numpy(g.weights()); })
+      .def_property_readonly("means", [](const Gmm1& g) { return to_numpy(g.means()); })
+      .def_property_readonly("sigmas", [](const Gmm1& g) { return to_numpy(g.sigmas()); })
       .def(
           "pdf",
           [](const Gmm1& g, const py::object& x) {
@@ -254,40 +185,16 @@ void bind_gmm(py::module_& m) {
             KSE_CHECK(a.ndim() == 2 && a.shape(1) == 4,
                       "params: must have shape (K, 4) rows (w, sigma_x, sigma_y, rho), got "
                           << shape_str(a));
-            const Eigen::MatrixXd p = as_matrix(a, a.shape(0), 4);
+            const Eigen::MatrixXd p = rows_view(a, a.shape(0), 4);
             return Gmm2::from_params(p);
           },
           py::arg("params"), "From KSE-Net rows (K, 4) = (w, sigma_x, sigma_y, rho) (eq. 4).")
       .def_static("from_gaussian", &Gmm2::from_gaussian, py::arg("g"))
       .def_property_readonly("size", &Gmm2::size)
       .def("__len__", &Gmm2::size)
-      .def_property_readonly("weights", [](const Gmm2& g) { return vec_numpy(g.weights()); })
-      .def_property_readonly("means",
-                             [](const Gmm2& g) {
-                               py::array_t<double> out({static_cast<py::ssize_t>(g.size()),
-                                                        static_cast<py::ssize_t>(2)});
-                               double* p = out.mutable_data();
-                               for (int i = 0; i < g.size(); ++i) {
-                                 p[2 * i] = g.means()[i].x();
-                                 p[2 * i + 1] = g.means()[i].y();
-                               }
-                               return out;
-                             })
-      .def_property_readonly(
-          "covs",
-          [](const Gmm2& g) {
-            py::array_t<double> out({static_cast<py::ssize_t>(g.size()),
-                                     static_cast<py::ssize_t>(2), static_cast<py::ssize_t>(2)});
-            double* p = out.mutable_data();
-            for (int i = 0; i < g.size(); ++i) {
-              const Mat2& c = g.covs()[i];
-              p[4 * i] = c(0, 0);
-              p[4 * i + 1] = c(0, 1);
-              p[4 * i + 2] = c(1, 0);
-              p[4 * i + 3] = c(1, 1);
-            }
-            return out;
-          })
+      .def_property_readonly("weights", [](const Gmm2& g) { return to_numpy(g.weights()); })
+      .def_property_readonly("means", [](const Gmm2& g) { return stack_numpy(g.means()); })
+      .def_property_readonly("covs", [](const Gmm2& g) { return stack_numpy(g.covs()); })
       .def(
           "log_pdf",
           [](const Gmm2& g, const py::object& x) -> py::object {
@@ -296,7 +203,7 @@ void bind_gmm(py::module_& m) {
             KSE_CHECK(a.ndim() == 2 && a.shape(1) == 2,
                       "x: must have shape (2,) or (N, 2), got " << shape_str(a));
             check_finite(a, "x");
-            const auto xm = as_matrix(a, a.shape(0), 2);
+            const auto xm = rows_view(a, a.shape(0), 2);
             Eigen::VectorXd out;
             {
               py::gil_scoped_release release;
@@ -315,7 +222,7 @@ void bind_gmm(py::module_& m) {
               s = g.sample(n, seed);
             }
             const RowMatrixXd r = s;
-            return to_numpy(r, {static_cast<py::ssize_t>(n), 2});
+            return reshaped(r, {static_cast<py::ssize_t>(n), 2});
           },
           py::arg("n"), py::arg("seed") = 0, "n samples (n, 2), reproducible for a given seed.")
       .def("condense", &Gmm2::condense,
@@ -343,7 +250,7 @@ void bind_gmm(py::module_& m) {
   m.def("normal_quantile", &normal_quantile, py::arg("p"),
         "Standard normal quantile Phi^-1(p) (like scipy.special.ndtri), 0 < p < 1.");
   m.def(
-      "inertial_from_car", [](double h) { return mat2_numpy(inertial_from_car(h)); },
+      "inertial_from_car", [](double h) { return to_numpy(inertial_from_car(h)); },
       py::arg("heading"), "M(theta) = [[sin, cos], [-cos, sin]]: p_inertial = M p_car.");
   m.def(
       "probability_level",
@@ -442,7 +349,7 @@ void bind_gmm(py::module_& m) {
         Eigen::VectorXd out;
         {
           py::gil_scoped_release release;
-          out = tail_threshold_batch(as_matrix(wa, n, k), as_matrix(ma, n, k), as_matrix(sa, n, k),
+          out = tail_threshold_batch(rows_view(wa, n, k), rows_view(ma, n, k), rows_view(sa, n, k),
                                      tail);
         }
         return to_numpy(out);
@@ -459,7 +366,7 @@ void bind_gmm(py::module_& m) {
         Eigen::VectorXd out;
         {
           py::gil_scoped_release release;
-          out = probability_level_batch(as_matrix(p, n, 4 * k), as_matrix(e, n, 2));
+          out = probability_level_batch(rows_view(p, n, 4 * k), rows_view(e, n, 2));
         }
         return to_numpy(out);
       },
@@ -474,7 +381,7 @@ void bind_gmm(py::module_& m) {
         Eigen::VectorXd out;
         {
           py::gil_scoped_release release;
-          out = hpd_level_batch(as_matrix(p, n, 4 * k), as_matrix(e, n, 2));
+          out = hpd_level_batch(rows_view(p, n, 4 * k), rows_view(e, n, 2));
         }
         return to_numpy(out);
       },
@@ -488,9 +395,9 @@ void bind_gmm(py::module_& m) {
         RowMatrixXd out;
         {
           py::gil_scoped_release release;
-          out = condense_batch(as_matrix(p, n, 4 * k));
+          out = condense_batch(rows_view(p, n, 4 * k));
         }
-        return to_numpy(out, {static_cast<py::ssize_t>(n), 2, 2});
+        return reshaped(out, {static_cast<py::ssize_t>(n), 2, 2});
       },
       py::arg("params"), "Condensed covariances (eq. 9) of KSE-Net params (N, K, 4) -> (N, 2, 2).");
   m.def(
@@ -502,7 +409,7 @@ void bind_gmm(py::module_& m) {
         Eigen::VectorXd out;
         {
           py::gil_scoped_release release;
-          out = mahalanobis2_batch(as_matrix(p, n, 4 * k), as_matrix(e, n, 2));
+          out = mahalanobis2_batch(rows_view(p, n, 4 * k), rows_view(e, n, 2));
         }
         return to_numpy(out);
       },
@@ -517,7 +424,7 @@ void bind_gmm(py::module_& m) {
         Eigen::VectorXd out;
         {
           py::gil_scoped_release release;
-          out = log_pdf_batch(as_matrix(p, n, 4 * k), as_matrix(xa, n, 2));
+          out = log_pdf_batch(rows_view(p, n, 4 * k), rows_view(xa, n, 2));
         }
         return to_numpy(out);
       },
@@ -530,9 +437,9 @@ void bind_gmm(py::module_& m) {
         RowMatrixXd out;
         {
           py::gil_scoped_release release;
-          out = covs_from_params_batch(as_matrix(p, n, 4 * k));
+          out = covs_from_params_batch(rows_view(p, n, 4 * k));
         }
-        return to_numpy(out, {static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k), 2, 2});
+        return reshaped(out, {static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k), 2, 2});
       },
       py::arg("params"), "R_k of eq. (4) for params (N, K, 4) -> (N, K, 2, 2).");
   m.def(
@@ -542,8 +449,10 @@ void bind_gmm(py::module_& m) {
         if (c.ndim() == 3 && c.shape(2) == 4) {  // KSE-Net params (N, K, 4)
           Eigen::Index n, k;
           const Array p = params_array(c, &n, &k);
-          const RowMatrixXd cv = covs_from_params_batch(as_matrix(p, n, 4 * k));
-          c = to_numpy(cv, {static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k), 2, 2});
+          const RowMatrixXd cv = covs_from_params_batch(rows_view(p, n, 4 * k));
+          c = as_array(
+              reshaped(cv, {static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k), 2, 2}),
+              "covs");
         }
         KSE_CHECK(c.ndim() >= 3 && c.ndim() <= 4 && c.shape(c.ndim() - 1) == 2 &&
                       c.shape(c.ndim() - 2) == 2,
@@ -558,10 +467,10 @@ void bind_gmm(py::module_& m) {
         RowMatrixXd out;
         {
           py::gil_scoped_release release;
-          out = car_to_inertial_batch(as_matrix(c, n * k, 4), hv);
+          out = car_to_inertial_batch(rows_view(c, n * k, 4), hv);
         }
         std::vector<py::ssize_t> shape(c.shape(), c.shape() + c.ndim());
-        return to_numpy(out, shape);
+        return reshaped(out, shape);
       },
       py::arg("covs"), py::arg("headings"),
       "Inertial covariances M(theta_i) C M(theta_i)^T for covs (N, 2, 2) or (N, K, 2, 2), or for "

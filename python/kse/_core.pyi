@@ -140,7 +140,45 @@ def car_to_inertial_batch(covs: _ArrayLike, headings: _ArrayLike) -> _F64: ...
 
 # --- end gmm ---
 
-# --- filter (cpp/bindings/filter.cc) ---
+# --- names (cpp/bindings/names.cc) ---
+# Members are named by the canonical names (kse/names.h); str(member) is the name, a member
+# compares equal to its name, and every argument of these types also takes the name.
+
+from typing import Any as _names_Any  # noqa: E402
+
+class _NamedEnum:
+    __members__: _names_Any
+    def __init__(self, name: str | int) -> None: ...
+    @property
+    def name(self) -> str: ...
+    @property
+    def value(self) -> int: ...
+    def __int__(self) -> int: ...
+    def __index__(self) -> int: ...
+    def __eq__(self, other: object) -> bool: ...
+    def __ne__(self, other: object) -> bool: ...
+    def __hash__(self) -> int: ...
+
+class FilterKind(_NamedEnum):
+    spf: FilterKind
+    gsf: FilterKind
+
+class GatingMode(_NamedEnum):
+    none: GatingMode
+    chi2: GatingMode
+    gm: GatingMode
+    mixture_chi2: GatingMode
+
+class MergeCriterion(_NamedEnum):
+    runnalls: MergeCriterion
+    salmond: MergeCriterion
+
+# --- end names ---
+
+# --- ctrv, sr_ukf, gsf, track (cpp/bindings/{ctrv,sr_ukf,gsf,track}.cc) ---
+
+from collections.abc import Mapping as _filter_Mapping  # noqa: E402
+from typing import Any as _filter_Any  # noqa: E402
 
 import numpy as _filter_np  # noqa: E402
 import numpy.typing as _filter_npt  # noqa: E402
@@ -161,6 +199,7 @@ class CtrvNoise:
     def __init__(
         self, *, sigma_accel: float = 2.0, sigma_yaw_accel: float = 0.2, yaw_rate_tau: float = ...
     ) -> None: ...
+    def to_dict(self) -> dict[str, _filter_Any]: ...
 
 def ctrv_process_noise(heading: float, dt: float, noise: CtrvNoise) -> _FilterF64: ...
 
@@ -169,14 +208,7 @@ class SigmaPointParams:
     beta: float
     kappa: float
     def __init__(self, *, alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0) -> None: ...
-
-class GsfOptions:
-    max_components: int
-    prune_weight: float
-    merge: str
-    def __init__(
-        self, *, max_components: int = 6, prune_weight: float = 1e-5, merge: str = "runnalls"
-    ) -> None: ...
+    def to_dict(self) -> dict[str, _filter_Any]: ...
 
 class FilterCounters:
     @property
@@ -196,6 +228,12 @@ class UpdateInfo:
     @property
     def log_likelihood(self) -> float: ...
 
+class MeasurementPrediction:
+    @property
+    def mean(self) -> _FilterF64: ...
+    @property
+    def cov(self) -> _FilterF64: ...
+
 class SquareRootUkf:
     def __init__(
         self,
@@ -206,6 +244,9 @@ class SquareRootUkf:
     def predict(self, dt: float, noise: CtrvNoise) -> None: ...
     def predict_linear(self, F: _FilterArrayLike, sqrt_q: _FilterArrayLike) -> None: ...
     def update(self, z: _FilterArrayLike, R: _FilterArrayLike) -> UpdateInfo: ...
+    def innovation(self, z: _FilterArrayLike, R: _FilterArrayLike) -> UpdateInfo: ...
+    def predict_measurement(self) -> MeasurementPrediction: ...
+    def canonicalize_speed(self, force: bool = False) -> bool: ...
     @property
     def state(self) -> _FilterF64: ...
     @property
@@ -213,15 +254,66 @@ class SquareRootUkf:
     @property
     def factor(self) -> _FilterF64: ...
     @property
+    def params(self) -> SigmaPointParams: ...
+    @property
     def counters(self) -> FilterCounters: ...
 
+class GsfOptions:
+    max_components: int
+    prune_weight: float
+    @property
+    def merge(self) -> MergeCriterion: ...
+    @merge.setter
+    def merge(self, value: MergeCriterion | str) -> None: ...
+    def __init__(
+        self,
+        *,
+        max_components: int = 6,
+        prune_weight: float = 1e-5,
+        merge: MergeCriterion | str = "runnalls",
+    ) -> None: ...
+    def to_dict(self) -> dict[str, _filter_Any]: ...
+
+class GsfComponent:
+    @property
+    def weight(self) -> float: ...
+    @property
+    def filter(self) -> SquareRootUkf: ...
+
+class GaussianSumFilter:
+    def __init__(
+        self,
+        state: _FilterArrayLike,
+        cov: _FilterArrayLike,
+        params: SigmaPointParams = ...,
+        options: GsfOptions = ...,
+    ) -> None: ...
+    def predict(self, dt: float, noise: CtrvNoise) -> None: ...
+    def update(self, z: _FilterArrayLike, noise: Gmm2) -> float: ...
+    def predicted_measurement(self) -> Gmm2: ...
+    def position_mixture(self) -> Gmm2: ...
+    def position_condensed(self) -> Gaussian2: ...
+    def canonicalize_speed(self) -> bool: ...
+    def moments(self) -> tuple[_FilterF64, _FilterF64]: ...
+    @property
+    def mean(self) -> _FilterF64: ...
+    @property
+    def cov(self) -> _FilterF64: ...
+    @property
+    def components(self) -> list[GsfComponent]: ...
+    def restore_components(self, bank: list[GsfComponent]) -> None: ...
+    @property
+    def size(self) -> int: ...
+    def __len__(self) -> int: ...
+    @property
+    def counters(self) -> FilterCounters: ...
+    @property
+    def merges(self) -> int: ...
+    @property
+    def prunes(self) -> int: ...
+
 class TrackConfig:
-    filter: str
-    gating: str
     reject_level: float
-    process_noise: CtrvNoise
-    sigma_points: SigmaPointParams
-    gsf: GsfOptions
     init_sigma_position: float
     init_sigma_heading: float
     init_sigma_speed: float
@@ -236,27 +328,51 @@ class TrackConfig:
     error_max_sigma: float
     lost_rejections: int
     max_speed: float
+    @property
+    def filter(self) -> FilterKind: ...
+    @filter.setter
+    def filter(self, value: FilterKind | str) -> None: ...
+    @property
+    def gating(self) -> GatingMode: ...
+    @gating.setter
+    def gating(self, value: GatingMode | str) -> None: ...
+    @property
+    def process_noise(self) -> CtrvNoise: ...
+    @process_noise.setter
+    def process_noise(self, value: CtrvNoise | _filter_Mapping[str, _filter_Any]) -> None: ...
+    @property
+    def sigma_points(self) -> SigmaPointParams: ...
+    @sigma_points.setter
+    def sigma_points(
+        self, value: SigmaPointParams | _filter_Mapping[str, _filter_Any]
+    ) -> None: ...
+    @property
+    def gsf(self) -> GsfOptions: ...
+    @gsf.setter
+    def gsf(self, value: GsfOptions | _filter_Mapping[str, _filter_Any]) -> None: ...
+    @property
+    def initial_state(self) -> _FilterF64 | None: ...
+    @initial_state.setter
+    def initial_state(self, value: _FilterArrayLike | None) -> None: ...
+    @property
+    def initial_cov(self) -> _FilterF64 | None: ...
+    @initial_cov.setter
+    def initial_cov(self, value: _FilterArrayLike | None) -> None: ...
     def __init__(
         self,
         *,
-        filter: str = "spf",
-        gating: str = "none",
+        filter: FilterKind | str = "spf",
+        gating: GatingMode | str = "none",
         reject_level: float = 0.0,
-        sigma_accel: float = 2.0,
-        sigma_yaw_accel: float = 0.2,
-        alpha: float = 0.5,
-        beta: float = 2.0,
-        kappa: float = 0.0,
-        max_components: int = 6,
-        prune_weight: float = 1e-5,
-        merge: str = "runnalls",
+        process_noise: CtrvNoise | _filter_Mapping[str, _filter_Any] = ...,
+        sigma_points: SigmaPointParams | _filter_Mapping[str, _filter_Any] = ...,
+        gsf: GsfOptions | _filter_Mapping[str, _filter_Any] = ...,
         initial_state: _FilterArrayLike | None = None,
         initial_cov: _FilterArrayLike | None = None,
         init_sigma_position: float = 10.0,
         init_sigma_heading: float = 0.5,
         init_sigma_speed: float = 2.0,
         init_sigma_yaw_rate: float = 0.1,
-        yaw_rate_tau: float = ...,
         init_baseline: float = 5.0,
         init_window: float = 10.0,
         max_predict_dt: float = 0.2,
@@ -268,6 +384,10 @@ class TrackConfig:
         lost_rejections: int = 10,
         max_speed: float = 60.0,
     ) -> None: ...
+    def with_overrides(
+        self, overrides: _filter_Mapping[str, _filter_Any], *, prefix: str = "track"
+    ) -> TrackConfig: ...
+    def to_dict(self) -> dict[str, _filter_Any]: ...
 
 class TrackResult:
     @property
@@ -331,7 +451,7 @@ def run_track(
     ground_truth: _FilterArrayLike | None = None,
 ) -> TrackResult: ...
 
-# --- end filter ---
+# --- end ctrv, sr_ukf, gsf, track ---
 
 # --- dkpm (cpp/bindings/dkpm.cc) ---
 

@@ -1,0 +1,263 @@
+// SPDX-License-Identifier: Apache-2.0
+// Bindings of the whole-traversal runner (kse/filter.h; kse/track.h after the header split):
+// TrackConfig (nested like the C++ struct, repr = its constructor call, with_overrides for
+// nested override dicts), TrackResult and run_track (GIL released).
+#include <optional>
+#include <string>
+#include <vector>
+
+#include "common.h"
+#include "fields.h"
+#include "kse/filter.h"
+
+namespace kse::py {
+namespace {
+
+using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
+using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
+
+// "[1.0, 2.0]" / "[[1.0, 0.0], [0.0, 1.0]]": an eval-able literal of a vector or matrix.
+template <class M>
+std::string matrix_literal(const M& m) {
+  const auto seq = [](Eigen::Index n, const auto& item) {
+    std::string s = "[";
+    for (Eigen::Index i = 0; i < n; ++i) s += (i ? ", " : "") + item(i);
+    return s + "]";
+  };
+  if constexpr (M::ColsAtCompileTime == 1) {
+    return seq(m.rows(), [&m](Eigen::Index i) { return float_literal(m(i)); });
+  } else {
+    return seq(m.rows(), [&](Eigen::Index i) {
+      return seq(m.cols(), [&m, i](Eigen::Index j) { return float_literal(m(i, j)); });
+    });
+  }
+}
+
+// initial_state (5,) / initial_cov (5, 5): None or a finite array of that shape.
+template <int R, int C, class T>
+Field<TrackConfig> optional_matrix_field(const char* name, std::optional<T> TrackConfig::*member) {
+  Field<TrackConfig> f;
+  f.name = name;
+  f.literal = [member](const TrackConfig& c) {
+    return (c.*member) ? matrix_literal(*(c.*member)) : std::string("None");
+  };
+  f.plain = [member](const TrackConfig& c) -> py::object {
+    if (!(c.*member)) return py::none();
+    return to_numpy(*(c.*member)).attr("tolist")();
+  };
+  f.attr = [member](const py::object& self) -> py::object {
+    const TrackConfig& c = self.cast<const TrackConfig&>();
+    return (c.*member) ? to_numpy(*(c.*member)) : py::none();
+  };
+  f.assign = [member](TrackConfig& c, const py::handle& h, const std::string& path) {
+    if (h.is_none()) {
+      c.*member = std::nullopt;
+    } else {
+      c.*member = fixed_arg<R, C>(h, path.c_str());
+    }
+  };
+  return f;
+}
+
+const Fields<TrackConfig>& track_config_fields() {
+  using C = TrackConfig;
+  static const Fields<C> f = {
+      scalar_field("filter", &C::filter),
+      scalar_field("gating", &C::gating),
+      scalar_field("reject_level", &C::reject_level),
+      nested_field("process_noise", &C::process_noise, "CtrvNoise", &ctrv_noise_fields,
+                   &check_ctrv_noise),
+      nested_field("sigma_points", &C::sigma_points, "SigmaPointParams", &sigma_point_fields,
+                   &check_sigma_points),
+      nested_field("gsf", &C::gsf, "GsfOptions", &gsf_options_fields, &check_gsf_options),
+      optional_matrix_field<5, 1>("initial_state", &C::initial_state),
+      optional_matrix_field<5, 5>("initial_cov", &C::initial_cov),
+      scalar_field("init_sigma_position", &C::init_sigma_position),
+      scalar_field("init_sigma_heading", &C::init_sigma_heading),
+      scalar_field("init_sigma_speed", &C::init_sigma_speed),
+      scalar_field("init_sigma_yaw_rate", &C::init_sigma_yaw_rate),
+      scalar_field("init_baseline", &C::init_baseline),
+      scalar_field("init_window", &C::init_window),
+      scalar_field("max_predict_dt", &C::max_predict_dt),
+      scalar_field("reinit_gap", &C::reinit_gap),
+      scalar_field("canonical_speed", &C::canonical_speed),
+      scalar_field("error_share", &C::error_share),
+      scalar_field("error_tau", &C::error_tau),
+      scalar_field("error_max_sigma", &C::error_max_sigma),
+      scalar_field("lost_rejections", &C::lost_rejections),
+      scalar_field("max_speed", &C::max_speed),
+  };
+  return f;
+}
+
+void bind_track_config(py::module_& m) {
+  py::class_<TrackConfig> cls(
+      m, "TrackConfig",
+      "Configuration of run_track, nested like the C++ struct: TrackConfig(filter='gsf', "
+      "process_noise=CtrvNoise(...) or a dict, sigma_points=..., gsf=..., ...). All keyword "
+      "arguments; an unknown key or a bad value is a ValueError naming it.");
+  cls.def(py::init([](const py::kwargs& kw) {
+    TrackConfig c;
+    apply_fields(c, kw, track_config_fields(), "");
+    return c;
+  }));
+  bind_fields(cls, "TrackConfig", &track_config_fields);
+  cls.def(
+      "with_overrides",
+      [](const TrackConfig& self, const py::object& overrides, const std::string& prefix) {
+        TrackConfig c = self;
+        apply_fields(c, overrides, track_config_fields(), prefix);
+        return c;
+      },
+      py::arg("overrides"), py::kw_only(), py::arg("prefix") = "track",
+      "A copy with nested overrides applied ({'sigma_points': {'alpha': 0.3}}); an unknown key "
+      "or a bad value is a ValueError naming the key path, prefix.key.subkey.");
+}
+
+/// The Python view of a TrackResult: numpy arrays built once.
+struct PyTrackResult {
+  py::object states, covs, has_fix, rejected, initialized, reinit, restarted, coasted, nis, error,
+      level, inside, level_exact, nees;
+  py::object d_err, credibility, credibility_exact, anees;
+  std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0, n_restarts = 0;
+  double n_r = 0.0;
+  FilterCounters counters;
+};
+
+void ground_truth_fields(const TrackResult& r, PyTrackResult& p) {
+  if (!r.has_ground_truth) {
+    p.error = p.level = p.inside = p.d_err = p.credibility = py::none();
+    p.level_exact = p.nees = p.credibility_exact = p.anees = py::none();
+    return;
+  }
+  p.error = to_numpy(r.error);
+  p.level = to_numpy(r.level);
+  p.inside = to_numpy(r.inside);
+  p.d_err = py::float_(r.d_err);
+  p.credibility = to_numpy(r.credibility);
+  p.level_exact = to_numpy(r.level_exact);
+  p.nees = to_numpy(r.nees);
+  p.credibility_exact = to_numpy(r.credibility_exact);
+  p.anees = py::float_(r.anees);
+}
+
+PyTrackResult to_python(const TrackResult& r) {
+  PyTrackResult p;
+  p.states = to_numpy(r.states);
+  p.covs = stack_numpy(r.covs);
+  p.has_fix = flags_to_numpy(r.has_fix);
+  p.rejected = flags_to_numpy(r.rejected);
+  p.initialized = flags_to_numpy(r.initialized);
+  p.reinit = flags_to_numpy(r.reinit);
+  p.coasted = flags_to_numpy(r.coasted);
+  p.restarted = flags_to_numpy(r.restarted);
+  p.n_restarts = r.n_restarts;
+  p.n_reinit = r.n_reinit;
+  p.n_flips = r.n_flips;
+  p.nis = to_numpy(r.nis);
+  p.n_fixes = r.n_fixes;
+  p.n_rejected = r.n_rejected;
+  p.n_r = r.n_r;
+  p.merges = r.merges;
+  p.counters = r.counters;
+  ground_truth_fields(r, p);
+  return p;
+}
+
+// mixtures (N, K, 4) or (N, 4): K.
+py::ssize_t mixture_components(const Array& mix, py::ssize_t n) {
+  if (mix.ndim() == 3) {
+    KSE_CHECK(mix.shape(0) == n && mix.shape(1) >= 1 && mix.shape(2) == 4,
+              "mixtures: must have shape (N, K, 4) with N = " << n << ", got " << shape_str(mix));
+    return mix.shape(1);
+  }
+  KSE_CHECK(
+      mix.ndim() == 2 && mix.shape(0) == n && mix.shape(1) == 4,
+      "mixtures: must have shape (N, K, 4) or (N, 4) with N = " << n << ", got " << shape_str(mix));
+  return 1;
+}
+
+PyTrackResult run_track_py(const py::object& t_obj, const py::object& fixes_obj,
+                           const py::object& mix_obj, const TrackConfig& config,
+                           const py::object& gt_obj) {
+  const Array t = as_array(t_obj, "t");
+  KSE_CHECK(t.ndim() == 1, "t: must have shape (N,), got " << shape_str(t));
+  const py::ssize_t n = t.shape(0);
+  KSE_CHECK(n >= 1, "t: must have at least one time stamp");
+  const Array fixes = as_array(fixes_obj, "fixes");
+  KSE_CHECK(fixes.ndim() == 2 && fixes.shape(0) == n && fixes.shape(1) == 2,
+            "fixes: must have shape (N, 2) = (" << n << ", 2), got " << shape_str(fixes));
+  const Array mix = as_array(mix_obj, "mixtures");
+  const py::ssize_t k = mixture_components(mix, n);
+  Array gt;
+  py::ssize_t gt_rows = 0;
+  if (!gt_obj.is_none()) {
+    gt = as_array(gt_obj, "ground_truth");
+    KSE_CHECK(gt.ndim() == 2 && gt.shape(0) == n && gt.shape(1) == 2,
+              "ground_truth: must have shape (N, 2) = (" << n << ", 2), got " << shape_str(gt));
+    gt_rows = n;
+  }
+  const Eigen::Map<const Eigen::VectorXd> tm(t.data(), n);
+  const Eigen::Map<const RowsX2> fm(fixes.data(), n, 2);
+  const Eigen::Map<const RowsX4> mm(mix.data(), n * k, 4);
+  const Eigen::Map<const RowsX2> gm(gt_rows ? gt.data() : nullptr, gt_rows, 2);
+  TrackResult r;
+  {
+    py::gil_scoped_release release;
+    r = run_track(tm, fm, mm, config, gm);
+  }
+  return to_python(r);
+}
+
+void bind_track_result(py::module_& m) {
+  py::class_<PyTrackResult> cls(m, "TrackResult", "Output of run_track, one row per time stamp.");
+  const std::pair<const char*, py::object PyTrackResult::*> arrays[] = {
+      {"states", &PyTrackResult::states},
+      {"covs", &PyTrackResult::covs},
+      {"has_fix", &PyTrackResult::has_fix},
+      {"rejected", &PyTrackResult::rejected},
+      {"initialized", &PyTrackResult::initialized},
+      {"reinit", &PyTrackResult::reinit},
+      {"coasted", &PyTrackResult::coasted},
+      {"restarted", &PyTrackResult::restarted},
+      {"level_exact", &PyTrackResult::level_exact},
+      {"credibility_exact", &PyTrackResult::credibility_exact},
+      {"nees", &PyTrackResult::nees},
+      {"anees", &PyTrackResult::anees},
+      {"nis", &PyTrackResult::nis},
+      {"error", &PyTrackResult::error},
+      {"level", &PyTrackResult::level},
+      {"inside", &PyTrackResult::inside},
+      {"d_err", &PyTrackResult::d_err},
+      {"credibility", &PyTrackResult::credibility},
+  };
+  for (const auto& [name, member] : arrays) cls.def_readonly(name, member);
+  const std::pair<const char*, std::int64_t PyTrackResult::*> counts[] = {
+      {"n_restarts", &PyTrackResult::n_restarts}, {"n_reinit", &PyTrackResult::n_reinit},
+      {"n_flips", &PyTrackResult::n_flips},       {"n_fixes", &PyTrackResult::n_fixes},
+      {"n_rejected", &PyTrackResult::n_rejected}, {"merges", &PyTrackResult::merges},
+  };
+  for (const auto& [name, member] : counts) cls.def_readonly(name, member);
+  cls.def_readonly("n_r", &PyTrackResult::n_r);
+  cls.def_readonly("counters", &PyTrackResult::counters);
+  cls.def("__repr__", [](const PyTrackResult& r) {
+    std::ostringstream os;
+    os << "TrackResult(N=" << py::len(r.states) << ", n_fixes=" << r.n_fixes << ", n_r=" << r.n_r
+       << ", n_reinit=" << r.n_reinit << ", n_restarts=" << r.n_restarts;
+    if (!r.d_err.is_none()) os << ", d_err=" << r.d_err.cast<double>();
+    os << ")";
+    return os.str();
+  });
+}
+
+}  // namespace
+
+void bind_track(py::module_& m) {
+  bind_track_config(m);
+  bind_track_result(m);
+  m.def("run_track", &run_track_py, py::arg("t"), py::arg("fixes"), py::arg("mixtures"),
+        py::arg("config") = TrackConfig{}, py::arg("ground_truth") = py::none(),
+        "Filter a traversal: t (N), fixes (N, 2) NaN = no fix, mixtures (N, K, 4) car frame.");
+}
+
+}  // namespace kse::py
