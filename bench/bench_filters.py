@@ -74,16 +74,20 @@ def run(quick: bool) -> str:
     t, fixes, mix1, gt = _problem(n, 1)
     _, _, mix3, _ = _problem(n, 3)
     spf_cfg = kse.TrackConfig(filter="spf")
-    gsf_cfg = kse.TrackConfig(filter="gsf", max_components=3)
+    gsf_cfg = kse.TrackConfig(filter="gsf", gsf={"max_components": 3})
     spf_s = _best(lambda: kse.run_track(t, fixes, mix1, spf_cfg), reps)
     gsf_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_cfg), max(3, reps // 3))
-    gsf_sal = kse.TrackConfig(filter="gsf", max_components=3, merge="salmond")
+    gsf_sal = kse.TrackConfig(filter="gsf", gsf={"max_components": 3, "merge": "salmond"})
     gsf_sal_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_sal), max(3, reps // 3))
-    gsf_gm = kse.TrackConfig(filter="gsf", max_components=3, gating="gm", reject_level=0.01)
+    gsf_gm = kse.TrackConfig(
+        filter="gsf", gsf={"max_components": 3}, gating="gm", reject_level=0.01
+    )
     gsf_gm_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_gm, gt), max(3, reps // 3))
     spf_c = kse.TrackConfig(filter="spf", error_share=0.5, error_tau=5.0)
     spf_c_s = _best(lambda: kse.run_track(t, fixes, mix1, spf_c), reps)
-    gsf_c = kse.TrackConfig(filter="gsf", max_components=3, error_share=0.5, error_tau=5.0)
+    gsf_c = kse.TrackConfig(
+        filter="gsf", gsf={"max_components": 3}, error_share=0.5, error_tau=5.0
+    )
     gsf_c_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c), max(3, reps // 3))
     gsf_c_gt = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c, gt), max(3, reps // 3))
     fp_steps = 300 if quick else 2000
@@ -195,8 +199,7 @@ def _stop_and_go(runs: int) -> list[str]:
         reinit_gap=np.inf,
         init_window=1e-9,
         canonical_speed=False,
-        sigma_accel=1.0,
-        sigma_yaw_accel=0.5,
+        process_noise=kse.CtrvNoise(sigma_accel=1.0, sigma_yaw_accel=0.5),
     )
     lines = [
         f"Stop-and-go car drive (SPF, {runs} runs, fixed seeds): d_err against the fixes' mean "

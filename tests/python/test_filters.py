@@ -107,11 +107,8 @@ def test_spf_matches_filterpy_ukf(rng: np.random.Generator, alpha: float) -> Non
     p0 = np.diag([4.0, 4.0, 0.1, 1.0, 0.01])
     beta, kappa = 2.0, 0.0
     cfg = kse.TrackConfig(
-        sigma_accel=sa,
-        sigma_yaw_accel=sw,
-        alpha=alpha,
-        beta=beta,
-        kappa=kappa,
+        process_noise=kse.CtrvNoise(sigma_accel=sa, sigma_yaw_accel=sw),
+        sigma_points=kse.SigmaPointParams(alpha=alpha, beta=beta, kappa=kappa),
         initial_state=s0,
         initial_cov=p0,
     )
@@ -206,9 +203,11 @@ def traversal(
 def test_gsf_with_one_component_equals_spf(rng: np.random.Generator) -> None:
     t, truth, fixes, mix = traversal(rng, 800, 1)
     fixes[::7] = np.nan
-    base = dict(sigma_accel=0.5, sigma_yaw_accel=0.1, alpha=0.2)
+    base = dict(
+        process_noise={"sigma_accel": 0.5, "sigma_yaw_accel": 0.1}, sigma_points={"alpha": 0.2}
+    )
     spf = kse.run_track(t, fixes, mix, kse.TrackConfig(filter="spf", **base))
-    gsf = kse.run_track(t, fixes, mix, kse.TrackConfig(filter="gsf", max_components=1, **base))
+    gsf = kse.run_track(t, fixes, mix, kse.TrackConfig(filter="gsf", gsf={"max_components": 1}, **base))
     np.testing.assert_allclose(gsf.states, spf.states, rtol=0, atol=1e-12)
     np.testing.assert_allclose(gsf.covs, spf.covs, rtol=0, atol=1e-12)
 
@@ -223,7 +222,10 @@ def test_gsf_update_is_the_exact_mixture_posterior(rng: np.random.Generator) -> 
     mix = np.array([[[0.5, 0.8, 1.2, 0.3], [0.3, 2.0, 3.0, -0.4], [0.2, 6.0, 5.0, 0.1]]])
     z = np.array([[5.0, 1.0]])
     cfg = kse.TrackConfig(
-        filter="gsf", max_components=10, prune_weight=0.0, initial_state=x0, initial_cov=p0
+        filter="gsf",
+        gsf={"max_components": 10, "prune_weight": 0.0},
+        initial_state=x0,
+        initial_cov=p0,
     )
     res = kse.run_track([0.0], z, mix, cfg)
     ws, ms, ps = [], [], []
@@ -248,7 +250,7 @@ def test_gsf_reduction_stays_finite_spd_and_accurate(rng: np.random.Generator) -
             t,
             fixes,
             mix,
-            kse.TrackConfig(filter="gsf", max_components=cap, merge=merge),
+            kse.TrackConfig(filter="gsf", gsf={"max_components": cap, "merge": merge}),
             truth[:, :2],
         )
         assert np.all(np.isfinite(res.states)) and np.all(np.isfinite(res.covs))
@@ -268,7 +270,11 @@ def test_monte_carlo_anees_anis_in_band(rng: np.random.Generator) -> None:
     for r in range(runs):
         t, truth, fixes, mix = traversal(rng, n, 1, dt, sa, sw)
         s0 = truth[0] + rng.multivariate_normal(np.zeros(5), p0)
-        cfg = kse.TrackConfig(sigma_accel=sa, sigma_yaw_accel=sw, initial_state=s0, initial_cov=p0)
+        cfg = kse.TrackConfig(
+            process_noise={"sigma_accel": sa, "sigma_yaw_accel": sw},
+            initial_state=s0,
+            initial_cov=p0,
+        )
         res = kse.run_track(t, fixes, mix, cfg)
         nees_all[r] = kse.nees(res.states, res.covs, truth)
         nis_all[r] = res.nis
@@ -293,9 +299,8 @@ def model_config(filt: str, gating: str, level: float, start: np.ndarray) -> kse
         filter=filt,
         gating=gating,
         reject_level=level,
-        sigma_accel=0.5,
-        sigma_yaw_accel=0.1,
-        max_components=3,
+        process_noise=kse.CtrvNoise(sigma_accel=0.5, sigma_yaw_accel=0.1),
+        gsf=kse.GsfOptions(max_components=3),
         initial_state=start,
         initial_cov=np.diag([1.0, 1.0, 0.01, 0.25, 0.0025]),
     )
@@ -381,7 +386,7 @@ def test_gating_rejects_gross_outliers(rng: np.random.Generator, filt: str, gati
         t,
         fixes,
         mix,
-        kse.TrackConfig(filter=filt, max_components=3, initial_state=truth[0]),
+        kse.TrackConfig(filter=filt, gsf={"max_components": 3}, initial_state=truth[0]),
         truth[:, :2],
     )
     assert res.d_err < ungated.d_err
@@ -480,11 +485,11 @@ def test_bad_input_names_the_argument(mutate, name: str) -> None:  # type: ignor
         ({"gating": "maybe"}, "gating"),
         ({"reject_level": 1.0}, "reject_level"),
         ({"reject_level": -0.1}, "reject_level"),
-        ({"sigma_accel": -1.0}, "sigma_accel"),
-        ({"alpha": 0.0}, "alpha"),
-        ({"kappa": -6.0}, "kappa"),
-        ({"max_components": 0}, "max_components"),
-        ({"merge": "nearest"}, "merge"),
+        ({"process_noise": {"sigma_accel": -1.0}}, "process_noise.sigma_accel"),
+        ({"sigma_points": {"alpha": 0.0}}, "alpha"),
+        ({"sigma_points": {"kappa": -6.0}}, "kappa"),
+        ({"gsf": {"max_components": 0}}, "gsf.max_components"),
+        ({"gsf": {"merge": "nearest"}}, "gsf.merge"),
         ({"initial_state": np.zeros(4)}, "initial_state"),
         ({"initial_state": np.zeros(5), "initial_cov": -np.eye(5)}, "initial_cov"),
         ({"initial_state": np.full(5, np.inf)}, "initial_state"),
@@ -561,8 +566,7 @@ NOT_ROBUST = dict(
     reinit_gap=np.inf,
     init_window=1e-9,
     canonical_speed=False,
-    sigma_accel=1.0,
-    sigma_yaw_accel=0.5,
+    process_noise={"sigma_accel": 1.0, "sigma_yaw_accel": 0.5},
 )
 
 
@@ -645,7 +649,11 @@ def test_long_predictions_are_substeps_and_stay_consistent(rng: np.random.Genera
         mix = np.c_[np.ones(n), sig, sig, np.zeros(n)]
         fixes = truth[:, :2] + rng.normal(size=(n, 2)) * sig[:, None]
         s0 = truth[0] + rng.multivariate_normal(np.zeros(5), p0)
-        cfg = kse.TrackConfig(sigma_accel=sa, sigma_yaw_accel=sw, initial_state=s0, initial_cov=p0)
+        cfg = kse.TrackConfig(
+            process_noise={"sigma_accel": sa, "sigma_yaw_accel": sw},
+            initial_state=s0,
+            initial_cov=p0,
+        )
         res = kse.run_track(t, fixes, mix, cfg)
         assert res.n_reinit == 0
         nees_all[r] = kse.nees(res.states, res.covs, truth)
@@ -736,7 +744,7 @@ def test_canonical_speed_is_an_exact_reparametrisation(rng: np.random.Generator)
     s0[3] = -s0[3]
     p0 = np.diag([1.0, 1.0, 0.01, 0.25, 0.0025])
     for filt in ("spf", "gsf"):
-        cfg = dict(filter=filt, max_components=1, initial_state=s0, initial_cov=p0)
+        cfg = dict(filter=filt, gsf={"max_components": 1}, initial_state=s0, initial_cov=p0)
         flip = kse.run_track(t, fixes, mix, kse.TrackConfig(canonical_speed=True, **cfg))
         keep = kse.run_track(t, fixes, mix, kse.TrackConfig(canonical_speed=False, **cfg))
         assert flip.n_flips >= 1 and keep.n_flips == 0
@@ -781,7 +789,7 @@ def test_ou_yaw_rate_transition_and_bounded_variance() -> None:
 @pytest.mark.parametrize(
     ("kwargs", "name"),
     [
-        ({"yaw_rate_tau": 0.0}, "yaw_rate_tau"),
+        ({"process_noise": {"yaw_rate_tau": 0.0}}, "yaw_rate_tau"),
         ({"max_predict_dt": 0.0}, "max_predict_dt"),
         ({"reinit_gap": -1.0}, "reinit_gap"),
         ({"init_window": 0.0}, "init_window"),
@@ -796,7 +804,11 @@ def test_bad_robustness_config_names_the_argument(kwargs: dict, name: str) -> No
 
 
 def test_config_repr_shows_the_robustness_options() -> None:
-    r = repr(kse.TrackConfig(reinit_gap=7.0, yaw_rate_tau=2.0, canonical_speed=False))
+    r = repr(
+        kse.TrackConfig(
+            reinit_gap=7.0, process_noise={"yaw_rate_tau": 2.0}, canonical_speed=False
+        )
+    )
     for part in (
         "reinit_gap=7",
         "yaw_rate_tau=2",

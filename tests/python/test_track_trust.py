@@ -62,7 +62,9 @@ def test_gsf_with_one_component_equals_the_spf(share: float) -> None:
             t,
             fixes,
             mix,
-            kse.TrackConfig(filter=f, max_components=1, error_share=share, error_tau=5.0),
+            kse.TrackConfig(
+                filter=f, gsf={"max_components": 1}, error_share=share, error_tau=5.0
+            ),
             ground_truth=gt,
         )
         for f in FILTERS
@@ -144,7 +146,9 @@ def test_whole_bank_flip_is_an_exact_reparametrisation() -> None:
     out = {}
     for flip in (True, False):
         cfg = kse.TrackConfig(
-            filter="gsf", max_components=81, prune_weight=0.0, canonical_speed=flip
+            filter="gsf",
+            gsf={"max_components": 81, "prune_weight": 0.0},
+            canonical_speed=flip,
         )
         out[flip] = kse.run_track(t, fixes, mix, cfg)
     a, b = out[True], out[False]
