@@ -530,16 +530,7 @@ def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None)
         tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
         if c.get("max_sigma"):
             tc.error_max_sigma = c["max_sigma"]
-    for key, value in cfg.track.items():
-        if key == "process_noise":
-            for pk, pv in value.items():
-                setattr(tc.process_noise, pk, pv)
-        elif key == "gsf":
-            for gk, gv in value.items():
-                setattr(tc.gsf, gk, gv)
-        else:
-            setattr(tc, key, value)
-    return tc
+    return tc.with_overrides(cfg.track, prefix="track")
 
 
 def _run_table(

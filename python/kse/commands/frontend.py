@@ -329,8 +329,10 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--top-n", type=int, default=10)
     p.add_argument("--ratio", type=float, default=0.8)
     p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss"])
-    p.add_argument("--filter", choices=["spf", "gsf"], default="gsf")
-    p.add_argument("--gating", choices=["none", "chi2", "gm", "mixture_chi2"], default="gm")
+    from kse import _core
+
+    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="gsf")
+    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="gm")
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
     p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
     p.add_argument("--restart", action="store_true", help="ignore partial results")

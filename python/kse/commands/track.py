@@ -86,12 +86,11 @@ def _run(args: argparse.Namespace) -> int:
         filter=args.filter,
         gating=args.gating,
         reject_level=args.level,
-        sigma_accel=args.sigma_accel,
-        sigma_yaw_accel=args.sigma_yaw_accel,
-        alpha=args.alpha,
-        beta=args.beta,
-        kappa=args.kappa,
-        max_components=args.max_components,
+        process_noise=kse.CtrvNoise(
+            sigma_accel=args.sigma_accel, sigma_yaw_accel=args.sigma_yaw_accel
+        ),
+        sigma_points=kse.SigmaPointParams(alpha=args.alpha, beta=args.beta, kappa=args.kappa),
+        gsf=kse.GsfOptions(max_components=args.max_components),
     )
     apply_error_args(cfg, args)
     res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
@@ -137,10 +136,11 @@ def register_track(subparsers: Any) -> None:
     )
     p.add_argument("input", help="CSV: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y]")
     p.add_argument("output", help="track CSV to write")
-    p.add_argument("--filter", choices=["spf", "gsf"], default="spf")
-    p.add_argument("--gating", choices=["none", "chi2", "gm", "mixture_chi2"], default="none")
-    p.add_argument("--level", type=float, default=0.0, help="rejection level 1 - alpha")
     from kse import _core
+
+    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="spf")
+    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="none")
+    p.add_argument("--level", type=float, default=0.0, help="rejection level 1 - alpha")
 
     noise = _core.CtrvNoise()  # the library's defaults, so CLI and run_track agree
     p.add_argument("--sigma-accel", type=float, default=noise.sigma_accel, help="m/s^2")
