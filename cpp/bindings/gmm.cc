@@ -117,9 +117,7 @@ std::string gmm2_repr(const Gmm2& g) {
          (zero ? std::string() : ", means=" + means + "]") + ")";
 }
 
-}  // namespace
-
-void bind_gmm(py::module_& m) {
+void bind_gaussian_and_gmm1(py::module_& m) {
   // ---- Gaussian2 --------------------------------------------------------------------------------
   py::class_<Gaussian2>(m, "Gaussian2", "One 2-D Gaussian N(mean, cov).")
       .def(py::init([](const py::object& mean, const py::object& cov) {
@@ -170,7 +168,9 @@ void bind_gmm(py::module_& m) {
       .def("mean", &Gmm1::mean)
       .def("variance", &Gmm1::variance)
       .def("__repr__", &gmm1_repr);
+}
 
+void bind_gmm2(py::module_& m) {
   // ---- Gmm2 -------------------------------------------------------------------------------------
   py::class_<Gmm2>(m, "Gmm2", "2-D Gaussian mixture sum_k w_k N(mean_k, cov_k) (eqs. 3-5).")
       .def(py::init([](const py::object& w, const py::object& c, const py::object& mu) {
@@ -242,9 +242,10 @@ void bind_gmm(py::module_& m) {
           [](const Gmm2& g, const py::object& d) { return g.marginal(to_vec2(d, "d")); },
           py::arg("d"), "1-D marginal along the unit direction d (eq. 13), centred on the mean.")
       .def("__repr__", &gmm2_repr);
+}
 
-  // ---- functions
-  // ----------------------------------------------------------------------------------
+void bind_functions(py::module_& m) {
+  // ---- functions ---------------------------------------------------------------------------
   m.def("tail_threshold", &tail_threshold, py::arg("p"), py::arg("tail"),
         "beta with integral_beta^inf p(x) dx = tail (eq. 14), 0 < tail < 0.5.");
   m.def("normal_quantile", &normal_quantile, py::arg("p"),
@@ -274,7 +275,9 @@ void bind_gmm(py::module_& m) {
   m.def("chi2_quantile", &chi2_quantile, py::arg("p"), py::arg("nu") = 2,
         "x with P(chi2_nu <= x) = p, 0 <= p < 1.");
   m.def("chi2_cdf", &chi2_cdf, py::arg("x"), py::arg("nu") = 2, "P(chi2_nu <= x).");
+}
 
+void bind_gates(py::module_& m) {
   py::class_<Chi2GateResult>(m, "Chi2GateResult", "Result of chi2 gating (eq. 12).")
       .def_readonly("d2", &Chi2GateResult::d2)
       .def_readonly("threshold", &Chi2GateResult::threshold)
@@ -328,9 +331,10 @@ void bind_gmm(py::module_& m) {
         return mixture_chi2_gate(to_vec2(nu, "innovation"), meas, pred, level);
       },
       py::arg("innovation"), py::arg("measurement"), py::arg("predicted"), py::arg("reject_level"));
+}
 
-  // ---- batched (GIL released)
-  // ---------------------------------------------------------------------
+void bind_batched_levels(py::module_& m) {
+  // ---- batched (GIL released) ----------------------------------------------------------------
   m.def(
       "tail_threshold_batch",
       [](const py::object& w, const py::object& mu, const py::object& s, double tail) {
@@ -387,6 +391,9 @@ void bind_gmm(py::module_& m) {
       },
       py::arg("params"), py::arg("errors"),
       "Exact HPD level of errors (N, 2) under KSE-Net params (N, K, 4) -> (N,).");
+}
+
+void bind_batched_covs(py::module_& m) {
   m.def(
       "condense_batch",
       [](const py::object& params) {
@@ -476,6 +483,17 @@ void bind_gmm(py::module_& m) {
       "Inertial covariances M(theta_i) C M(theta_i)^T for covs (N, 2, 2) or (N, K, 2, 2), or for "
       "KSE-Net params (N, K, 4) (-> (N, K, 2, 2)), with headings (N,). Row errors name the "
       "flattened index i * K + k.");
+}
+
+}  // namespace
+
+void bind_gmm(py::module_& m) {
+  bind_gaussian_and_gmm1(m);
+  bind_gmm2(m);
+  bind_functions(m);
+  bind_gates(m);
+  bind_batched_levels(m);
+  bind_batched_covs(m);
 }
 
 }  // namespace kse::py
