@@ -38,3 +38,16 @@ if(KSE_BUILD_PYTHON AND KSE_PYTEST)
     ENVIRONMENT "PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${CMAKE_BINARY_DIR}/python;KSE_BUILD_DIR=${CMAKE_BINARY_DIR}"
     TIMEOUT 3000)
 endif()
+
+# The hand-written stubs python/kse/_core.pyi against the build-tree extension (mypy.stubtest:
+# every stub name exists at runtime with the same kind, and every public runtime name has a stub).
+if(KSE_BUILD_PYTHON AND KSE_PYTEST)
+  add_test(NAME stubtest
+           COMMAND ${Python_EXECUTABLE} -m mypy.stubtest kse._core
+                   --mypy-config-file ${PROJECT_SOURCE_DIR}/pyproject.toml
+                   --allowlist ${CMAKE_CURRENT_SOURCE_DIR}/stubtest_allowlist.txt
+           WORKING_DIRECTORY ${PROJECT_SOURCE_DIR})
+  set_tests_properties(stubtest PROPERTIES
+    ENVIRONMENT "MYPYPATH=${PROJECT_SOURCE_DIR}/python;PYTHONPATH=${PROJECT_SOURCE_DIR}/python:${CMAKE_BINARY_DIR}/python"
+    TIMEOUT 600)
+endif()

@@ -1,9 +1,14 @@
 # SPDX-License-Identifier: Apache-2.0
-# Type stubs for the C++ extension kse._core (hand-written; checked by mypy in `make test`).
+# Type stubs for the C++ extension kse._core (hand-written; checked against the built module by
+# mypy.stubtest, the ctest entry "stubtest", and by mypy in `make lint`).
 # One section per binding file (cpp/bindings/<topic>.cc); keep each section's edits inside it.
 
 __version__: str
 
+class _Pybind11Type(type):
+    """pybind11's metaclass (pybind11_builtins.pybind11_type): every bound class has it."""
+
+class _Bound(metaclass=_Pybind11Type): ...
 class NumericalError(RuntimeError): ...
 
 # --- gmm (cpp/bindings/gmm.cc) ---
@@ -17,7 +22,7 @@ import numpy.typing as _gmm_npt  # noqa: E402
 _F64 = _gmm_npt.NDArray[_gmm_np.float64]
 _ArrayLike = _gmm_npt.ArrayLike
 
-class Gaussian2:
+class Gaussian2(_Bound):
     def __init__(
         self, *, mean: _ArrayLike | None = None, cov: _ArrayLike | None = None
     ) -> None: ...
@@ -26,7 +31,7 @@ class Gaussian2:
     @property
     def cov(self) -> _F64: ...
 
-class Gmm1:
+class Gmm1(_Bound):
     def __init__(
         self, *, weights: _ArrayLike, means: _ArrayLike | None = None, sigmas: _ArrayLike
     ) -> None: ...
@@ -54,7 +59,7 @@ class Gmm1:
     def mean(self) -> float: ...
     def variance(self) -> float: ...
 
-class Gmm2:
+class Gmm2(_Bound):
     def __init__(
         self, *, weights: _ArrayLike, covs: _ArrayLike, means: _ArrayLike | None = None
     ) -> None: ...
@@ -79,7 +84,7 @@ class Gmm2:
     def shifted(self, offset: _ArrayLike) -> Gmm2: ...
     def marginal(self, d: _ArrayLike) -> Gmm1: ...
 
-class Chi2GateResult:
+class Chi2GateResult(_Bound):
     @property
     def d2(self) -> float: ...
     @property
@@ -87,7 +92,7 @@ class Chi2GateResult:
     @property
     def reject(self) -> bool: ...
 
-class GmGateResult:
+class GmGateResult(_Bound):
     @property
     def distance(self) -> float: ...
     @property
@@ -146,7 +151,7 @@ def car_to_inertial_batch(covs: _ArrayLike, headings: _ArrayLike) -> _F64: ...
 
 from typing import Any as _names_Any  # noqa: E402
 
-class _NamedEnum:
+class _NamedEnum(_Bound):
     __members__: _names_Any
     def __init__(self, name: str | int) -> None: ...
     @property
@@ -192,7 +197,7 @@ def ctrv_transition(
     state: _FilterArrayLike, dt: float, *, yaw_rate_tau: float = ...
 ) -> _FilterF64: ...
 
-class CtrvNoise:
+class CtrvNoise(_Bound):
     sigma_accel: float
     sigma_yaw_accel: float
     yaw_rate_tau: float
@@ -203,14 +208,14 @@ class CtrvNoise:
 
 def ctrv_process_noise(heading: float, dt: float, noise: CtrvNoise) -> _FilterF64: ...
 
-class SigmaPointParams:
+class SigmaPointParams(_Bound):
     alpha: float
     beta: float
     kappa: float
     def __init__(self, *, alpha: float = 0.5, beta: float = 2.0, kappa: float = 0.0) -> None: ...
     def to_dict(self) -> dict[str, _filter_Any]: ...
 
-class FilterCounters:
+class FilterCounters(_Bound):
     @property
     def posterior_repairs(self) -> int: ...
     @property
@@ -218,7 +223,7 @@ class FilterCounters:
     @property
     def numerical_resets(self) -> int: ...
 
-class UpdateInfo:
+class UpdateInfo(_Bound):
     @property
     def innovation(self) -> _FilterF64: ...
     @property
@@ -228,13 +233,13 @@ class UpdateInfo:
     @property
     def log_likelihood(self) -> float: ...
 
-class MeasurementPrediction:
+class MeasurementPrediction(_Bound):
     @property
     def mean(self) -> _FilterF64: ...
     @property
     def cov(self) -> _FilterF64: ...
 
-class SquareRootUkf:
+class SquareRootUkf(_Bound):
     def __init__(
         self,
         state: _FilterArrayLike,
@@ -258,7 +263,7 @@ class SquareRootUkf:
     @property
     def counters(self) -> FilterCounters: ...
 
-class GsfOptions:
+class GsfOptions(_Bound):
     max_components: int
     prune_weight: float
     @property
@@ -274,13 +279,13 @@ class GsfOptions:
     ) -> None: ...
     def to_dict(self) -> dict[str, _filter_Any]: ...
 
-class GsfComponent:
+class GsfComponent(_Bound):
     @property
     def weight(self) -> float: ...
     @property
     def filter(self) -> SquareRootUkf: ...
 
-class GaussianSumFilter:
+class GaussianSumFilter(_Bound):
     def __init__(
         self,
         state: _FilterArrayLike,
@@ -312,7 +317,7 @@ class GaussianSumFilter:
     @property
     def prunes(self) -> int: ...
 
-class TrackConfig:
+class TrackConfig(_Bound):
     reject_level: float
     init_sigma_position: float
     init_sigma_heading: float
@@ -343,9 +348,7 @@ class TrackConfig:
     @property
     def sigma_points(self) -> SigmaPointParams: ...
     @sigma_points.setter
-    def sigma_points(
-        self, value: SigmaPointParams | _filter_Mapping[str, _filter_Any]
-    ) -> None: ...
+    def sigma_points(self, value: SigmaPointParams | _filter_Mapping[str, _filter_Any]) -> None: ...
     @property
     def gsf(self) -> GsfOptions: ...
     @gsf.setter
@@ -389,7 +392,7 @@ class TrackConfig:
     ) -> TrackConfig: ...
     def to_dict(self) -> dict[str, _filter_Any]: ...
 
-class TrackResult:
+class TrackResult(_Bound):
     @property
     def states(self) -> _FilterF64: ...
     @property
@@ -469,7 +472,7 @@ CLASS_TABLE_VERSION: str
 DKPM_COLUMNS: tuple[str, ...]
 DEFAULT_DKPM_LEN: int
 
-class SemanticClass:
+class SemanticClass(_Bound):
     @property
     def train_id(self) -> int: ...
     @property
@@ -483,7 +486,7 @@ def cityscapes_classes() -> list[SemanticClass]: ...
 def is_dynamic_class(label: int) -> bool: ...
 def class_encoding_index(label: int) -> int: ...
 
-class LookupOptions:
+class LookupOptions(_Bound):
     window: int
     def __init__(self, *, window: int = 1) -> None: ...
 
