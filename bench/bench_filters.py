@@ -85,9 +85,7 @@ def run(quick: bool) -> str:
     gsf_gm_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_gm, gt), max(3, reps // 3))
     spf_c = kse.TrackConfig(filter="spf", error_share=0.5, error_tau=5.0)
     spf_c_s = _best(lambda: kse.run_track(t, fixes, mix1, spf_c), reps)
-    gsf_c = kse.TrackConfig(
-        filter="gsf", gsf={"max_components": 3}, error_share=0.5, error_tau=5.0
-    )
+    gsf_c = kse.TrackConfig(filter="gsf", gsf={"max_components": 3}, error_share=0.5, error_tau=5.0)
     gsf_c_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c), max(3, reps // 3))
     gsf_c_gt = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c, gt), max(3, reps // 3))
     fp_steps = 300 if quick else 2000

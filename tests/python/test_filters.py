@@ -207,7 +207,9 @@ def test_gsf_with_one_component_equals_spf(rng: np.random.Generator) -> None:
         process_noise={"sigma_accel": 0.5, "sigma_yaw_accel": 0.1}, sigma_points={"alpha": 0.2}
     )
     spf = kse.run_track(t, fixes, mix, kse.TrackConfig(filter="spf", **base))
-    gsf = kse.run_track(t, fixes, mix, kse.TrackConfig(filter="gsf", gsf={"max_components": 1}, **base))
+    gsf = kse.run_track(
+        t, fixes, mix, kse.TrackConfig(filter="gsf", gsf={"max_components": 1}, **base)
+    )
     np.testing.assert_allclose(gsf.states, spf.states, rtol=0, atol=1e-12)
     np.testing.assert_allclose(gsf.covs, spf.covs, rtol=0, atol=1e-12)
 
@@ -805,9 +807,7 @@ def test_bad_robustness_config_names_the_argument(kwargs: dict, name: str) -> No
 
 def test_config_repr_shows_the_robustness_options() -> None:
     r = repr(
-        kse.TrackConfig(
-            reinit_gap=7.0, process_noise={"yaw_rate_tau": 2.0}, canonical_speed=False
-        )
+        kse.TrackConfig(reinit_gap=7.0, process_noise={"yaw_rate_tau": 2.0}, canonical_speed=False)
     )
     for part in (
         "reinit_gap=7",

@@ -62,9 +62,7 @@ def test_gsf_with_one_component_equals_the_spf(share: float) -> None:
             t,
             fixes,
             mix,
-            kse.TrackConfig(
-                filter=f, gsf={"max_components": 1}, error_share=share, error_tau=5.0
-            ),
+            kse.TrackConfig(filter=f, gsf={"max_components": 1}, error_share=share, error_tau=5.0),
             ground_truth=gt,
         )
         for f in FILTERS
