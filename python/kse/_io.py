@@ -7,7 +7,9 @@ block ends without an exception; on any exception the temporary file is removed 
 ``path`` is left as it was. Modes: ``"w"`` (text), ``"wb"`` (binary) yield an open file;
 ``"path"`` yields the temporary path itself (an empty file), for writers that want a file name
 (h5py, torch.save, torch.jit.save, matplotlib's savefig); a writer that deletes it and writes
-nothing leaves ``path`` untouched. This module imports only the standard library.
+nothing leaves ``path`` untouched. ``check_sha256`` is the one checksum comparison of the
+file formats that carry a SHA-256 of their payload (models, checkpoints; docs/kse-net.md). This
+module imports only the standard library.
 """
 
 from __future__ import annotations
@@ -20,11 +22,14 @@ from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import IO, Any, Literal, overload
 
-__all__ = ["atomic_write", "write_json_atomic", "write_text_atomic"]
+__all__ = ["atomic_write", "check_sha256", "write_json_atomic", "write_text_atomic"]
 
 
 def _temp_sibling(path: Path) -> Path:
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    except OSError as exc:  # name the file the caller asked for, not the temporary one
+        raise type(exc)(exc.errno, exc.strerror, str(path)) from exc
     os.close(fd)
     umask = os.umask(0o022)
     os.umask(umask)
@@ -105,3 +110,17 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
 
 def write_json_atomic(path: str | os.PathLike[str], obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=False) + "\n")
+
+
+def check_sha256(
+    path: str | os.PathLike[str], expected: object, got: str, field: str = "sha256"
+) -> None:
+    """ValueError naming ``path`` unless ``expected`` (as stored in the file, under ``field``)
+    equals ``got`` (the SHA-256 hex digest computed from the file's payload)."""
+    if not (isinstance(expected, str) and len(expected) == 64):
+        raise ValueError(f"{path}: {field}: must be a 64-digit hex string, got {expected!r}")
+    if expected.lower() != got:
+        raise ValueError(
+            f"{path}: checksum mismatch (file corrupted or modified): expected {expected}, "
+            f"got {got}"
+        )

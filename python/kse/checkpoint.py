@@ -2,26 +2,34 @@
 """The training-checkpoint format, shared by kse.train (writes, resumes) and kse.predictor
 (``kse export``: checkpoint -> TorchScript).
 
-A checkpoint is a ``torch.save`` dict with ``format`` = ``"kse-checkpoint"``, ``version``,
+The training state is a dict with ``format`` = ``"kse-checkpoint"``, ``version``,
 ``kse_version``, ``config`` (TrainConfig.to_dict()), ``model`` / ``optimizer`` state dicts,
 ``epoch`` (epochs finished), ``history``, ``best_val``, ``best_epoch`` and ``rng`` (torch, numpy
-and Python RNG states). This module depends on kse.model and kse._io only, so that train and
-predictor can both import it at top level.
+and Python RNG states). Version 2 files (written since) are a ``torch.save`` wrapper
+``{"format", "version": 2, "sha256", "payload"}`` whose ``payload`` is the ``torch.save`` bytes
+of that state (a uint8 tensor, so that they are stored raw) and ``sha256`` their SHA-256,
+checked on load; version 1 files (the state itself,
+no checksum) still load, with a warning (docs/kse-net.md). This module depends on kse.model and
+kse._io only, so that train and predictor can both import it at top level.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from kse._io import atomic_write
+from kse._io import atomic_write, check_sha256
 from kse.model import KseNet, ModelConfig
 
 CHECKPOINT_FORMAT = "kse-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+STATE_KEYS = ("config", "model", "optimizer", "epoch", "history", "best_val", "best_epoch", "rng")
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -33,23 +41,64 @@ __all__ = [
 
 
 def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
-    """torch.save ``state`` to path atomically (a crash mid-write leaves the old file)."""
+    """Write ``state`` as a version-2 checkpoint (payload + SHA-256), atomically (a crash
+    mid-write leaves the old file)."""
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    payload = buf.getvalue()
+    wrapper = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "sha256": hashlib.sha256(payload).hexdigest(),
+        "payload": torch.frombuffer(bytearray(payload), dtype=torch.uint8),
+    }
     with atomic_write(path, "path") as tmp:
-        torch.save(state, tmp)
+        torch.save(wrapper, tmp)
+
+
+def _torch_load(path: Path, source: Any, what: str) -> Any:
+    try:
+        return torch.load(source, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable {what} ({type(exc).__name__}: {exc})") from exc
 
 
 def load_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """A checkpoint written by kse.train.train(); ValueError for anything else."""
+    """The training state of a checkpoint written by kse.train.train(); ValueError naming the
+    file for anything else: another kind of file, a newer version, a checksum mismatch."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:
-        raise ValueError(f"{path}: not a readable checkpoint ({type(exc).__name__})") from exc
+    ck = _torch_load(path, path, "checkpoint")
     if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path}: not a {CHECKPOINT_FORMAT} file")
-    return ck
+    version = ck.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"{path}: version: must be a positive integer, got {version!r}")
+    if version > CHECKPOINT_VERSION:
+        raise ValueError(
+            f"{path}: version: must be <= {CHECKPOINT_VERSION} (this kse), got {version}"
+        )
+    if version == 1:
+        warnings.warn(
+            f"{path}: checkpoint format version 1 carries no checksum; loaded without an "
+            "integrity check",
+            stacklevel=2,
+        )
+        state = ck
+    else:
+        tensor = ck.get("payload")
+        if not isinstance(tensor, torch.Tensor) or tensor.dtype != torch.uint8 or tensor.ndim != 1:
+            raise ValueError(f"{path}: payload: must be a 1-D uint8 tensor, got {tensor!r:.60}")
+        payload = tensor.numpy().tobytes()
+        check_sha256(path, ck.get("sha256"), hashlib.sha256(payload).hexdigest())
+        state = _torch_load(path, io.BytesIO(payload), "checkpoint payload")
+        if not isinstance(state, dict):
+            raise ValueError(f"{path}: payload: must be a dict, got {type(state).__name__}")
+    for key in STATE_KEYS:
+        if key not in state:
+            raise ValueError(f"{path}: {key}: missing from the checkpoint")
+    return state
 
 
 def model_from_checkpoint(ck: dict[str, Any]) -> KseNet:

@@ -6,13 +6,25 @@ The exported file is a TorchScript module with ``forward(dkpm (B, Len, 7), mask 
 metadata ``kse_meta.json`` inside (torch.jit ``_extra_files``). The metadata may hold a
 ``recalibration`` object (kse.calibration.Recalibration.to_dict()): Predictor.predict applies it
 unless ``calibrated=False``; files without it load and predict as before (raw output).
+
+Integrity (format version 2): the metadata's ``payload_sha256`` is the SHA-256 of every record
+of the file except the metadata itself and torch's per-save ``.data/serialization_id`` (record
+names without the archive folder, sorted, each as ``name NUL size(8 bytes LE) bytes`` as stored
+in the zip) followed by ``kse_meta.json NUL`` and the metadata without that key as compact
+sorted-key JSON. ``load_model`` checks it before torch reads the file, then validates every
+metadata field and the module's output shape; version-1 files (no digest) load with a warning.
 """
 
 from __future__ import annotations
 
+import hashlib
+import io
 import json
 import os
+import struct
 import warnings
+import zipfile
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -21,7 +33,7 @@ import numpy as np
 import torch
 
 from kse._core import __version__
-from kse._io import atomic_write
+from kse._io import atomic_write, check_sha256
 from kse.calibration import Recalibration
 from kse.checkpoint import load_checkpoint, model_from_checkpoint
 from kse.dkpm import build_dkpm
@@ -30,7 +42,10 @@ from kse.semantics import CLASS_TABLE_VERSION
 
 META_FILE = "kse_meta.json"
 MODEL_FORMAT = "kse-net"
-MODEL_VERSION = 1
+MODEL_VERSION = 2  # 2: payload_sha256 in the metadata; 1: no digest (loads with a warning)
+DIGEST_KEY = "payload_sha256"
+COLUMNS = ["xq", "yq", "xr", "yr", "ms", "class_q", "class_r"]
+_UNHASHED = (f"extra/{META_FILE}", ".data/serialization_id")  # the metadata; a per-save id
 NORMALISATION = "x/(W-1), y/(H-1) per image; ms in [0,1]; classes as trainIds (255 unknown)"
 
 __all__ = ["Predictor", "export_model", "export_checkpoint", "load_model"]
@@ -46,7 +61,7 @@ def _metadata(
         "version": MODEL_VERSION,
         "k": model.k,
         "len": model.len,
-        "columns": ["xq", "yq", "xr", "yr", "ms", "class_q", "class_r"],
+        "columns": list(COLUMNS),
         "normalisation": NORMALISATION,
         "class_table": CLASS_TABLE_VERSION,
         "output": "(B, K, 4) rows (w, sigma_x, sigma_y, rho), car frame (x lateral right, "
@@ -74,14 +89,76 @@ def export_model(
             f"recalibration must be a kse.calibration.Recalibration, got {type(recalibration)}"
         )
     model = model.eval()
-    meta = json.dumps(_metadata(model, extra, recalibration), indent=2)
     # TorchScript is deprecated upstream in favour of torch.export, but it is what libtorch
     # loads from C++ without Python; silence the notice.
-    with atomic_write(path, "path") as tmp, warnings.catch_warnings():
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         scripted = torch.jit.script(model)
-        torch.jit.save(scripted, str(tmp), _extra_files={META_FILE: meta})
+    _write_model_file(scripted, path, _metadata(model, extra, recalibration))
     return path
+
+
+def _write_model_file(
+    module: torch.jit.ScriptModule, path: str | os.PathLike[str], meta: dict[str, Any]
+) -> None:
+    """Save ``module`` with ``meta`` (plus its payload_sha256) atomically. The digest is taken
+    from a first save into memory and checked again on the written file."""
+    meta = {k: v for k, v in meta.items() if k != DIGEST_KEY}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        buf = io.BytesIO()
+        torch.jit.save(module, buf, _extra_files={META_FILE: json.dumps(meta)})
+        digest = _payload_sha256(_zip_records(path, buf.getvalue())[0], meta)
+        meta[DIGEST_KEY] = digest
+        with atomic_write(path, "path") as tmp:
+            torch.jit.save(module, str(tmp), _extra_files={META_FILE: json.dumps(meta, indent=2)})
+            if _payload_sha256(_zip_records(path, tmp.read_bytes())[0], meta) != digest:
+                raise RuntimeError(f"{path}: TorchScript serialisation is not reproducible")
+
+
+def _zip_records(path: str | os.PathLike[str], data: bytes) -> tuple[dict[str, bytes], str]:
+    """The records of a TorchScript zip as stored (no CRC check, which torch does not do either:
+    the digest must see a flipped byte), keyed without the archive folder, and the text of its
+    kse_meta.json ('' when there is none)."""
+    try:
+        infos = zipfile.ZipFile(io.BytesIO(data)).infolist()
+        records: dict[str, bytes] = {}
+        meta = ""
+        for info in infos:
+            off = info.header_offset
+            if data[off : off + 4] != b"PK\x03\x04":
+                raise zipfile.BadZipFile(f"bad local header of {info.filename}")
+            n_name, n_extra = struct.unpack("<HH", data[off + 26 : off + 30])
+            start = off + 30 + n_name + n_extra
+            raw = data[start : start + info.compress_size]
+            name = info.filename.split("/", 1)[-1]
+            records[name] = raw
+            if name == f"extra/{META_FILE}":
+                text = (
+                    zlib.decompressobj(-15).decompress(raw)
+                    if info.compress_type == zipfile.ZIP_DEFLATED
+                    else raw
+                )
+                meta = text.decode("utf-8")
+    except (zipfile.BadZipFile, struct.error, zlib.error, ValueError, OSError) as exc:
+        raise ValueError(
+            f"{path}: not a readable TorchScript file ({type(exc).__name__}: {exc})"
+        ) from exc
+    return records, meta
+
+
+def _payload_sha256(records: dict[str, bytes], meta: dict[str, Any]) -> str:
+    h = hashlib.sha256()
+    for name in sorted(records):
+        if name in _UNHASHED:
+            continue
+        raw = records[name]
+        h.update(name.encode() + b"\0" + len(raw).to_bytes(8, "little"))
+        h.update(raw)
+    body = {k: v for k, v in meta.items() if k != DIGEST_KEY}
+    h.update(f"{META_FILE}\0".encode())
+    h.update(json.dumps(body, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()
 
 
 def export_checkpoint(
@@ -115,7 +192,8 @@ class Predictor:
 
     def __repr__(self) -> str:
         return (
-            f"Predictor(k={self.k}, len={self.len}, kse_version={self.metadata['kse_version']!r}, "
+            f"Predictor(k={self.k}, len={self.len}, "
+            f"kse_version={self.metadata.get('kse_version')!r}, "
             f"recalibrated={self.recalibration is not None})"
         )
 
@@ -163,31 +241,78 @@ class Predictor:
 
 
 def load_model(path: str | os.PathLike[str]) -> Predictor:
-    """Load a file written by `kse export`; ValueError for a wrong or corrupt file."""
+    """Load a file written by `kse export`; ValueError naming the file (and the field) for a
+    wrong, corrupt or modified file (see the module doc)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"model file not found: {path}")
-    extra = {META_FILE: ""}
+    data = path.read_bytes()
+    records, text = _zip_records(path, data)
+    if not text:
+        raise ValueError(f"{path}: not a {MODEL_FORMAT} export (no {META_FILE} inside)")
+    try:
+        meta = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: {META_FILE}: must be valid JSON, got {exc}") from exc
+    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
+        raise ValueError(f"{path}: not a {MODEL_FORMAT} export (no {META_FILE} inside)")
+    version = meta.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"{path}: version: must be a positive integer, got {version!r}")
+    if version > MODEL_VERSION:
+        raise ValueError(f"{path}: model format version {version} is newer than this kse")
+    if version >= 2:
+        check_sha256(path, meta.get(DIGEST_KEY), _payload_sha256(records, meta), DIGEST_KEY)
+    else:
+        warnings.warn(
+            f"{path}: model format version 1 carries no checksum; loaded without an "
+            "integrity check",
+            stacklevel=2,
+        )
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+            module = torch.jit.load(io.BytesIO(data), map_location="cpu")
     except Exception as exc:
         raise ValueError(f"{path}: not a readable TorchScript file ({type(exc).__name__})") from exc
-    try:
-        meta = json.loads(extra[META_FILE] or "null")
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: corrupt {META_FILE}") from exc
-    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
-        raise ValueError(f"{path}: not a {MODEL_FORMAT} export (no {META_FILE} inside)")
-    if int(meta.get("version", 0)) > MODEL_VERSION:
-        raise ValueError(f"{path}: model format version {meta['version']} is newer than this kse")
-    if meta.get("class_table") != CLASS_TABLE_VERSION:
-        raise ValueError(
-            f"{path}: class table {meta.get('class_table')!r} != {CLASS_TABLE_VERSION}"
-        )
     module.eval()
+    _check_metadata(path, meta, module)
     try:
         return Predictor(module, meta)
     except ValueError as exc:
-        raise ValueError(f"{path}: corrupt recalibration in {META_FILE} ({exc})") from exc
+        raise ValueError(f"{path}: recalibration: {exc}") from exc
+
+
+def _must(path: Path, field: str, rule: str, value: Any = None, missing: bool = False) -> None:
+    got = "nothing (the key is missing)" if missing else repr(value)
+    raise ValueError(f"{path}: {field}: must {rule}, got {got}")
+
+
+def _check_metadata(path: Path, meta: dict[str, Any], module: torch.jit.ScriptModule) -> None:
+    """Every field the Predictor relies on, and the module's output for an empty D_kpm."""
+    for key in ("k", "len"):
+        v = meta.get(key)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            _must(path, key, "be a positive integer", v, key not in meta)
+        attr = getattr(module, key, None)
+        if attr is not None and attr != v:
+            _must(path, key, f"equal the module's attribute {key} = {attr}", v)
+    if meta.get("class_table") != CLASS_TABLE_VERSION:
+        _must(path, "class_table", f"be {CLASS_TABLE_VERSION!r}", meta.get("class_table"))
+    if "columns" in meta and meta["columns"] != COLUMNS:
+        _must(path, "columns", f"be {COLUMNS}", meta["columns"])
+    rc = meta.get("recalibration")
+    if rc is not None and not isinstance(rc, dict):
+        _must(path, "recalibration", "be an object", rc)
+    k, n = int(meta["k"]), int(meta["len"])
+    try:
+        with torch.no_grad():
+            out = module(torch.zeros(1, n, 7), torch.zeros(1, n, dtype=torch.bool))
+        shape = tuple(out.shape)
+    except Exception as exc:
+        raise ValueError(
+            f"{path}: output: the module must run on a (1, {n}, 7) D_kpm, got "
+            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        ) from exc
+    if shape != (1, k, 4):
+        raise ValueError(f"{path}: output: must have shape (B, k = {k}, 4), got {shape}")

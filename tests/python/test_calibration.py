@@ -21,7 +21,7 @@ from kse.calibration import (
     transform_params,
 )
 from kse.model import KseNet, ModelConfig
-from kse.predictor import META_FILE, _metadata, export_model, load_model
+from kse.predictor import META_FILE, _metadata, _write_model_file, export_model, load_model
 
 LEN = 32
 CHI2_2 = {0.683: -2 * np.log(1 - 0.683), 0.954: -2 * np.log(1 - 0.954), 0.997: -2 * np.log(0.003)}
@@ -215,15 +215,18 @@ def test_files_without_recalibration_load_unchanged(tmp_path: Path) -> None:
     model = small_model()
     x, m = toy_inputs(16, rng, rng.uniform(size=16) < 0.5)
     raw = raw_params(model, x, m)
-    # A file as the previous kse wrote it: the same metadata without the recalibration key.
-    meta = _metadata(model)
+    # A file as the previous kse wrote it: the same metadata without the recalibration key
+    # (format version 1: no checksum either, which load_model warns about).
+    meta = {**_metadata(model), "version": 1}
     assert "recalibration" not in meta
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.save(torch.jit.script(model), str(tmp_path / "old.pt"),
                        _extra_files={META_FILE: json.dumps(meta)})  # fmt: skip
     for path in (tmp_path / "old.pt", export_model(model, tmp_path / "new.pt")):
-        pred = load_model(path)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", ".*model format version 1 carries no checksum")
+            pred = load_model(path)
         assert pred.recalibration is None
         np.testing.assert_allclose(pred.predict(x, m), raw, rtol=1e-6)
         np.testing.assert_array_equal(pred.predict(x, m), pred.predict(x, m, calibrated=False))
@@ -236,8 +239,7 @@ def test_corrupt_recalibration_in_a_file_is_refused(tmp_path: Path) -> None:
                              "floor": [0.0]}  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
-        torch.jit.save(torch.jit.script(model), str(tmp_path / "bad.pt"),
-                       _extra_files={META_FILE: json.dumps(meta)})  # fmt: skip
+        _write_model_file(torch.jit.script(model), tmp_path / "bad.pt", meta)  # valid digest
     with pytest.raises(ValueError, match="recalibration.*scale"):
         load_model(tmp_path / "bad.pt")
 
