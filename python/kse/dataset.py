@@ -204,26 +204,104 @@ def read_traversal(path: str | os.PathLike[str]) -> Traversal:
     with f:
         if f.attrs.get("format") != FORMAT:
             raise ValueError(f"{path}: not a {FORMAT} traversal file")
-        if int(f.attrs["version"]) > VERSION:
-            raise ValueError(f"{path}: format version {f.attrs['version']} is newer than {VERSION}")
-        kw: dict[str, Any] = {k: f[k][()] for k in _ARRAYS if k in f}
-        images = (
-            [s.decode() if isinstance(s, bytes) else str(s) for s in f["images"][()]]
-            if "images" in f
-            else None
-        )
-        tr = Traversal(
-            name=str(f.attrs["name"]),
-            role=str(f.attrs["role"]),
-            condition=str(f.attrs["condition"]),
-            split=str(f.attrs["split"]),
-            image_size=tuple(int(v) for v in f.attrs["image_size"]),  # type: ignore[arg-type]
-            images=images,
-            attrs=json.loads(str(f.attrs["attrs_json"])),
-            **kw,
-        )
-    tr.validate()
+        try:
+            version = int(f.attrs["version"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{path}: version: must be an integer attribute") from exc
+        if version > VERSION:
+            raise ValueError(f"{path}: format version {version} is newer than {VERSION}")
+        tr = _read_fields(path, f)
+    try:
+        tr.validate()
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from exc
     return tr
+
+
+def _read_fields(path: Path, f: h5py.File) -> Traversal:
+    """The traversal in an open file; ValueError naming the field for a missing attribute, a
+    dataset that cannot be read (a corrupt chunk) or malformed attributes."""
+    kw: dict[str, Any] = {}
+    for key in [*_ARRAYS, "images"]:
+        if key not in f:
+            continue
+        try:
+            kw[key] = f[key][()]
+        except (OSError, RuntimeError, TypeError, KeyError) as exc:
+            msg = " ".join(str(exc).split())
+            raise ValueError(f"{path}: {key}: cannot read the data (corrupt file?): {msg}") from exc
+    if "images" in kw:
+        kw["images"] = [s.decode() if isinstance(s, bytes) else str(s) for s in kw["images"]]
+    attrs: dict[str, Any] = {}
+    for key in ("name", "role", "condition", "split", "image_size", "attrs_json"):
+        if key not in f.attrs:
+            raise ValueError(f"{path}: attribute {key!r}: missing")
+        attrs[key] = f.attrs[key]
+    try:
+        image_size = tuple(int(v) for v in attrs["image_size"])
+        if len(image_size) != 2:
+            raise ValueError(f"two values expected, got {len(image_size)}")
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{path}: attribute 'image_size': must be (W, H) ({exc})") from exc
+    try:
+        extra = json.loads(str(attrs["attrs_json"]))
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: attribute 'attrs_json': must be JSON ({exc})") from exc
+    return Traversal(
+        name=str(attrs["name"]),
+        role=str(attrs["role"]),
+        condition=str(attrs["condition"]),
+        split=str(attrs["split"]),
+        image_size=image_size,  # type: ignore[arg-type]
+        attrs=extra,
+        **kw,
+    )
+
+
+_ENTRY_KEYS = ("name", "role", "condition", "split", "file")
+
+
+def check_manifest(path: str | os.PathLike[str], manifest: Any) -> None:
+    """The manifest rules of docs/dataset-format.md; ValueError naming the file and the field."""
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a {FORMAT} manifest (format must be {FORMAT!r})")
+    version = manifest.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise ValueError(f"{path}: version: must be a positive integer, got {version!r}")
+    if version > VERSION:
+        raise ValueError(f"{path}: version: must be <= {VERSION} (newer than this kse), got "
+                         f"{version}")  # fmt: skip
+    if "class_table" in manifest and manifest["class_table"] != CLASS_TABLE:
+        raise ValueError(
+            f"{path}: class_table: must be {CLASS_TABLE!r}, got {manifest['class_table']!r}"
+        )
+    if "meta" in manifest and not isinstance(manifest["meta"], dict):
+        raise ValueError(f"{path}: meta: must be an object, got {manifest['meta']!r}")
+    if "traversals" not in manifest:
+        raise ValueError(f"{path}: traversals: missing (must be a list of traversal entries)")
+    entries = manifest["traversals"]
+    if not isinstance(entries, list):
+        raise ValueError(f"{path}: traversals: must be a list, got {entries!r}")
+    seen: set[str] = set()
+    for i, e in enumerate(entries):
+        where = f"{path}: traversals[{i}]"
+        if not isinstance(e, dict):
+            raise ValueError(f"{where}: must be an object, got {e!r}")
+        for key in _ENTRY_KEYS:
+            if key not in e:
+                raise ValueError(f"{where}.{key}: missing")
+            if not isinstance(e[key], str) or not e[key]:
+                raise ValueError(f"{where}.{key}: must be a non-empty string, got {e[key]!r}")
+        if e["role"] not in ROLES:
+            raise ValueError(f"{where}.role: must be one of {ROLES}, got {e['role']!r}")
+        if e["split"] not in SPLITS:
+            raise ValueError(f"{where}.split: must be one of {SPLITS}, got {e['split']!r}")
+        count = e.get("count", 0)
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"{where}.count: must be a non-negative integer, got {count!r}")
+        if e["name"] in seen:
+            raise ValueError(f"{where}.name: must be unique, got {e['name']!r} again")
+        seen.add(e["name"])
 
 
 @dataclass
@@ -239,9 +317,11 @@ class Dataset:
         mf = root / "manifest.json"
         if not mf.is_file():
             raise FileNotFoundError(f"dataset manifest not found: {mf}")
-        manifest = json.loads(mf.read_text())
-        if manifest.get("format") != FORMAT:
-            raise ValueError(f"{mf}: not a {FORMAT} manifest")
+        try:
+            manifest = json.loads(mf.read_text(encoding="utf-8"))
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise ValueError(f"{mf}: not valid JSON ({exc})") from exc
+        check_manifest(mf, manifest)
         return cls(root, manifest)
 
     @classmethod
