@@ -10,7 +10,9 @@ Input: arrays (D_kpm (N, Len, 7), mask (N, Len), car-frame error (N, 2)) or a ks
     loss.png        the loss curves
 
 ``resume=True`` continues from checkpoint.pt exactly (model, optimiser, RNG states, history): the
-shuffling of epoch e depends only on (seed, e). Under ``torchrun --nproc_per_node=N`` the same
+shuffling of epoch e depends only on (seed, e). Every TrainConfig key but those in
+RESUME_IGNORED (progress bar, thread count) must equal the checkpoint's; without a checkpoint
+yet, resume starts fresh (a note on stderr). Under ``torchrun --nproc_per_node=N`` the same
 code runs data-parallel (DDP, gloo on CPU): each global batch of ``batch_size`` rows is split
 across the ranks and the gradients are averaged, so N processes follow one process's path.
 """
@@ -21,6 +23,7 @@ import json
 import math
 import os
 import random
+import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +36,7 @@ from tqdm import tqdm
 
 from kse._core import __version__
 from kse._io import atomic_write, write_json_atomic
+from kse._resume import config_differences
 from kse.checkpoint import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -54,6 +58,10 @@ __all__ = [
     "model_from_checkpoint",
     "train",
 ]
+
+
+# TrainConfig keys that cannot change the trained model: a resumed run may change them.
+RESUME_IGNORED = ("progress", "num_threads")
 
 
 @dataclass
@@ -248,6 +256,23 @@ def _train_epoch(
     return float(nll_sum[0] / nll_sum[1]) + config.lambda_reg * reg_sum / max(steps, 1)
 
 
+def _resume_state(out: Path | None, config: TrainConfig, rank: int) -> dict[str, Any] | None:
+    """The checkpoint to resume from (its settings checked against ``config``), or None when
+    there is none yet (a note on stderr: the run starts fresh)."""
+    if out is None:
+        raise ValueError("resume needs out_dir")
+    path = out / "checkpoint.pt"
+    if not path.exists():
+        if rank == 0:
+            print(f"--resume: no checkpoint in {out} yet; starting fresh", file=sys.stderr)
+        return None
+    ck = load_checkpoint(path)
+    diff = config_differences(ck["config"], config.to_dict(), RESUME_IGNORED)
+    if diff:
+        raise ValueError(f"--resume: {'; '.join(diff)} ({path})")
+    return ck
+
+
 def train(
     config: TrainConfig,
     data: TrainData,
@@ -285,12 +310,8 @@ def train(
     optim = torch.optim.Adam(model.parameters(), lr=config.lr)
     history: dict[str, list[float]] = {"train": [], "val": []}
     best_val, best_epoch, start = math.inf, -1, 0
-    if resume:
-        if out is None:
-            raise ValueError("resume needs out_dir")
-        ck = load_checkpoint(out / "checkpoint.pt")
-        if ck["config"] != config.to_dict():
-            raise ValueError("resume: the checkpoint was written with another configuration")
+    ck = _resume_state(out, config, rank) if resume else None
+    if ck is not None:
         model.load_state_dict(ck["model"])
         optim.load_state_dict(ck["optimizer"])
         history = ck["history"]

@@ -80,8 +80,22 @@ def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]
 def test_other_config_in_same_folder_is_refused(quick_run: tuple[Path, dict]) -> None:
     out, _ = quick_run
     cfg = ExperimentConfig.load(profile="quick", overrides={"epochs": 4})
-    with pytest.raises(ValueError, match="another config"):
+    with pytest.raises(ValueError, match=r"state\.json: setting 'epochs' differs: stored \d+, "
+                       r"now 4; use a fresh --out folder"):  # fmt: skip
         run_experiment(cfg, out, progress=False)
+
+
+def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
+    from kse.experiment.steps import _State
+
+    cfg = ExperimentConfig.load(profile="quick")
+    _State(tmp_path, cfg).mark("dataset", 1.0)
+    renamed = ExperimentConfig.load(profile="quick", overrides={"name": "x", "plot_every": 3})
+    assert _State(tmp_path, renamed).done("dataset")  # resumed, finished step kept
+    other = ExperimentConfig.load(profile="quick", overrides={"seed": 7, "levels": [0.0]})
+    with pytest.raises(ValueError, match=r"setting 'levels' differs: stored \[.*\], now \[0.0\]; "
+                       r"setting 'seed' differs: stored 0, now 7"):  # fmt: skip
+        _State(tmp_path, other)
 
 
 def test_config_errors_name_the_key() -> None:

@@ -15,7 +15,14 @@ import torch
 
 from kse.dataset import Dataset, Traversal
 from kse.model import ModelConfig
-from kse.train import TrainConfig, TrainData, evaluate_nll, load_training_data, train
+from kse.train import (
+    TrainConfig,
+    TrainData,
+    evaluate_nll,
+    load_checkpoint,
+    load_training_data,
+    train,
+)
 
 LEN = 32
 SMALL = ModelConfig(k=1, len=LEN, point_widths=(16, 32), head_widths=(32,), sigma_init=1.0)
@@ -61,7 +68,7 @@ def test_learns_error_scale_from_dynamic_classes(tmp_path: Path) -> None:
         num_threads=1,
     )  # fmt: skip
     res = train(cfg, data, val, out_dir=tmp_path)
-    best = torch.load(tmp_path / "best.pt", weights_only=False)
+    best = load_checkpoint(tmp_path / "best.pt")
     model = res.model
     model.load_state_dict(best["model"])
     nll, ref = evaluate_nll(model, test), true_nll(test, sigma)
@@ -94,8 +101,47 @@ def test_resume_reproduces_the_uninterrupted_run(tmp_path: Path) -> None:
     ):
         assert torch.equal(a, b), name
     other = TrainConfig(model=SMALL, batch_size=8, epochs=4, seed=3, progress=False)
-    with pytest.raises(ValueError, match="another configuration"):
+    with pytest.raises(ValueError, match="--resume: setting 'batch_size' differs: checkpoint 16"):
         train(other, data, out_dir=tmp_path / "cut", resume=True)
+
+
+def test_resume_names_every_differing_setting_and_ignores_progress_and_threads(
+    tmp_path: Path,
+) -> None:
+    data, _ = toy_data(200, 8)
+    cfg = TrainConfig(model=SMALL, batch_size=16, epochs=3, seed=1, progress=False, num_threads=1)
+    full = train(cfg, data, out_dir=tmp_path / "full")
+    train(cfg, data, out_dir=tmp_path / "cut", stop_after=1)
+    longer = TrainConfig(model=SMALL, batch_size=16, epochs=5, seed=1, progress=False)
+    with pytest.raises(ValueError, match=r"--resume: setting 'epochs' differs: checkpoint 3, "
+                       r"now 5 \("):  # fmt: skip
+        train(longer, data, out_dir=tmp_path / "cut", resume=True)
+    wider = ModelConfig(k=2, len=LEN, point_widths=(16, 32), head_widths=(32,), sigma_init=1.0)
+    other = TrainConfig(model=wider, batch_size=16, epochs=3, seed=2, progress=False)
+    with pytest.raises(ValueError, match=r"setting 'model.k' differs: checkpoint 1, now 2; "
+                       r"setting 'seed' differs: checkpoint 1, now 2"):  # fmt: skip
+        train(other, data, out_dir=tmp_path / "cut", resume=True)
+    # progress bar and thread count cannot change the result: resuming with others is allowed
+    # (num_threads 0 leaves torch at the 1 thread the first call set) and ends bit-identical
+    shown = TrainConfig(model=SMALL, batch_size=16, epochs=3, seed=1, progress=True, num_threads=0)
+    resumed = train(shown, data, out_dir=tmp_path / "cut", resume=True)
+    assert resumed.history == full.history
+    for a, b in zip(full.model.parameters(), resumed.model.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+
+def test_resume_before_the_first_checkpoint_starts_fresh(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    data, _ = toy_data(120, 9)
+    cfg = TrainConfig(model=SMALL, batch_size=16, epochs=2, seed=4, progress=False, num_threads=1)
+    fresh = train(cfg, data, out_dir=tmp_path / "fresh")
+    capsys.readouterr()
+    resumed = train(cfg, data, out_dir=tmp_path / "new", resume=True)
+    err = capsys.readouterr().err
+    assert f"--resume: no checkpoint in {tmp_path / 'new'} yet; starting fresh" in err
+    assert resumed.history == fresh.history and len(resumed.history["train"]) == 2
+    assert (tmp_path / "new" / "checkpoint.pt").is_file()
 
 
 def make_toy_dataset(root: Path, seed: int, frames: int = 120) -> Dataset:

@@ -17,6 +17,7 @@ import numpy as np
 from kse import _core
 from kse import evaluation as ev
 from kse._io import atomic_write, write_json_atomic
+from kse._resume import config_differences
 from kse.dataset import Dataset, Traversal
 from kse.dkpm import dkpm_for_traversal
 from kse.error_correlation import INLIER_D2_99, estimate_error_correlation
@@ -31,16 +32,26 @@ __all__ = [
 ]
 
 
+# ExperimentConfig keys that change no result (the run's name, how often plots draw an
+# ellipse): a resumed run may change them.
+RESUME_IGNORED = ("name", "plot_every")
+
+
 class _State:
     def __init__(self, out: Path, cfg: ExperimentConfig) -> None:
         self.path = out / "state.json"
         cfg_d = asdict(cfg)
         if self.path.is_file():
-            self.d = json.loads(self.path.read_text())
-            if self.d.get("config") != cfg_d:
+            try:
+                self.d = json.loads(self.path.read_text())
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"{self.path}: not valid JSON ({exc})") from exc
+            if not isinstance(self.d, dict) or not isinstance(self.d.get("config"), dict):
+                raise ValueError(f"{self.path}: config: missing (not a kse experiment state)")
+            diff = config_differences(self.d["config"], cfg_d, RESUME_IGNORED, where="stored")
+            if diff:
                 raise ValueError(
-                    f"{out} holds an experiment with another config; "
-                    "use a fresh --out folder (or delete it)"
+                    f"{self.path}: {'; '.join(diff)}; use a fresh --out folder (or delete it)"
                 )
         else:
             self.d = {"config": cfg_d, "done": {}, "timings": {}}
