@@ -1,12 +1,20 @@
 # SPDX-License-Identifier: Apache-2.0
 """The ``kse`` command line. Each sub-command lives in ``kse.commands.<name>`` and exposes
-``register(subparsers)``; modules are imported lazily so that ``kse --help`` stays fast."""
+``register(subparsers)``; modules are imported lazily so that ``kse --help`` stays fast.
+
+Errors: a user error (a bad argument or file: ValueError, json errors, kse.NumericalError,
+FileNotFoundError / PermissionError / IsADirectoryError and any OSError naming a path) prints
+one line ``kse COMMAND: error: ...`` on stderr and exits with 2; ``--debug`` (before or after
+the sub-command) prints the traceback first. Anything else is a bug: traceback, exit 1.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
 import sys
+import traceback
+from typing import NoReturn
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -21,17 +29,47 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "localize": ("kse.commands.frontend", "images + KSE-Net -> fixes, mixtures, filtered track"),
 }
 
+EXIT_USER_ERROR = 2
+DEBUG_HELP = "on an error, show the Python traceback (for bug reports)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (usage is one --help away)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USER_ERROR, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
 
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="kse", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="kse", description=__doc__.splitlines()[0])
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         if only is not None and name == only:
             mod = importlib.import_module(module)
             getattr(mod, "register_" + name)(sub)
+            # SUPPRESS: the sub-command's default must not undo a --debug given before it
+            sub.choices[name].add_argument(
+                "--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP
+            )
         else:
             sub.add_parser(name, help=help_text, add_help=False)
     return parser
+
+
+def _user_error(exc: BaseException) -> str | None:
+    """The one-line message of a user error, or None for a bug."""
+    from kse._core import NumericalError
+
+    if isinstance(exc, OSError):
+        user = isinstance(exc, FileNotFoundError | PermissionError | IsADirectoryError)
+        user = user or isinstance(exc, NotADirectoryError | FileExistsError)
+        if exc.filename is not None and exc.strerror:
+            return f"{exc.filename}: {exc.strerror}"
+        return str(exc) if user else None
+    if isinstance(exc, ValueError | NumericalError):  # json.JSONDecodeError is a ValueError
+        return str(exc) or type(exc).__name__
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,10 +77,22 @@ def main(argv: list[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     if command not in COMMANDS:
         build_parser().print_help()
-        return 0 if command is None and ("-h" in argv or "--help" in argv or not argv) else 2
-    args = build_parser(only=command).parse_args(argv)
+        rest = [a for a in argv if a != "--debug"]
+        return 0 if command is None and ("-h" in rest or "--help" in rest or not rest) else 2
+    try:
+        args = build_parser(only=command).parse_args(argv)
+    except SystemExit as exc:  # --help, or a usage error (one line, exit 2)
+        return exc.code if isinstance(exc.code, int) else EXIT_USER_ERROR
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"kse {command}: error: {exc}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print(f"kse {command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        msg = _user_error(exc)
+        if msg is None:
+            raise  # a bug: the traceback, exit 1
+        if args.debug:
+            traceback.print_exc()
+        print(f"kse {command}: error: {' '.join(msg.split())}", file=sys.stderr)
+        return EXIT_USER_ERROR

@@ -18,7 +18,10 @@ def read_track_csv(path: str | os.PathLike[str]) -> dict[str, Any]:
     p = Path(path)
     if not p.exists():
         raise FileNotFoundError(f"{p}: no such file")
-    header = p.read_text().splitlines()[0].strip().split(",")
+    lines = p.read_text().splitlines()
+    if not lines:
+        raise ValueError(f"{p}: empty file (expected a header t,x,y,w0,sx0,sy0,rho0)")
+    header = lines[0].strip().split(",")
     if header[:3] != ["t", "x", "y"]:
         raise ValueError(f"{p}: header must start with t,x,y,w0,sx0,sy0,rho0")
     data = np.genfromtxt(p, delimiter=",", skip_header=1, dtype=np.float64, ndmin=2)
