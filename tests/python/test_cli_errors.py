@@ -148,3 +148,18 @@ def test_exit_codes_through_the_interpreter(tmp_path: Path) -> None:
     (tmp_path / "empty.csv").write_text("")
     empty = kse_cli("track", str(tmp_path / "empty.csv"), str(tmp_path / "o.csv"))
     assert empty.returncode == 2 and "empty.csv" in empty.stderr and "Traceback" not in empty.stderr
+
+
+def test_train_resume_through_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    make_toy_dataset(tmp_path / "ds", 5, frames=40)
+    common = ["train", str(tmp_path / "ds"), "--out", str(tmp_path / "run"), "--len", "16",
+              "--k", "1", "--point-widths", "8", "--head-widths", "8", "--no-progress"]  # fmt: skip
+    rc, lines = run_main(capsys, *common, "--epochs", "2", "--resume", "--threads", "1")
+    assert rc == 0
+    assert f"--resume: no checkpoint in {tmp_path / 'run'} yet; starting fresh" in lines
+    # the progress bar and thread count may change; the number of epochs may not
+    rc, lines = run_main(capsys, *common[:-1], "--epochs", "2", "--resume")
+    assert rc == 0 and not any("starting fresh" in line for line in lines)
+    rc, lines = run_main(capsys, *common, "--epochs", "3", "--resume")
+    assert rc == 2
+    assert_one_line(lines, "--resume: setting 'epochs' differs: checkpoint 2, now 3")
