@@ -32,12 +32,18 @@ if(KSE_SANITIZE)
 endif()
 
 # ---- libkse ------------------------------------------------------------------------------------
-file(GLOB KSE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/*.cc)
+# sr_ukf / gsf: the filters; track, track_init, track_eval, track_filter: run_track; gmm, hpd:
+# the mixtures; ctrv, dkpm, semantics, version. Private headers: cpp/src/detail.
+set(KSE_SOURCES
+  ctrv.cc dkpm.cc gmm.cc gsf.cc hpd.cc semantics.cc sr_ukf.cc track.cc track_eval.cc
+  track_filter.cc track_init.cc version.cc)
+list(TRANSFORM KSE_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/)
 add_library(kse ${KSE_SOURCES})
 add_library(kse::kse ALIAS kse)
 target_include_directories(kse PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
   $<INSTALL_INTERFACE:include>)
+target_include_directories(kse PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src)  # detail/*.h
 target_link_libraries(kse PUBLIC Eigen3::Eigen kse_opencv_core kse_opencv_imgproc Threads::Threads)
 target_compile_options(kse PRIVATE ${KSE_WARNINGS})
 target_compile_definitions(kse PUBLIC KSE_VERSION="${PROJECT_VERSION}")

@@ -4,6 +4,9 @@ include(GoogleTest)
 file(GLOB KSE_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/*_test.cc)
 add_executable(kse_tests ${KSE_TEST_SOURCES})
 target_link_libraries(kse_tests PRIVATE kse GTest::gtest GTest::gtest_main)
+# The private headers of libkse (cpp/src/detail/*.h) for the tests of its internals; they are
+# not installed.
+target_include_directories(kse_tests PRIVATE ${PROJECT_SOURCE_DIR}/cpp/src)
 target_compile_options(kse_tests PRIVATE ${KSE_WARNINGS})
 gtest_discover_tests(kse_tests DISCOVERY_TIMEOUT 60)
 

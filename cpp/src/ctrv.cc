@@ -3,10 +3,22 @@
 
 #include <cmath>
 
+#include "detail/mat2.h"
+#include "kse/errors.h"
+
 namespace kse {
 
+void CtrvNoise::check(const char* name) const {
+  KSE_CHECK(std::isfinite(sigma_accel) && sigma_accel >= 0.0,
+            name << ".sigma_accel: must be >= 0, got " << sigma_accel);
+  KSE_CHECK(std::isfinite(sigma_yaw_accel) && sigma_yaw_accel >= 0.0,
+            name << ".sigma_yaw_accel: must be >= 0, got " << sigma_yaw_accel);
+  KSE_CHECK(yaw_rate_tau > 0.0,
+            name << ".yaw_rate_tau: must be > 0 (inf = CTRV), got " << yaw_rate_tau);
+}
+
 double wrap_angle(double theta) {
-  constexpr double kPi = 3.14159265358979323846;
+  using detail::kPi;
   if (theta > -kPi && theta <= kPi) return theta;  // fast path: already wrapped
   double a = std::remainder(theta, 2.0 * kPi);     // in [-pi, pi]
   if (a <= -kPi) a += 2.0 * kPi;

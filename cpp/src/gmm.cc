@@ -12,8 +12,9 @@
 #include <string>
 #include <utility>
 
+#include "detail/gmm_internal.h"
+#include "detail/mat2.h"
 #include "kse/errors.h"
-#include "kse/gmm_internal.h"
 
 namespace kse {
 namespace {
@@ -22,7 +23,7 @@ constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kSqrt1_2 = 0.70710678118654752440;  // 1/sqrt(2)
 constexpr double kSqrt2Pi = 2.50662827463100050242;  // sqrt(2 pi)
 constexpr double kLog2Pi = 1.83787706640934548356;   // ln(2 pi)
-constexpr double kPi = 3.14159265358979323846;
+using detail::kPi;
 
 // ---- weights / covariance validation -----------------------------------------------------------
 
@@ -66,22 +67,7 @@ Mat2 symmetrized(const Mat2& c) {
   return s;
 }
 
-// Validates one KSE-Net row (w, sx, sy, rho); weights are checked by the caller.
-void check_param_row(double sx, double sy, double rho, const std::string& what, int k) {
-  KSE_CHECK(std::isfinite(sx) && sx > 0.0,
-            what << ": sigma_x must be finite and > 0, got component " << k << " sigma_x = " << sx);
-  KSE_CHECK(std::isfinite(sy) && sy > 0.0,
-            what << ": sigma_y must be finite and > 0, got component " << k << " sigma_y = " << sy);
-  KSE_CHECK(std::isfinite(rho) && std::abs(rho) < 1.0,
-            what << ": rho must satisfy |rho| < 1, got component " << k << " rho = " << rho);
-}
-
-// R_k of eq. (4).
-Mat2 cov_from_row(double sx, double sy, double rho) {
-  Mat2 r;
-  r << sx * sx, rho * sx * sy, rho * sx * sy, sy * sy;
-  return r;
-}
+using detail::cov_from_row;
 
 std::string row_name(const char* arg, Eigen::Index i) {
   std::ostringstream os;
@@ -277,11 +263,7 @@ void check_level(double level) {
 // chi2_2 gate threshold at rejection level 1 - alpha (infinite for level 0: never reject).
 double gate_threshold(double level) { return level == 0.0 ? kInf : chi2_quantile(1.0 - level, 2); }
 
-// u^T C^-1 u for a symmetric positive definite 2x2 C (closed form).
-double mahalanobis2(const Vec2& u, const Mat2& c) {
-  const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
-  return (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
-}
+using detail::mahalanobis2;
 
 }  // namespace
 
@@ -393,12 +375,17 @@ Gmm2 Gmm2::from_params(const Eigen::Ref<const Eigen::MatrixXd>& params) {
   KSE_CHECK(params.cols() == 4, "params: must have shape (K, 4) = (w, sigma_x, sigma_y, rho), got ("
                                     << params.rows() << ", " << params.cols() << ")");
   const int k = static_cast<int>(params.rows());
-  check_weights(
-      k, [&](int i) { return params(i, 0); }, "params");
+  double row[4];
+  detail::check_mixture_rows(
+      k,
+      [&](int i) {
+        for (int j = 0; j < 4; ++j) row[j] = params(i, j);
+        return row;
+      },
+      "params", -1);
   std::vector<double> w(k);
   std::vector<Mat2> covs(k);
   for (int i = 0; i < k; ++i) {
-    check_param_row(params(i, 1), params(i, 2), params(i, 3), "params", i);
     w[i] = params(i, 0);
     covs[i] = cov_from_row(params(i, 1), params(i, 2), params(i, 3));
   }
@@ -411,11 +398,9 @@ double Gmm2::log_pdf(const Vec2& x) const {
   KSE_CHECK(x.allFinite(), "x: must be finite, got (" << x.x() << ", " << x.y() << ")");
   // log-sum-exp in two passes (no allocation): the largest term, then the sum.
   auto term = [&](int i) {
-    const Mat2& c = covs_[i];
-    const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(1, 0);
-    const Vec2 u = x - means_[i];
-    const double q =
-        (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
+    const Mat2& c = covs_[i];  // exactly symmetric (the constructor symmetrises)
+    const double det = detail::det2_sym(c);
+    const double q = mahalanobis2(x - means_[i], c, det);
     return std::log(weights_[i]) - kLog2Pi - 0.5 * std::log(det) - 0.5 * q;
   };
   double tmax = -kInf;
@@ -539,10 +524,7 @@ Gmm1 Gmm2::marginal(const Vec2& d) const {
 
 Mat2 inertial_from_car(double heading) {
   KSE_CHECK(std::isfinite(heading), "heading: must be finite, got " << heading);
-  const double s = std::sin(heading), c = std::cos(heading);
-  Mat2 m;
-  m << s, c, -c, s;
-  return m;
+  return detail::rotation_inertial_from_car(heading);
 }
 
 // ---- probability levels
@@ -553,10 +535,7 @@ double probability_level(const Gaussian2& g, const Vec2& e) {
   check_cov(g.cov, "g.cov");
   KSE_CHECK(e.allFinite(), "e: must be finite, got (" << e.x() << ", " << e.y() << ")");
   const Vec2 u = e - g.mean;
-  const Mat2 c = symmetrized(g.cov);
-  const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(0, 1);
-  const double d2 =
-      (c(1, 1) * u.x() * u.x() - 2.0 * c(0, 1) * u.x() * u.y() + c(0, 0) * u.y() * u.y()) / det;
+  const double d2 = mahalanobis2(u, symmetrized(g.cov));
   return -std::expm1(-0.5 * d2);  // chi2_2 cdf
 }
 
@@ -700,23 +679,8 @@ namespace {
 
 void check_params_row(const Eigen::Ref<const RowMatrixXd>& params, Eigen::Index n, int k) {
   const double* row = params.row(n).data();
-  for (int i = 0; i < 4 * k; ++i) {
-    if (!std::isfinite(row[i])) {
-      KSE_CHECK(false,
-                "params[" << n << "]: must be finite, got " << row[i] << " in component " << i / 4);
-    }
-  }
-  double sum = 0.0;
-  for (int i = 0; i < k; ++i) {
-    KSE_CHECK(row[4 * i] >= 0.0,
-              "params[" << n << "]: weights must be >= 0, got w[" << i << "] = " << row[4 * i]);
-    sum += row[4 * i];
-    if (!(row[4 * i + 1] > 0.0 && row[4 * i + 2] > 0.0 && std::abs(row[4 * i + 3]) < 1.0))
-      check_param_row(row[4 * i + 1], row[4 * i + 2], row[4 * i + 3], row_name("params", n), i);
-  }
-  KSE_CHECK(std::abs(sum - 1.0) <= kWeightSumTol, "params[" << n
-                                                            << "]: weights must sum to 1 (within "
-                                                            << kWeightSumTol << "), got " << sum);
+  detail::check_mixture_rows(
+      k, [row](int i) { return row + 4 * i; }, "params", n);
 }
 
 }  // namespace
@@ -858,10 +822,10 @@ RowMatrixXd covs_from_params_batch(const Eigen::Ref<const RowMatrixXd>& params) 
   for (Eigen::Index r = 0; r < params.rows(); ++r) {
     const double* row = params.row(r).data();
     for (int i = 0; i < k; ++i) {
-      const double sx = row[4 * i + 1], sy = row[4 * i + 2], rho = row[4 * i + 3];
-      out(r, 4 * i) = sx * sx;
-      out(r, 4 * i + 1) = out(r, 4 * i + 2) = rho * sx * sy;
-      out(r, 4 * i + 3) = sy * sy;
+      const Mat2 c = cov_from_row(row[4 * i + 1], row[4 * i + 2], row[4 * i + 3]);
+      out(r, 4 * i) = c(0, 0);
+      out(r, 4 * i + 1) = out(r, 4 * i + 2) = c(0, 1);
+      out(r, 4 * i + 3) = c(1, 1);
     }
   }
   return out;

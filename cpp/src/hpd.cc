@@ -33,16 +33,17 @@
 #include <limits>
 #include <vector>
 
+#include "detail/gmm_internal.h"
+#include "detail/mat2.h"
 #include "kse/errors.h"
 #include "kse/gmm.h"
-#include "kse/gmm_internal.h"
 
 namespace kse {
 namespace {
 
 constexpr double kInf = std::numeric_limits<double>::infinity();
 constexpr double kLog2Pi = 1.83787706640934548356;  // ln(2 pi)
-constexpr double kPi = 3.14159265358979323846;
+using detail::kPi;
 
 // ---- adaptive Gauss-Kronrod quadrature (general means) -----------------------------------------
 
@@ -1029,8 +1030,9 @@ Eigen::VectorXd hpd_level_batch(const Eigen::Ref<const RowMatrixXd>& params,
       const double wi = row[4 * i], rho = row[4 * i + 3];
       if (!(wi > 0.0)) continue;
       const double sx = row[4 * i + 1] / unit, sy = row[4 * i + 2] / unit;
-      const double off = rho * sx * sy, det = sx * sx * sy * sy * ((1.0 - rho) * (1.0 + rho));
-      w.comps.push_back(make_comp(wi, 0.0, 0.0, sx * sx, off, sy * sy, det));  // R_k of eq. (4)
+      const Mat2 rk = detail::cov_from_row(sx, sy, rho);  // R_k of eq. (4)
+      const double det = sx * sx * sy * sy * ((1.0 - rho) * (1.0 + rho));
+      w.comps.push_back(make_comp(wi, 0.0, 0.0, rk(0, 0), rk(0, 1), rk(1, 1), det));
     }
     out(r) = level_of(w, errors(r, 0) / unit, errors(r, 1) / unit);
   }

@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 // Adapters of the SPF and the GSF (5 states, or 7 with the time-correlated fix error) to the
 // runner's TrackFilter seam, and the gates of Table I.
-#include "track_filter.h"
+#include "detail/track_filter.h"
 
 #include <Eigen/Cholesky>
 #include <cmath>

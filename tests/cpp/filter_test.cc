@@ -10,8 +10,8 @@
 #include <limits>
 #include <random>
 
+#include "detail/filter_internal.h"
 #include "kse/errors.h"
-#include "kse/filter_internal.h"
 
 namespace {
 

@@ -28,7 +28,7 @@ Mat2 cov(double a, double b, double c) {
 }
 
 TEST(Gmm, TailThresholdReference) {
-  // DESIGN.md reference: w = (0.6, 0.3, 0.1), sigma = (0.2, 0.5, 1.5), tail (1 - 0.99) / 2.
+  // docs/design.md reference: w = (0.6, 0.3, 0.1), sigma = (0.2, 0.5, 1.5), tail (1 - 0.99) / 2.
   const Gmm1 g({0.6, 0.3, 0.1}, {0.0, 0.0, 0.0}, {0.2, 0.5, 1.5});
   const double beta = kse::tail_threshold(g, 0.005);
   EXPECT_NEAR(beta, 2.4672979624672196, 1e-12 * 2.4672979624672196);

@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 #pragma once
 /// Constant turn rate and velocity (CTRV) motion of the state s = [x, y, theta, v, theta_dot]
-/// (eq. 11). Units: metres, seconds, radians; theta counter-clockwise from east (DESIGN.md).
+/// (eq. 11). Units: metres, seconds, radians; theta counter-clockwise from east (docs/design.md).
 /// The process noise is white acceleration in v and in theta_dot, held constant over dt.
 
 #include <Eigen/Core>
@@ -20,6 +20,9 @@ struct CtrvNoise {
   double sigma_accel = 2.0;      ///< m/s^2, drives v (and x, y through 0.5 a dt^2)
   double sigma_yaw_accel = 0.2;  ///< rad/s^2, drives theta_dot (and theta through 0.5 a dt^2)
   double yaw_rate_tau = std::numeric_limits<double>::infinity();  ///< s, > 0; inf = CTRV
+  /// Throws kse::InvalidArgument naming the field ("<name>.yaw_rate_tau: must be > 0 ..., got
+  /// -1") unless the rules above hold. The filters' predict calls it.
+  void check(const char* name = "noise") const;
 };
 
 /// theta wrapped to (-pi, pi].

@@ -4,7 +4,7 @@
 /// [xq, yq, xr, yr, ms, class_q, class_r], sorted by match score descending (stable: equal scores
 /// keep their input order), cropped or zero-padded to Len rows, with a validity mask.
 ///
-/// Normalisation: pixel coordinates (DESIGN.md: x in [0, W-1], y in [0, H-1]) become x / (W-1)
+/// Normalisation: pixel coordinates (docs/design.md: x in [0, W-1], y in [0, H-1]) become x / (W-1)
 /// and y / (H-1), in [0, 1], with each image's own size; scores stay in [0, 1]; classes stay
 /// trainIds (0..18, 255 unknown) stored as floats, so that the table se[] lives in the model.
 

@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 #pragma once
 /// Gaussian mixtures of the paper: the 2-D error mixture KSE-Net predicts (eqs. 3-5), its
-/// condensation to one Gaussian (eqs. 8-9), rotation car -> inertial (DESIGN.md), the 1-D
+/// condensation to one Gaussian (eqs. 8-9), rotation car -> inertial (docs/design.md), the 1-D
 /// marginal along a direction (eq. 13) and its tail threshold (eq. 14).
 ///
 /// Frames: a Gmm2 is frame-agnostic; KSE-Net's output is in the car frame (x lateral right,
@@ -17,8 +17,10 @@ namespace kse {
 using Vec2 = Eigen::Vector2d;
 using Mat2 = Eigen::Matrix2d;
 
-/// Tolerance on sum(weights) == 1.
-inline constexpr double kWeightSumTol = 1e-9;
+/// Tolerance on sum(weights) == 1, for every mixture libkse accepts (Gmm1, Gmm2, mixture rows
+/// (w, sigma_x, sigma_y, rho) of the batched calls and of run_track): float32 network output
+/// sums to 1 within about 1e-7.
+inline constexpr double kWeightSumTol = 1e-6;
 
 /// One 2-D Gaussian N(mean, cov).
 struct Gaussian2 {
@@ -29,8 +31,8 @@ struct Gaussian2 {
 /// A 1-D Gaussian mixture sum_k w_k N(mean_k, sigma_k^2), e.g. the marginal of eq. (13).
 class Gmm1 {
  public:
-  /// Throws InvalidArgument unless sizes agree, K >= 1, w >= 0 with sum 1 (1e-9), sigma > 0,
-  /// all finite.
+  /// Throws InvalidArgument unless sizes agree, K >= 1, w >= 0 with sum 1 (within
+  /// kWeightSumTol), sigma > 0, all finite.
   Gmm1(std::vector<double> weights, std::vector<double> means, std::vector<double> sigmas);
 
   [[nodiscard]] int size() const { return static_cast<int>(weights_.size()); }
@@ -83,7 +85,7 @@ class Gmm2 {
   [[nodiscard]] Gaussian2 condense() const;
   /// The mixture of R x: means R mu_k, covariances R S_k R^T.
   [[nodiscard]] Gmm2 transformed(const Mat2& R) const;
-  /// Car frame -> inertial frame with heading theta (DESIGN.md: M = [[s, c], [-c, s]]).
+  /// Car frame -> inertial frame with heading theta (docs/design.md: M = [[s, c], [-c, s]]).
   [[nodiscard]] Gmm2 car_to_inertial(double heading) const;
   /// The same mixture shifted by offset (means + offset).
   [[nodiscard]] Gmm2 shifted(const Vec2& offset) const;
@@ -97,7 +99,7 @@ class Gmm2 {
   std::vector<Mat2> covs_;
 };
 
-/// M(theta) of DESIGN.md: p_inertial = M p_car.
+/// M(theta) of docs/design.md: p_inertial = M p_car.
 [[nodiscard]] Mat2 inertial_from_car(double heading);
 
 /// Probability level of the error e under one Gaussian: chi2_2 cdf of the Mahalanobis distance

@@ -3,7 +3,7 @@
 /// The Cityscapes class table (trainIds 0..18, 255 = unknown) shared by the C++ core and Python,
 /// and the semantic lookup of keypoints in a label map (nearest pixel or a majority vote).
 ///
-/// Pixel convention (DESIGN.md): x right, y down, origin at the centre of the top-left pixel,
+/// Pixel convention (docs/design.md): x right, y down, origin at the centre of the top-left pixel,
 /// x in [0, W-1], y in [0, H-1]. A label map is a cv::Mat of type CV_8UC1 holding trainIds.
 
 #include <Eigen/Core>

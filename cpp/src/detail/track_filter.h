@@ -7,8 +7,8 @@
 #include <variant>
 #include <vector>
 
-#include "kse/filter.h"
 #include "kse/gmm.h"
+#include "kse/track.h"
 
 namespace kse::detail {
 

@@ -1,0 +1,129 @@
+// SPDX-License-Identifier: Apache-2.0
+#pragma once
+/// Whole-traversal runner: the SPF or the GSF over fixes and car-frame noise mixtures, with chi2
+/// gating (eq. 12), GM gating (eq. 15), time-correlated fix errors, lost-track restarts and the
+/// evaluation of Table I. Units: metres, seconds, radians; positions in the inertial frame; noise
+/// mixtures arrive in the car frame.
+
+#include <Eigen/Core>
+#include <cstdint>
+#include <limits>
+#include <optional>
+#include <vector>
+
+#include "kse/ctrv.h"
+#include "kse/gsf.h"
+#include "kse/sr_ukf.h"
+
+namespace kse {
+
+/// Which filter the runner uses.
+enum class FilterKind { kSpf, kGsf };
+/// Measurement gating (Table I): none, chi2 on the NIS (eq. 12), GM gating (eq. 15), or the
+/// mixture chi2 gate (mixture_chi2_gate: a GM gate whose false-rejection rate is <= the level).
+enum class GatingMode { kNone, kChi2, kGm, kMixtureChi2 };
+
+/// Configuration of run_track. Initialisation: with initial_state, the filter starts at t[0]
+/// from N(initial_state, initial_cov) and updates with the fix at step 0. Otherwise it starts at
+/// an anchor fix a: the first fix that has a later fix b within init_window seconds at least
+/// max(init_baseline, init_baseline_sigmas * sigma_a) metres away (sigma_a: the largest
+/// standard deviation of a's condensed noise); position = z_a, heading = atan2(z_b - z_a),
+/// speed = |z_b - z_a| / (t_b - t_a), theta_dot = 0, covariance propagated from the two fixes'
+/// noise (plus the speed / heading change over t_b - t_a); steps before a copy the state at a
+/// (initialized = 0). Without such a pair: a and the next fix, variances at least init_sigma_*.
+/// Long predictions are cut into equal sub-steps of at most max_predict_dt; after a gap between
+/// time stamps longer than reinit_gap the filter restarts as at the start (see docs/filters.md).
+struct TrackConfig {
+  FilterKind filter = FilterKind::kSpf;
+  GatingMode gating = GatingMode::kNone;
+  double reject_level = 0.0;  ///< 1 - alpha in [0, 1): 0 never rejects; 0.01, 0.025 in Table I
+  CtrvNoise process_noise;    ///< accelerations and the yaw-rate correlation time
+  SigmaPointParams sigma_points;
+  GsfOptions gsf;
+  std::optional<Vec5> initial_state;  ///< state at t[0]; none = from the first fix(es)
+  std::optional<Mat5> initial_cov;    ///< none = diag of init_sigma_* squared
+  double init_sigma_position = 10.0;  ///< m, used only with initial_state and no initial_cov
+  double init_sigma_heading = 0.5;    ///< rad
+  double init_sigma_speed = 2.0;      ///< m/s
+  double init_sigma_yaw_rate = 0.1;   ///< rad/s
+  double init_baseline = 5.0;         ///< m, least distance between the two initialising fixes
+  double init_window = 10.0;          ///< s, most time between the two initialising fixes
+  double max_predict_dt = 0.2;        ///< s, longer predictions are cut into equal sub-steps
+  double reinit_gap = 5.0;            ///< s, a longer gap restarts the filter; inf = never
+  bool canonical_speed = true;        ///< flip (v, theta) -> (-v, theta + pi) when v < 0
+  /// Time-correlated fix errors (docs/filters.md): each fix's error is b + w, with b a
+  /// first-order Gauss-Markov process of covariance error_share * R_dom (R_dom: the heaviest
+  /// noise component, inertial) and correlation exp(-dt / error_tau) between steps, and w white
+  /// with the mixture's covariances times (1 - error_share). 0 = the paper's white-noise filter.
+  double error_share = 0.0;  ///< in [0, 1)
+  double error_tau = 10.0;   ///< s, > 0 (inf: a constant bias)
+  /// m, > 0: the correlated part's covariance is scaled down where tr/2 exceeds its square
+  /// (a systematic error has a bounded size; an uncertain fix's wide covariance is not all
+  /// systematic). inf = no bound.
+  double error_max_sigma = std::numeric_limits<double>::infinity();
+  /// Lost-track detection and restart (docs/filters.md): the filter restarts from the fixes
+  /// after lost_rejections consecutive rejected fixes (0 = never), or when |v| exceeds
+  /// max_speed; the initialisation rejects fix pairs that imply more than max_speed.
+  int lost_rejections = 10;
+  double max_speed = 60.0;  ///< m/s, > 0
+  /// Throws InvalidArgument naming the field ("reject_level: must lie in [0, 1), got 1") unless
+  /// every rule above holds, including process_noise, sigma_points and gsf (their check()).
+  /// run_track calls it first.
+  void check() const;
+};
+
+/// Output of run_track, one row per time stamp.
+struct TrackResult {
+  Eigen::MatrixXd states;                 ///< (N, 5) posterior mean at every step
+  std::vector<Mat5> covs;                 ///< N posterior covariances
+  std::vector<std::uint8_t> has_fix;      ///< fix available at the step
+  std::vector<std::uint8_t> rejected;     ///< fix available but rejected by the gate
+  std::vector<std::uint8_t> initialized;  ///< the filter was running at this step
+  std::vector<std::uint8_t> reinit;       ///< the filter restarted here after a gap
+  std::vector<std::uint8_t> coasted;      ///< prediction only, awaiting a re-initialisation
+  Eigen::VectorXd nis;                    ///< NIS of the fix (NaN where there is none)
+  std::int64_t n_fixes = 0;               ///< fixes offered to the filter (after start)
+  std::int64_t n_rejected = 0;
+  double n_r = 0.0;  ///< n_rejected / n_fixes (0 when n_fixes = 0)
+  FilterCounters counters;
+  std::int64_t merges = 0;              ///< GSF reduction merges
+  std::int64_t n_reinit = 0;            ///< restarts after a gap longer than reinit_gap
+  std::int64_t n_flips = 0;             ///< canonical (v, theta) flips (GSF: whole-bank flips)
+  std::vector<std::uint8_t> restarted;  ///< the filter restarted here after losing the track
+  std::int64_t n_restarts = 0;          ///< restarts after lost_rejections or a speed above max
+  // With ground truth (empty otherwise); statistics over initialised steps only:
+  bool has_ground_truth = false;
+  Eigen::VectorXd error;                                  ///< (N) |gt - estimate|
+  Eigen::VectorXd level;                                  ///< (N) probability level of the error
+  Eigen::Matrix<bool, Eigen::Dynamic, 3> inside;          ///< level <= 0.683 / 0.954 / 0.997
+  double d_err = 0.0;                                     ///< mean error
+  Eigen::Vector3d credibility = Eigen::Vector3d::Zero();  ///< fractions inside
+  /// Exact level: the mass of the filter's own position distribution that is denser than the
+  /// truth (SPF: chi2_2 cdf of the Mahalanobis distance; GSF: the highest-density region of the
+  /// position mixture, hpd_level), its fractions inside, the position NEES e^T P^-1 e of the
+  /// moment-matched covariance and its mean over initialised steps (ANEES, 2 when consistent).
+  Eigen::VectorXd level_exact;
+  Eigen::Vector3d credibility_exact = Eigen::Vector3d::Zero();
+  Eigen::VectorXd nees;
+  double anees = 0.0;
+};
+
+/// The credibility levels of Table I.
+inline constexpr double kCredibilityLevels[3] = {0.683, 0.954, 0.997};
+
+/// Filters one traversal: t (N) strictly increasing; fixes (N, 2) with NaN rows = no fix;
+/// mixtures (N*K, 4) rows (w, sigma_x, sigma_y, rho) in the car frame, step-major (row i*K + k),
+/// rotated to inertial with the predicted heading; ground_truth (N, 2) or empty. SPF updates
+/// with the condensed mixture (eq. 9); GSF with the mixture. Credibility: SPF by Mahalanobis
+/// (chi2_2), GSF by the bank's position mixture (kse::probability_level). Weights must sum to 1
+/// within kWeightSumTol (1e-6: float32 network output) and are renormalised. Throws InvalidArgument
+/// naming the argument.
+[[nodiscard]] TrackResult run_track(
+    const Eigen::Ref<const Eigen::VectorXd>& t,
+    const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>>& fixes,
+    const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>>& mixtures,
+    const TrackConfig& config,
+    const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>>&
+        ground_truth = Eigen::Matrix<double, 0, 2, Eigen::RowMajor>());
+
+}  // namespace kse

@@ -1,0 +1,68 @@
+// SPDX-License-Identifier: Apache-2.0
+#pragma once
+// The pieces of run_track (private to libkse): the step noise in the inertial frame, the
+// initialisation from the fixes (track_init.cc) and the per-step evaluation (track_eval.cc).
+#include <Eigen/Core>
+#include <cstdint>
+#include <vector>
+
+#include "detail/track_filter.h"
+#include "kse/track.h"
+
+namespace kse::detail {
+
+using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;
+using RowsX4 = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
+
+// The noise mixture of step i, renormalised and rotated to inertial with heading; share of the
+// dominant component's covariance goes to the correlated part, the rest stays white.
+void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double heading,
+                double share, StepNoise& out);
+// fill_noise with the correlated part's size bounded by max_sigma (per axis, m).
+void fill_noise(const Eigen::Ref<const RowsX4>& mix, int i, int k_count, double heading,
+                double share, double max_sigma, StepNoise& out);
+
+// diag of the init_sigma_* squared.
+[[nodiscard]] Mat5 default_cov(const TrackConfig& c);
+
+// A (re)start of the filter found in the fixes.
+struct Start {
+  Eigen::Index index = -1;  // -1: no fix at or after the search start
+  Vec5 state = Vec5::Zero();
+  Mat5 cov = Mat5::Identity();
+  // The line fit p + (t - t_ref) vel over the fixes fit_from..index (fit_from = -1: none); the
+  // bridge between fit_from and index reports it (not a filter posterior).
+  Eigen::Index fit_from = -1;
+  double t_ref = 0.0;
+  Vec2 p = Vec2::Zero(), vel = Vec2::Zero();
+  Mat2 cpp = Mat2::Zero(), cpv = Mat2::Zero(), cvv = Mat2::Zero();
+
+  // State and covariance of the fit at time tt: position p + tau vel with its exact covariance;
+  // heading, speed, yaw rate and their covariance as at the start (position uncorrelated).
+  void bridge(double tt, Vec5& s, Mat5& c) const;
+};
+
+// The fixes and mixtures of one traversal (run_track's inputs, validated).
+struct TrackInputs {
+  const Eigen::Ref<const Eigen::VectorXd>& t;
+  const Eigen::Ref<const RowsX2>& fixes;
+  const Eigen::Ref<const RowsX4>& mix;
+  int k_count;
+  const std::vector<std::uint8_t>& has_fix;
+};
+
+// Initialisation from the fixes at or after `from` (TrackConfig): an anchor a with a partner b
+// at least the baseline away within init_window; the covariance of (z_a, heading, speed) is the
+// linearised propagation of the two fixes' noise, plus the model's change over t_b - t_a:
+// the chord's heading is the heading at the midpoint (theta_a + theta_dot dt / 2) and the
+// average speed the speed at the midpoint (v_a + a dt / 2).
+[[nodiscard]] Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c);
+
+// Evaluation of step i against the ground truth g: the error, the levels (paper's and exact),
+// the NEES and the credibility flags, into res (est, pc: the reported position and covariance).
+void evaluate_step(TrackResult& res, Eigen::Index i, const Vec2& g, const Vec2& est, const Mat2& pc,
+                   double level, double level_exact);
+// The summary statistics of res over the initialised steps start..N-1.
+void summarise(TrackResult& res, Eigen::Index start);
+
+}  // namespace kse::detail

@@ -1,0 +1,331 @@
+// SPDX-License-Identifier: Apache-2.0
+// Whole-traversal runner: SPF or GSF (through the TrackFilter seam, track_filter.h) over fixes
+// and car-frame noise mixtures, with gating (eqs. 12, 15), time-correlated fix errors, lost-track
+// restarts and the evaluation of Table I (d_err, cov-credibility, exact levels, NEES, n_r).
+#include "kse/track.h"
+
+#include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
+#include <algorithm>
+#include <cmath>
+#include <limits>
+
+#include "detail/mat2.h"
+#include "detail/track_filter.h"
+#include "detail/track_internal.h"
+#include "kse/errors.h"
+
+namespace kse {
+
+void TrackConfig::check() const {
+  KSE_CHECK(std::isfinite(reject_level) && reject_level >= 0.0 && reject_level < 1.0,
+            "reject_level: must lie in [0, 1), got " << reject_level);
+  process_noise.check("process_noise");
+  sigma_points.check(error_share > 0.0 ? 7 : 5, "sigma_points");
+  gsf.check("gsf");
+  const double sig[4] = {init_sigma_position, init_sigma_heading, init_sigma_speed,
+                         init_sigma_yaw_rate};
+  const char* names[4] = {"init_sigma_position", "init_sigma_heading", "init_sigma_speed",
+                          "init_sigma_yaw_rate"};
+  for (int i = 0; i < 4; ++i) {
+    KSE_CHECK(std::isfinite(sig[i]) && sig[i] > 0.0, names[i] << ": must be > 0, got " << sig[i]);
+  }
+  KSE_CHECK(std::isfinite(init_baseline) && init_baseline >= 0.0,
+            "init_baseline: must be >= 0, got " << init_baseline);
+  KSE_CHECK(init_window > 0.0, "init_window: must be > 0, got " << init_window);
+  KSE_CHECK(max_predict_dt > 0.0, "max_predict_dt: must be > 0, got " << max_predict_dt);
+  KSE_CHECK(reinit_gap > 0.0, "reinit_gap: must be > 0 (inf = never), got " << reinit_gap);
+  KSE_CHECK(std::isfinite(error_share) && error_share >= 0.0 && error_share < 1.0,
+            "error_share: must lie in [0, 1), got " << error_share);
+  KSE_CHECK(error_tau > 0.0, "error_tau: must be > 0 (inf = a constant bias), got " << error_tau);
+  KSE_CHECK(error_max_sigma > 0.0,
+            "error_max_sigma: must be > 0 (inf = no bound), got " << error_max_sigma);
+  KSE_CHECK(lost_rejections >= 0,
+            "lost_rejections: must be >= 0 (0 = never restart), got " << lost_rejections);
+  KSE_CHECK(max_speed > 0.0, "max_speed: must be > 0 (inf = no bound), got " << max_speed);
+  KSE_CHECK(!initial_cov || initial_state, "initial_cov: given without initial_state");
+  if (initial_state) KSE_CHECK(initial_state->allFinite(), "initial_state: must be finite");
+  if (initial_cov) KSE_CHECK(initial_cov->allFinite(), "initial_cov: must be finite");
+}
+
+namespace {
+
+using detail::RowsX2;
+using detail::RowsX4;
+using detail::StepNoise;
+using detail::TrackFilter;
+using detail::TrackInputs;
+
+// Validates the inputs of run_track; returns which steps carry a fix and sets k_count.
+std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& t,
+                                       const Eigen::Ref<const RowsX2>& fixes,
+                                       const Eigen::Ref<const RowsX4>& mixtures,
+                                       const Eigen::Ref<const RowsX2>& ground_truth,
+                                       const TrackConfig& config, int& k_count) {
+  const Eigen::Index n = t.size();
+  KSE_CHECK(n >= 1, "t: must have at least one time stamp");
+  KSE_CHECK(t.allFinite(), "t: must be finite");
+  for (Eigen::Index i = 1; i < n; ++i) {
+    KSE_CHECK(t(i) > t(i - 1), "t: must be strictly increasing (dt > 0), but t["
+                                   << i << "] = " << t(i) << " <= t[" << i - 1
+                                   << "] = " << t(i - 1));
+  }
+  KSE_CHECK(fixes.rows() == n, "fixes: must have shape (N, 2) with N = len(t) = "
+                                   << n << ", got " << fixes.rows() << " rows");
+  KSE_CHECK(mixtures.rows() >= n && mixtures.rows() % n == 0,
+            "mixtures: must have N*K rows (N = " << n << "), got " << mixtures.rows());
+  k_count = static_cast<int>(mixtures.rows() / n);
+  KSE_CHECK(ground_truth.rows() == 0 || ground_truth.rows() == n,
+            "ground_truth: must have shape (N, 2) with N = " << n << ", got " << ground_truth.rows()
+                                                             << " rows");
+  KSE_CHECK(ground_truth.allFinite(), "ground_truth: must be finite");
+  config.check();
+  std::vector<std::uint8_t> has_fix(n, 0);
+  for (Eigen::Index i = 0; i < n; ++i) {
+    const bool nx = std::isnan(fixes(i, 0)), ny = std::isnan(fixes(i, 1));
+    KSE_CHECK(nx == ny, "fixes[" << i << "]: both coordinates must be NaN (no fix) or finite");
+    if (nx) continue;
+    KSE_CHECK(std::isfinite(fixes(i, 0)) && std::isfinite(fixes(i, 1)),
+              "fixes[" << i << "]: must be finite or NaN, got inf");
+    detail::check_mixture_rows(
+        k_count, [&](int k) { return mixtures.row(i * k_count + k).data(); }, "mixtures", i);
+    has_fix[i] = 1;
+  }
+  return has_fix;
+}
+
+// chi2_2 quantile at 0.999: -2 ln(0.001).
+constexpr double kLostNis = 13.815510557964274;
+
+// One run of run_track: the filter behind the seam, the pending (re)start, the result.
+class TrackRun {
+ public:
+  TrackRun(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<const RowsX2>& fixes,
+           const Eigen::Ref<const RowsX4>& mix, const Eigen::Ref<const RowsX2>& gt,
+           const TrackConfig& c, std::vector<std::uint8_t> has_fix, int k_count)
+      : t_(t), fixes_(fixes), mix_(mix), gt_(gt), c_(c), k_(k_count), n_(t.size()) {
+    res_.has_fix = std::move(has_fix);
+    res_.states.resize(n_, 5);
+    res_.covs.assign(n_, Mat5::Zero());
+    res_.rejected.assign(n_, 0);
+    res_.initialized.assign(n_, 0);
+    res_.reinit.assign(n_, 0);
+    res_.restarted.assign(n_, 0);
+    res_.coasted.assign(n_, 0);
+    res_.nis = Eigen::VectorXd::Constant(n_, std::numeric_limits<double>::quiet_NaN());
+    res_.has_ground_truth = gt.rows() == n_;
+    if (res_.has_ground_truth) {
+      res_.error = Eigen::VectorXd::Zero(n_);
+      res_.level = Eigen::VectorXd::Zero(n_);
+      res_.level_exact = Eigen::VectorXd::Zero(n_);
+      res_.nees = Eigen::VectorXd::Zero(n_);
+      res_.inside = Eigen::Matrix<bool, Eigen::Dynamic, 3>::Constant(n_, 3, false);
+    }
+  }
+
+  TrackResult run() {
+    start();
+    for (Eigen::Index i = start_; i < n_; ++i) {
+      bool init_step = i == start_ && !update_at_start_;
+      if (i > start_) init_step = advance(i);
+      if (reinit_at_ >= 0) res_.coasted[i] = 1;
+      if (res_.has_fix[i] && !init_step && reinit_at_ < 0) use_fix(i);
+      record(i);
+    }
+    return finish();
+  }
+
+ private:
+  [[nodiscard]] TrackInputs inputs() const {
+    return TrackInputs{t_, fixes_, mix_, k_, res_.has_fix};
+  }
+
+  // The correlated part's covariance of the first fix at or after `from`, rotated with heading.
+  Mat2 error_cov_at(Eigen::Index from, double heading) const {
+    if (!(c_.error_share > 0.0)) return Mat2::Zero();
+    for (Eigen::Index i = from; i < n_; ++i) {
+      if (!res_.has_fix[i]) continue;
+      StepNoise nz;
+      detail::fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, c_.error_max_sigma,
+                         nz);
+      return nz.correlated;
+    }
+    return c_.error_share * Mat2::Identity();
+  }
+
+  void make_filter(const Vec5& s0, const Mat5& p0, Eigen::Index at) {
+    last_b_ = error_cov_at(at, s0(2));
+    try {
+      filter_ = detail::make_track_filter(c_, s0, p0, last_b_);
+    } catch (const InvalidArgument& e) {
+      throw InvalidArgument(std::string(c_.initial_state ? "initial_cov/config: " : "") + e.what());
+    }
+    if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
+    rejections_ = 0;
+  }
+
+  // Start: the given state at t[0], or the first fix(es).
+  void start() {
+    Vec5 s0;
+    Mat5 p0;
+    if (c_.initial_state) {
+      s0 = *c_.initial_state;
+      p0 = c_.initial_cov ? *c_.initial_cov : detail::default_cov(c_);
+    } else {
+      first_ = detail::initialise(inputs(), 0, c_);
+      KSE_CHECK(first_.index >= 0,
+                "fixes: at least one fix is needed when no initial_state is given");
+      start_ = first_.index;
+      update_at_start_ = false;
+      s0 = first_.state;
+      p0 = first_.cov;
+    }
+    KSE_CHECK((p0 - p0.transpose()).cwiseAbs().maxCoeff() <= 1e-9 * p0.cwiseAbs().maxCoeff(),
+              "initial_cov: must be symmetric");
+    make_filter(s0, p0, start_);
+  }
+
+  // A (re)start from the fixes at or after `from`; the filter coasts until it happens.
+  void schedule(Eigen::Index from, bool lost) {
+    pending_ = detail::initialise(inputs(), from, c_);
+    reinit_at_ = pending_.index >= 0 ? pending_.index : n_;  // none: coast to the end
+    pending_lost_ = lost;
+  }
+
+  // Moves the filter to step i: a pending restart, or the prediction over dt. Returns whether
+  // the filter (re)started here (then the fix at i is already in its state).
+  bool advance(Eigen::Index i) {
+    const double dt = t_(i) - t_(i - 1);
+    if (dt > c_.reinit_gap && reinit_at_ < 0) schedule(i, false);
+    if (i == reinit_at_) {
+      retired_ += filter_->counters();
+      retired_merges_ += filter_->merges();
+      make_filter(pending_.state, pending_.cov, i);
+      (pending_lost_ ? res_.restarted : res_.reinit)[i] = 1;
+      ++(pending_lost_ ? res_.n_restarts : res_.n_reinit);
+      reinit_at_ = -1;
+      return true;
+    }
+    // Equal sub-steps of at most max_predict_dt (at most 100000 per interval)
+    // (a relative 1e-9 slack: dt = 0.1 from rounded time stamps is one step of 0.1).
+    const double steps = std::min(1e5, std::ceil(dt / c_.max_predict_dt * (1.0 - 1e-9)));
+    const int m = std::max(1, static_cast<int>(steps));
+    const double h = dt / m;
+    // The fix error's covariance at step i (the fix's dominant component, rotated with the
+    // heading before the prediction), or the last one where there is no fix; m sub-steps of
+    // correlation exp(-h / tau) with one covariance are exactly one step of exp(-dt / tau).
+    if (c_.error_share > 0.0 && res_.has_fix[i]) {
+      detail::fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
+                         c_.error_max_sigma, noise_);
+      last_b_ = noise_.correlated;
+    }
+    const double phi = std::exp(-h / c_.error_tau);
+    for (int q = 0; q < m; ++q) filter_->predict(h, c_.process_noise, phi, last_b_);
+    return false;
+  }
+
+  void use_fix(Eigen::Index i) {
+    ++res_.n_fixes;
+    const Vec2 z = fixes_.row(i).transpose();
+    detail::fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
+                       c_.error_max_sigma, noise_);
+    // NIS under the step's noise, and under its dominant component alone (lost track below).
+    double nis_dom = 0.0;
+    filter_->nis(z, noise_.condensed, (1.0 - c_.error_share) * noise_.dominant, res_.nis(i),
+                 nis_dom);
+    bool reject =
+        detail::gate_rejects(c_, res_.nis(i), z - filter_->measurement_mean(), noise_, *filter_);
+    if (!reject) {  // the speed gate: an update that implies more than max_speed is undone
+      const bool bounded = std::isfinite(c_.max_speed);
+      if (bounded) filter_->save();
+      filter_->update(z, noise_);
+      reject = bounded && !(std::abs(filter_->speed()) <= c_.max_speed);
+      if (reject) filter_->restore();
+    }
+    // Lost track: lost_rejections fixes in a row rejected, or far outside the prediction under
+    // their dominant component alone (NIS above its 99.9 % quantile: a mixture's wide component
+    // can keep every fix "plausible" while the filter sits far from all of them).
+    const bool suspect = reject || !(nis_dom <= kLostNis);
+    rejections_ = suspect ? rejections_ + 1 : 0;
+    if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
+    if (reject) {
+      res_.rejected[i] = 1;
+      ++res_.n_rejected;
+      return;
+    }
+    if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
+  }
+
+  void record(Eigen::Index i) {
+    res_.initialized[i] = 1;
+    const bool bridged = reinit_at_ >= 0 && pending_.fit_from >= 0 && i >= pending_.fit_from;
+    Vec5 s;
+    if (bridged) {
+      pending_.bridge(t_(i), s, res_.covs[i]);
+    } else {
+      filter_->vehicle_moments(s, res_.covs[i]);
+    }
+    res_.states.row(i) = s.transpose();
+    if (!res_.has_ground_truth) return;
+    const Vec2 g = gt_.row(i).transpose();
+    const Vec2 est = s.head<2>();
+    const Mat2 pc = res_.covs[i].topLeftCorner<2, 2>();
+    if (bridged) {
+      const double level = probability_level(Gaussian2{est, pc}, g);
+      detail::evaluate_step(res_, i, g, est, pc, level, level);
+    } else {
+      detail::evaluate_step(res_, i, g, est, pc, filter_->level(g), filter_->level_exact(g));
+    }
+  }
+
+  TrackResult finish() {
+    for (Eigen::Index i = 0; i < start_; ++i) {
+      if (first_.fit_from >= 0 && i >= first_.fit_from) {
+        Vec5 sb;
+        first_.bridge(t_(i), sb, res_.covs[i]);
+        res_.states.row(i) = sb.transpose();
+      } else {
+        res_.states.row(i) = res_.states.row(start_);
+        res_.covs[i] = res_.covs[start_];
+      }
+    }
+    res_.n_r = res_.n_fixes > 0 ? static_cast<double>(res_.n_rejected) / res_.n_fixes : 0.0;
+    res_.counters = retired_;
+    res_.counters += filter_->counters();
+    res_.merges = retired_merges_ + filter_->merges();
+    if (res_.has_ground_truth) detail::summarise(res_, start_);
+    return std::move(res_);
+  }
+
+  const Eigen::Ref<const Eigen::VectorXd>& t_;
+  const Eigen::Ref<const RowsX2>& fixes_;
+  const Eigen::Ref<const RowsX4>& mix_;
+  const Eigen::Ref<const RowsX2>& gt_;
+  const TrackConfig& c_;
+  const int k_;
+  const Eigen::Index n_;
+  TrackResult res_;
+  std::unique_ptr<TrackFilter> filter_;
+  detail::Start first_, pending_;
+  Eigen::Index start_ = 0, reinit_at_ = -1;  // reinit_at_ >= 0: restart pending (coasting)
+  bool update_at_start_ = true, pending_lost_ = false;
+  int rejections_ = 0;  // consecutive rejected fixes
+  Mat2 last_b_ = Mat2::Zero();
+  StepNoise noise_;
+  FilterCounters retired_;  // counters of filters replaced by a restart
+  std::int64_t retired_merges_ = 0;
+};
+
+}  // namespace
+
+TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
+                      const Eigen::Ref<const RowsX2>& fixes,
+                      const Eigen::Ref<const RowsX4>& mixtures, const TrackConfig& config,
+                      const Eigen::Ref<const RowsX2>& ground_truth) {
+  int k_count = 0;
+  std::vector<std::uint8_t> has_fix =
+      check_inputs(t, fixes, mixtures, ground_truth, config, k_count);
+  return TrackRun(t, fixes, mixtures, ground_truth, config, std::move(has_fix), k_count).run();
+}
+
+}  // namespace kse
