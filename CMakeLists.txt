@@ -105,13 +105,18 @@ include(CMakePackageConfigHelpers)
 install(TARGETS kse EXPORT kseTargets
         ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp
         LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp)
+# The public headers only: libkse's private ones live in cpp/src/detail and are not installed.
 install(DIRECTORY cpp/include/kse DESTINATION ${CMAKE_INSTALL_INCLUDEDIR} COMPONENT cpp)
+install(EXPORT kseTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse COMPONENT cpp)
+# kse::torch has its own export set, loaded only by find_package(kse COMPONENTS torch): an
+# application that links only kse::kse needs no torch (and no Python) to configure.
 if(TARGET kse_torch)
-  install(TARGETS kse_torch EXPORT kseTargets
+  install(TARGETS kse_torch EXPORT kseTorchTargets
           ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp
           LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp)
+  install(EXPORT kseTorchTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse
+          COMPONENT cpp)
 endif()
-install(EXPORT kseTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse COMPONENT cpp)
 if(TARGET kse_torch)
   set(KSE_HAS_TORCH ON)
 else()

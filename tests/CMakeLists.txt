@@ -20,16 +20,29 @@ if(TARGET kse_torch)
   endif()
 endif()
 
-# A C++ application that finds the *installed* package with find_package(kse).
+# A C++ application that finds the *installed* package with find_package(kse): one linking only
+# kse::kse (configures with no torch and no Python to be found), and, where kse::torch is built,
+# one that asks for COMPONENTS torch and links kse::torch.
 if(NOT KSE_SANITIZE)
+  set(KSE_CONSUMER_ARGS
+      -DKSE_BUILD_DIR=${CMAKE_BINARY_DIR}
+      -DKSE_CONSUMER_SRC=${CMAKE_CURRENT_SOURCE_DIR}/consumer
+      -DKSE_PYTHON=${Python_EXECUTABLE}
+      -DKSE_GENERATOR=${CMAKE_GENERATOR}
+      -DCMAKE_MAKE_PROGRAM=${CMAKE_MAKE_PROGRAM}
+      -DKSE_CXX_COMPILER=${CMAKE_CXX_COMPILER})
   add_test(NAME consumer_project
-           COMMAND ${CMAKE_COMMAND}
-                   -DKSE_BUILD_DIR=${CMAKE_BINARY_DIR}
-                   -DKSE_CONSUMER_SRC=${CMAKE_CURRENT_SOURCE_DIR}/consumer
+           COMMAND ${CMAKE_COMMAND} ${KSE_CONSUMER_ARGS}
                    -DKSE_WORK=${CMAKE_BINARY_DIR}/consumer-test
-                   -DKSE_PYTHON=${Python_EXECUTABLE}
                    -DKSE_APPS_DIR=${PROJECT_SOURCE_DIR}/apps
                    -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run_consumer.cmake)
+  if(TARGET kse_torch)
+    add_test(NAME consumer_project_torch
+             COMMAND ${CMAKE_COMMAND} ${KSE_CONSUMER_ARGS}
+                     -DKSE_WORK=${CMAKE_BINARY_DIR}/consumer-torch-test
+                     -DKSE_CONSUMER_TORCH=ON
+                     -P ${CMAKE_CURRENT_SOURCE_DIR}/consumer/run_consumer.cmake)
+  endif()
 endif()
 
 # pytest against the build-tree extension (python/ sources + ${CMAKE_BINARY_DIR}/python/kse/_core).

@@ -2,7 +2,24 @@
 cmake_minimum_required(VERSION 3.18)
 project(kse_consumer LANGUAGES CXX)
 set(CMAKE_CXX_STANDARD 17)
+option(KSE_CONSUMER_TORCH "Ask for the torch component and link kse::torch" OFF)
+
+if(KSE_CONSUMER_TORCH)
+  # An application of the TorchScript component: finds libtorch through the package.
+  find_package(kse 0.1 REQUIRED COMPONENTS torch)
+  if(NOT TARGET kse::torch)
+    message(FATAL_ERROR "find_package(kse COMPONENTS torch) gave no kse::torch")
+  endif()
+  add_executable(kse_consumer main_torch.cc)
+  target_link_libraries(kse_consumer PRIVATE kse::torch)
+  return()
+endif()
+
+# An application of libkse alone: needs Eigen and OpenCV, never torch.
 find_package(kse 0.1 REQUIRED)
+if(TARGET kse::torch OR DEFINED Torch_FOUND)
+  message(FATAL_ERROR "find_package(kse) without components loaded the torch component")
+endif()
 add_executable(kse_consumer main.cc)
 target_link_libraries(kse_consumer PRIVATE kse::kse)
 
