@@ -32,12 +32,18 @@ if(KSE_SANITIZE)
 endif()
 
 # ---- libkse ------------------------------------------------------------------------------------
-file(GLOB KSE_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/*.cc)
+# sr_ukf / gsf: the filters; track, track_init, track_eval, track_filter: run_track; gmm, hpd:
+# the mixtures; ctrv, dkpm, names, semantics, version. Private headers: cpp/src/detail.
+set(KSE_SOURCES
+  ctrv.cc dkpm.cc gmm.cc gsf.cc hpd.cc names.cc semantics.cc sr_ukf.cc track.cc track_eval.cc
+  track_filter.cc track_init.cc version.cc)
+list(TRANSFORM KSE_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/)
 add_library(kse ${KSE_SOURCES})
 add_library(kse::kse ALIAS kse)
 target_include_directories(kse PUBLIC
   $<BUILD_INTERFACE:${CMAKE_CURRENT_SOURCE_DIR}/cpp/include>
   $<INSTALL_INTERFACE:include>)
+target_include_directories(kse PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src)  # detail/*.h
 target_link_libraries(kse PUBLIC Eigen3::Eigen kse_opencv_core kse_opencv_imgproc Threads::Threads)
 target_compile_options(kse PRIVATE ${KSE_WARNINGS})
 target_compile_definitions(kse PUBLIC KSE_VERSION="${PROJECT_VERSION}")
@@ -99,13 +105,18 @@ include(CMakePackageConfigHelpers)
 install(TARGETS kse EXPORT kseTargets
         ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp
         LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp)
+# The public headers only: libkse's private ones live in cpp/src/detail and are not installed.
 install(DIRECTORY cpp/include/kse DESTINATION ${CMAKE_INSTALL_INCLUDEDIR} COMPONENT cpp)
+install(EXPORT kseTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse COMPONENT cpp)
+# kse::torch has its own export set, loaded only by find_package(kse COMPONENTS torch): an
+# application that links only kse::kse needs no torch (and no Python) to configure.
 if(TARGET kse_torch)
-  install(TARGETS kse_torch EXPORT kseTargets
+  install(TARGETS kse_torch EXPORT kseTorchTargets
           ARCHIVE DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp
           LIBRARY DESTINATION ${CMAKE_INSTALL_LIBDIR} COMPONENT cpp)
+  install(EXPORT kseTorchTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse
+          COMPONENT cpp)
 endif()
-install(EXPORT kseTargets NAMESPACE kse:: DESTINATION ${CMAKE_INSTALL_LIBDIR}/cmake/kse COMPONENT cpp)
 if(TARGET kse_torch)
   set(KSE_HAS_TORCH ON)
 else()

@@ -15,7 +15,6 @@
 #include <string>
 #include <vector>
 
-#include "kse/filter.h"
 #include "kse/kse.h"
 #include "kse/names.h"
 

@@ -1,13 +1,14 @@
 // SPDX-License-Identifier: Apache-2.0
 // Bindings of the Gaussian-sum filter (kse/filter.h; kse/gsf.h after the header split):
 // GsfOptions, GsfComponent and the 5-state GaussianSumFilter.
+#include "kse/gsf.h"
+
 #include <sstream>
 #include <string>
 #include <vector>
 
 #include "common.h"
 #include "fields.h"
-#include "kse/filter.h"
 
 namespace kse::py {
 

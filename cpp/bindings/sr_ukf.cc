@@ -1,12 +1,13 @@
 // SPDX-License-Identifier: Apache-2.0
 // Bindings of the square-root UKF (kse/filter.h; kse/sr_ukf.h after the header split):
 // SigmaPointParams, FilterCounters, UpdateInfo, MeasurementPrediction and SquareRootUkf.
+#include "kse/sr_ukf.h"
+
 #include <sstream>
 #include <string>
 
 #include "common.h"
 #include "fields.h"
-#include "kse/filter.h"
 
 namespace kse::py {
 

@@ -2,13 +2,14 @@
 // Bindings of the whole-traversal runner (kse/filter.h; kse/track.h after the header split):
 // TrackConfig (nested like the C++ struct, repr = its constructor call, with_overrides for
 // nested override dicts), TrackResult and run_track (GIL released).
+#include "kse/track.h"
+
 #include <optional>
 #include <string>
 #include <vector>
 
 #include "common.h"
 #include "fields.h"
-#include "kse/filter.h"
 
 namespace kse::py {
 namespace {

@@ -1,6 +1,4 @@
 // SPDX-License-Identifier: Apache-2.0
-#include "kse/filter.h"
-
 #include <gtest/gtest.h>
 
 #include <Eigen/Cholesky>
@@ -10,8 +8,11 @@
 #include <limits>
 #include <random>
 
+#include "detail/filter_internal.h"
 #include "kse/errors.h"
-#include "kse/filter_internal.h"
+#include "kse/gsf.h"
+#include "kse/sr_ukf.h"
+#include "kse/track.h"
 
 namespace {
 

@@ -1,6 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 // run_track end to end (so that the sanitizer build covers the runner, its filter seam and the
 // gates): outliers at the start and mid-drive, every filter x gating x fix-error model.
+#include "kse/track.h"
+
 #include <gtest/gtest.h>
 
 #include <cmath>
@@ -8,7 +10,6 @@
 #include <vector>
 
 #include "kse/errors.h"
-#include "kse/filter.h"
 
 namespace {
 

@@ -9,7 +9,8 @@
 #include <string>
 #include <string_view>
 
-#include "kse/filter.h"
+#include "kse/gsf.h"
+#include "kse/track.h"
 
 namespace kse {
 
