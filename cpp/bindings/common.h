@@ -11,6 +11,7 @@
 #include <pybind11/stl.h>
 
 #include <cmath>
+#include <cstdint>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -52,6 +53,35 @@ inline void check_finite(const Array& a, const char* name) {
 inline Eigen::Map<const RowMatrixXd> rows_view(const Array& a, Eigen::Index rows,
                                                Eigen::Index cols) {
   return Eigen::Map<const RowMatrixXd>(a.data(), rows, cols);
+}
+
+/// A Python integer (or anything with __index__, not bool) in [lo, hi]; out of range or not an
+/// integer is a ValueError naming the argument (pybind11's int casters raise TypeError or
+/// OverflowError instead).
+inline long long int_arg(const py::handle& h, const char* name, long long lo, long long hi) {
+  KSE_CHECK(!py::isinstance<py::bool_>(h) && PyIndex_Check(h.ptr()),
+            name << ": must be an integer, got " << std::string(py::repr(h)));
+  const py::int_ i = py::reinterpret_steal<py::int_>(PyNumber_Index(h.ptr()));
+  int overflow = 0;
+  const long long v = PyLong_AsLongLongAndOverflow(i.ptr(), &overflow);
+  KSE_CHECK(overflow == 0 && v >= lo && v <= hi, name << ": must be an integer in [" << lo << ", "
+                                                      << hi << "], got "
+                                                      << std::string(py::repr(h)));
+  return v;
+}
+
+/// A seed: any integer in [0, 2^64 - 1].
+inline std::uint64_t seed_arg(const py::handle& h, const char* name) {
+  KSE_CHECK(!py::isinstance<py::bool_>(h) && PyIndex_Check(h.ptr()),
+            name << ": must be an integer, got " << std::string(py::repr(h)));
+  const py::int_ i = py::reinterpret_steal<py::int_>(PyNumber_Index(h.ptr()));
+  const bool negative = PyObject_RichCompareBool(i.ptr(), py::int_(0).ptr(), Py_LT) == 1;
+  const unsigned long long v = negative ? 0ULL : PyLong_AsUnsignedLongLong(i.ptr());
+  const bool bad = negative || (v == static_cast<unsigned long long>(-1) && PyErr_Occurred());
+  if (bad) PyErr_Clear();
+  KSE_CHECK(!bad,
+            name << ": must be an integer in [0, 2**64 - 1], got " << std::string(py::repr(h)));
+  return v;
 }
 
 /// The generic checked input: a finite array of shape (R,) (C = 1) or (R, C), copied into the

@@ -35,7 +35,11 @@ void bind_ctrv(py::module_& m) {
       [](const py::object& s, double dt, double tau) -> Vec5 {
         KSE_CHECK(std::isfinite(dt), "dt: must be finite, got " << dt);
         KSE_CHECK(tau > 0.0, "yaw_rate_tau: must be > 0 (inf = CTRV), got " << tau);
-        return ctrv_transition(fixed_arg<5>(s, "state"), dt, tau);
+        const Vec5 out = ctrv_transition(fixed_arg<5>(s, "state"), dt, tau);
+        // |v dt| near the largest double overflows the position: refuse, never return NaN.
+        KSE_CHECK(out.allFinite(),
+                  "dt: too long for a finite prediction of this state, got " << dt << " s");
+        return out;
       },
       py::arg("state"), py::arg("dt"), py::kw_only(),
       py::arg("yaw_rate_tau") = std::numeric_limits<double>::infinity(),

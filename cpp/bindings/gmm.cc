@@ -215,7 +215,9 @@ void bind_gmm2(py::module_& m) {
           py::arg("x"), "log p(x) for one point (2,) -> float or rows (N, 2) -> (N,).")
       .def(
           "sample",
-          [](const Gmm2& g, int n, std::uint64_t seed) {
+          [](const Gmm2& g, const py::object& n_obj, const py::object& seed_obj) {
+            const int n = static_cast<int>(int_arg(n_obj, "n", 0, 100'000'000));
+            const std::uint64_t seed = seed_arg(seed_obj, "seed");
             Eigen::MatrixXd s;
             {
               py::gil_scoped_release release;
@@ -272,9 +274,18 @@ void bind_functions(py::module_& m) {
       py::arg("g"), py::arg("x"),
       "Exact HPD level of x: the mass P[p(Y) >= p(x)] of the highest-density region whose boundary "
       "passes through x (deterministic quadrature, uniform on [0, 1] for x drawn from g).");
-  m.def("chi2_quantile", &chi2_quantile, py::arg("p"), py::arg("nu") = 2,
-        "x with P(chi2_nu <= x) = p, 0 <= p < 1.");
-  m.def("chi2_cdf", &chi2_cdf, py::arg("x"), py::arg("nu") = 2, "P(chi2_nu <= x).");
+  m.def(
+      "chi2_quantile",
+      [](double p, const py::object& nu) {
+        return chi2_quantile(p, static_cast<int>(int_arg(nu, "nu", 1, 1'000'000)));
+      },
+      py::arg("p"), py::arg("nu") = 2, "x with P(chi2_nu <= x) = p, 0 <= p < 1.");
+  m.def(
+      "chi2_cdf",
+      [](double x, const py::object& nu) {
+        return chi2_cdf(x, static_cast<int>(int_arg(nu, "nu", 1, 1'000'000)));
+      },
+      py::arg("x"), py::arg("nu") = 2, "P(chi2_nu <= x).");
 }
 
 void bind_gates(py::module_& m) {

@@ -32,7 +32,9 @@ namespace {
 
 void bind_options(py::module_& m) {
   py::class_<GsfOptions> cls(m, "GsfOptions", "Mixture reduction of the GSF: prune, merge, cap.");
-  cls.def(py::init([](int cap, double prune, const py::object& merge) {
+  cls.def(py::init([](const py::object& cap_obj, double prune, const py::object& merge) {
+            const int cap =
+                static_cast<int>(int_arg(cap_obj, "max_components", 1, GsfOptions::kMaxComponents));
             const GsfOptions o{cap, prune, enum_value<MergeCriterion>(merge, "merge")};
             check_gsf_options(o, "");
             return o;

@@ -5,6 +5,7 @@
 // binding files (enum_value), which names the argument in its errors.
 #include "kse/names.h"
 
+#include <limits>
 #include <string>
 
 #include "common.h"
@@ -107,9 +108,8 @@ double number_value(const py::handle& h, const std::string& path) {
 }
 
 int int_value(const py::handle& h, const std::string& path) {
-  const bool integer = !py::isinstance<py::bool_>(h) && PyIndex_Check(h.ptr());
-  KSE_CHECK(integer, path << ": must be an integer, got " << std::string(py::repr(h)));
-  return h.cast<int>();
+  return static_cast<int>(
+      int_arg(h, path.c_str(), std::numeric_limits<int>::min(), std::numeric_limits<int>::max()));
 }
 
 bool bool_value(const py::handle& h, const std::string& path) {

@@ -33,14 +33,26 @@ void bind_semantics(py::module_& m) {
       });
   m.def("cityscapes_classes", &cityscapes_classes,
         "The 19 Cityscapes classes (trainIds 0..18) in order; 255 is unknown.");
-  m.def("is_dynamic_class", &is_dynamic_class, py::arg("label"),
-        "True for the dynamic classes, trainIds 11..18.");
-  m.def("class_encoding_index", &class_encoding_index, py::arg("label"),
-        "Index into the encoding table se[]: 0..18 -> itself, 255 -> 19.");
+  m.def(
+      "is_dynamic_class",
+      [](const py::object& label) {
+        return is_dynamic_class(
+            static_cast<int>(int_arg(label, "label", -(1LL << 31), (1LL << 31) - 1)));
+      },
+      py::arg("label"), "True for the dynamic classes, trainIds 11..18.");
+  m.def(
+      "class_encoding_index",
+      [](const py::object& label) {
+        return class_encoding_index(
+            static_cast<int>(int_arg(label, "label", -(1LL << 31), (1LL << 31) - 1)));
+      },
+      py::arg("label"), "Index into the encoding table se[]: 0..18 -> itself, 255 -> 19.");
 
   py::class_<LookupOptions>(m, "LookupOptions", "Options of the semantic lookup.")
-      .def(py::init([](int window) { return LookupOptions{window}; }), py::kw_only(),
-           py::arg("window") = 1)
+      .def(py::init([](const py::object& window) {
+             return LookupOptions{static_cast<int>(int_arg(window, "window", 1, 1'000'001))};
+           }),
+           py::kw_only(), py::arg("window") = 1)
       .def_readwrite("window", &LookupOptions::window)
       .def("__repr__", [](const LookupOptions& o) {
         return "LookupOptions(window=" + std::to_string(o.window) + ")";

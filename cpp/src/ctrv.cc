@@ -31,6 +31,7 @@ double sinc(double h) {
 }
 
 Vec5 ctrv_transition(const Vec5& s, double dt) {
+  KSE_CHECK(dt >= 0.0 && std::isfinite(dt), "dt: must be finite and >= 0, got " << dt);
   const double w = s(4) * dt;
   const double mid = s(2) + 0.5 * w;
   const double arc = s(3) * dt * sinc(0.5 * w);  // chord length of the arc
@@ -46,6 +47,12 @@ Vec5 ctrv_transition(const Vec5& s, double dt, double tau) {
   // OU yaw rate: theta_dot(u) = e^(-u/tau) theta_dot. The total turn over dt is
   // tau (1 - e^(-dt/tau)) theta_dot; the position follows the constant-curvature arc with the
   // same total turn (exact as tau -> inf, second order in dt / tau otherwise).
+  KSE_CHECK(dt >= 0.0 && std::isfinite(dt), "dt: must be finite and >= 0, got " << dt);
+  if (dt == 0.0) {  // the limit turn_time / dt -> 1: no motion, the state itself
+    Vec5 out = s;
+    out(2) = wrap_angle(s(2));
+    return out;
+  }
   const double decay = std::exp(-dt / tau);
   const double turn_time = -tau * std::expm1(-dt / tau);  // tau (1 - e^(-dt/tau)), no cancellation
   Vec5 eff = s;
@@ -56,6 +63,7 @@ Vec5 ctrv_transition(const Vec5& s, double dt, double tau) {
 }
 
 Eigen::Matrix<double, 5, 2> ctrv_noise_factor(double heading, double dt, const CtrvNoise& noise) {
+  KSE_CHECK(dt >= 0.0 && std::isfinite(dt), "dt: must be finite and >= 0, got " << dt);
   const double h2 = 0.5 * dt * dt;
   Eigen::Matrix<double, 5, 2> g = Eigen::Matrix<double, 5, 2>::Zero();
   g(0, 0) = h2 * std::cos(heading) * noise.sigma_accel;
@@ -76,8 +84,13 @@ Eigen::Matrix<double, 5, 2> ctrv_noise_factor(double heading, double dt, const C
 }
 
 Mat5 ctrv_process_noise(double heading, double dt, const CtrvNoise& noise) {
+  KSE_CHECK(std::isfinite(heading), "heading: must be finite, got " << heading);
+  noise.check("noise");
   const Eigen::Matrix<double, 5, 2> g = ctrv_noise_factor(heading, dt, noise);
-  return g * g.transpose();
+  const Mat5 q = g * g.transpose();
+  // dt^4 sigma^2 overflows near dt ~ 1e77 s: refuse rather than return inf * 0 = NaN entries.
+  KSE_CHECK(q.allFinite(), "dt: too long for a finite process noise, got " << dt << " s");
+  return q;
 }
 
 }  // namespace kse

@@ -59,6 +59,11 @@ void check_cov(const Mat2& c, const std::string& what) {
                              << c(1, 0) << ", " << c(1, 1) << "]]");
   KSE_CHECK(spd2(c), what << ": must be symmetric positive definite, got [[" << c(0, 0) << ", "
                           << c(0, 1) << "], [" << c(1, 0) << ", " << c(1, 1) << "]]");
+  // Variances beyond kSigmaMax^2 make the determinant overflow (every density would be 0).
+  constexpr double kVarMax = detail::kSigmaMax * detail::kSigmaMax;
+  KSE_CHECK(c(0, 0) <= kVarMax && c(1, 1) <= kVarMax,
+            what << ": variances must be <= " << kVarMax << " m^2, got [[" << c(0, 0) << ", "
+                 << c(0, 1) << "], [" << c(1, 0) << ", " << c(1, 1) << "]]");
 }
 
 Mat2 symmetrized(const Mat2& c) {
@@ -113,10 +118,33 @@ double acklam_quantile(double p) {
          (((((b[0] * r + b[1]) * r + b[2]) * r + b[3]) * r + b[4]) * r + 1.0);
 }
 
+// log Phi(z) for z <= -30 from the asymptotic series of Mills' ratio,
+// Phi(z) = phi(z) / x (1 - 1/x^2 + 3/x^4 - 15/x^6 + ...), x = -z (Abramowitz & Stegun 26.2.12);
+// seven terms leave a relative error below 1e-16 for x >= 30.
+double log_lower_tail(double z) {
+  const double x = -z, r = 1.0 / (x * x);
+  const double series =
+      1.0 + r * (-1.0 + r * (3.0 + r * (-15.0 + r * (105.0 + r * (-945.0 + r * 10395.0)))));
+  return -0.5 * x * x - std::log(x * kSqrt2Pi) + std::log(series);
+}
+
 // Phi^-1(p) for p <= 0.5 (z <= 0), refined on the lower tail Phi(z) = Q(-z) so that tiny p keep
 // full relative accuracy. Halley's method on Phi(z) - p (cubic convergence from the 1e-9 guess).
 double lower_quantile(double p) {
   double z = acklam_quantile(p);
+  if (p < std::numeric_limits<double>::min()) {
+    // Denormal p: Phi(z) itself would be a denormal with few significant bits, so Newton runs
+    // on log Phi(z) - log p, whose derivative phi / Phi stays of order |z|.
+    const double log_p = std::log(p);
+    for (int it = 0; it < 6; ++it) {
+      const double lphi = log_lower_tail(z);
+      const double slope = std::exp(-0.5 * z * z - std::log(kSqrt2Pi) - lphi);
+      const double step = (lphi - log_p) / slope;
+      z -= step;
+      if (std::abs(step) <= 1e-16 * std::abs(z)) break;
+    }
+    return z;
+  }
   for (int it = 0; it < 3; ++it) {
     const double e = norm_sf(-z) - p;
     const double u = e * kSqrt2Pi * std::exp(0.5 * z * z);  // e / phi(z)
@@ -437,8 +465,14 @@ Eigen::VectorXd Gmm2::log_pdf(const Eigen::Ref<const Eigen::MatrixXd>& x) const 
         continue;
       }
       const double ux = x(n, 0) - means_[i].x(), uy = x(n, 1) - means_[i].y();
-      t[i] = lw[i] - 0.5 * (i00[i] * ux * ux + 2.0 * i01[i] * ux * uy + i11[i] * uy * uy);
+      t[i] = lw[i] - 0.5 * detail::safe_quadratic(ux, uy, [&](double a, double b) {
+                       return i00[i] * a * a + 2.0 * i01[i] * a * b + i11[i] * b * b;
+                     });
       tmax = std::max(tmax, t[i]);
+    }
+    if (std::isinf(tmax)) {  // every component's density underflows: log p = -inf
+      out(n) = tmax;
+      continue;
     }
     double s = 0.0;
     for (int i = 0; i < k; ++i) s += std::exp(t[i] - tmax);
@@ -544,8 +578,9 @@ double probability_level(const Gmm2& g, const Vec2& e) {
   Vec2 mu_bar = Vec2::Zero();
   for (int i = 0; i < g.size(); ++i) mu_bar += g.weights()[i] * g.means()[i];
   const Vec2 u = e - mu_bar;
-  const double r = u.norm();
+  const double r = detail::safe_norm(u);
   if (r == 0.0) return 0.0;
+  if (std::isinf(r)) return 1.0;  // farther than any finite region
   const Gmm1 pd = g.marginal(u / r);
   // 1 - 2 sf(r) = sum_k w_k erf((r - m_k) / (s_k sqrt 2)): no cancellation for small r.
   double level = 0.0;
@@ -623,13 +658,17 @@ GmGateResult gm_gate(const Vec2& innovation, const Gmm2& measurement, const Gmm2
   KSE_CHECK(innovation.allFinite(), "innovation: must be finite");
   check_level(reject_level);
   GmGateResult r;
-  r.distance = innovation.norm();
+  r.distance = detail::safe_norm(innovation);
   if (r.distance == 0.0) return r;  // the direction is undefined: accept
   if (reject_level == 0.0) {
     r.beta_meas = r.beta_pred = kInf;
     return r;
   }
-  const Vec2 d = innovation / r.distance;
+  // The direction from the scaled innovation, so that it is a unit vector even where the
+  // distance overflows (an innovation near the largest double: rejected below).
+  const double big = innovation.cwiseAbs().maxCoeff();
+  const Vec2 v = innovation / big;
+  const Vec2 d = std::isinf(r.distance) ? Vec2(v / v.norm()) : Vec2(innovation / r.distance);
   const double tail = 0.5 * reject_level;  // (1 - alpha) / 2, eq. (14)
   r.beta_meas = tail_threshold(measurement.marginal(d), tail);
   r.beta_pred = tail_threshold(predicted.marginal(d), tail);
@@ -841,8 +880,9 @@ Eigen::VectorXd mahalanobis2_batch(const Eigen::Ref<const RowMatrixXd>& params,
   for (Eigen::Index r = 0; r < n; ++r) {
     double a, b, c;
     condense_row(params.row(r).data(), k, &a, &b, &c);
-    const double ex = errors(r, 0), ey = errors(r, 1);
-    out(r) = (c * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / (a * c - b * b);  // eq. (17)
+    Mat2 cov;
+    cov << a, b, b, c;
+    out(r) = mahalanobis2(Vec2(errors(r, 0), errors(r, 1)), cov);  // eq. (17)
   }
   return out;
 }
@@ -866,10 +906,15 @@ Eigen::VectorXd log_pdf_batch(const Eigen::Ref<const RowMatrixXd>& params,
         continue;
       }
       const double om = (1.0 - rho) * (1.0 + rho);
-      const double zx = ux / sx, zy = uy / sy;
-      const double q = (zx * zx - 2.0 * rho * zx * zy + zy * zy) / om;
+      const double q = detail::safe_quadratic(ux / sx, uy / sy, [&](double zx, double zy) {
+        return (zx * zx - 2.0 * rho * zx * zy + zy * zy) / om;
+      });
       t[i] = std::log(w) - kLog2Pi - std::log(sx * sy) - 0.5 * std::log(om) - 0.5 * q;
       tmax = std::max(tmax, t[i]);
+    }
+    if (std::isinf(tmax)) {  // every component's density underflows: log p = -inf
+      out(r) = tmax;
+      continue;
     }
     double s = 0.0;
     for (int i = 0; i < k; ++i) s += std::exp(t[i] - tmax);

@@ -18,7 +18,11 @@ using detail::lower_from_qr_fixed;
 using detail::residual;
 
 void GsfOptions::check(const char* name) const {
-  KSE_CHECK(max_components >= 1, name << ".max_components: must be >= 1, got " << max_components);
+  // The cap bounds the work per step (the reduction is quadratic in the bank size): 1000
+  // components at K = 3 is already ~10 ms a step.
+  KSE_CHECK(
+      max_components >= 1 && max_components <= kMaxComponents,
+      name << ".max_components: must lie in [1, " << kMaxComponents << "], got " << max_components);
   KSE_CHECK(std::isfinite(prune_weight) && prune_weight >= 0.0 && prune_weight < 1.0,
             name << ".prune_weight: must lie in [0, 1), got " << prune_weight);
   KSE_CHECK(merge == MergeCriterion::kRunnalls || merge == MergeCriterion::kSalmond,

@@ -33,7 +33,8 @@ void TrackConfig::check() const {
   KSE_CHECK(std::isfinite(init_baseline) && init_baseline >= 0.0,
             "init_baseline: must be >= 0, got " << init_baseline);
   KSE_CHECK(init_window > 0.0, "init_window: must be > 0, got " << init_window);
-  KSE_CHECK(max_predict_dt > 0.0, "max_predict_dt: must be > 0, got " << max_predict_dt);
+  // A lower bound: each sub-step costs a prediction (1e-300 s would cost 1e5 of them per step).
+  KSE_CHECK(max_predict_dt >= 1e-4, "max_predict_dt: must be >= 1e-4 s, got " << max_predict_dt);
   KSE_CHECK(reinit_gap > 0.0, "reinit_gap: must be > 0 (inf = never), got " << reinit_gap);
   KSE_CHECK(std::isfinite(error_share) && error_share >= 0.0 && error_share < 1.0,
             "error_share: must lie in [0, 1), got " << error_share);

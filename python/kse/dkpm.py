@@ -55,11 +55,53 @@ def _labels(a: object, name: str) -> np.ndarray:
     return np.ascontiguousarray(arr)
 
 
+_INT32_MAX = 2**31 - 1
+
+
+def _int_array(a: object, name: str, lo: int, hi: int) -> np.ndarray:
+    """An integer array with every value in [lo, hi], as int64; floats, bools, complex numbers
+    and values that would wrap around in a narrower type are a ValueError naming ``name``."""
+    arr = np.asarray(a)
+    if arr.size == 0:
+        return arr.astype(np.int64)
+    if arr.dtype == object:  # Python ints beyond int64
+        try:
+            arr = np.asarray(a, dtype=np.int64)
+        except (OverflowError, TypeError, ValueError):
+            raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {a!r}") from None
+    if arr.dtype == np.bool_ or not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name}: must hold integers, got dtype {arr.dtype}")
+    if arr.min() < lo or arr.max() > hi:
+        bad = arr[(arr < lo) | (arr > hi)].flat[0]
+        raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {bad}")
+    return arr.astype(np.int64)
+
+
+def _real_array(a: object, name: str) -> np.ndarray:
+    """A float32 array of real, finite-in-float32 numbers (complex or out-of-range: ValueError)."""
+    arr = np.asarray(a)
+    if np.iscomplexobj(arr) or arr.dtype == object or arr.dtype.kind in "SUV":
+        raise ValueError(f"{name}: must hold real numbers, got dtype {arr.dtype}")
+    with np.errstate(over="ignore", invalid="ignore"):
+        out = arr.astype(np.float32)
+        overflow = np.isinf(out) & np.isfinite(arr)  # NaN / inf themselves: the C++ checks
+    if overflow.any():
+        bad = arr[overflow].flat[0]
+        raise ValueError(f"{name}: must fit in float32 (|x| <= 3.4e38), got {bad}")
+    return out
+
+
 def _size(s: Sequence[int] | np.ndarray, name: str) -> tuple[int, int]:
-    t = tuple(int(v) for v in np.asarray(s).reshape(-1))
+    t = tuple(int(v) for v in _int_array(s, name, 1, _INT32_MAX).reshape(-1))
     if len(t) != 2:
-        raise ValueError(f"{name} must be (W, H), got {s!r}")
+        raise ValueError(f"{name}: must be (W, H), got {s!r}")
     return t[0], t[1]
+
+
+def _len(n: object) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= int(n) <= 1 << 20:
+        raise ValueError(f"len: must be an integer in [1, {1 << 20}], got {n!r}")
+    return int(n)
 
 
 def lookup_classes(
@@ -71,7 +113,7 @@ def lookup_classes(
     """Class (uint8 trainId, 255 unknown) of each keypoint (n, 2), given in pixels of an image of
     size (W, H), in the (H', W') uint8 label map (which may have another resolution): the pixel
     nearest to (x (W'-1)/(W-1), y (H'-1)/(H-1)), or a majority vote (``LookupOptions``)."""
-    kp = np.asarray(keypoints, np.float32).reshape(-1, 2)
+    kp = _real_array(keypoints, "keypoints").reshape(-1, 2)
     opts = lookup if lookup is not None else LookupOptions()
     size = _size(image_size, "image_size")
     return _core.lookup_classes(_labels(labels, "labels"), kp, size, opts)
@@ -98,9 +140,12 @@ def build_dkpm(
     than the images. ``n_kpm`` is the number of matches before cropping. ValueError on bad input.
     """
     sq, sr = _size(image_size_q, "image_size_q"), _size(image_size_r, "image_size_r")
-    kq = np.asarray(kp_q, np.float32).reshape(-1, 2) if np.size(kp_q) == 0 else kp_q
-    kr = np.asarray(kp_r, np.float32).reshape(-1, 2) if np.size(kp_r) == 0 else kp_r
-    s = np.asarray(scores, np.float32).reshape(-1)
+    kq = _real_array(kp_q, "kp_q")
+    kr = _real_array(kp_r, "kp_r")
+    kq = kq.reshape(-1, 2) if kq.size == 0 else kq
+    kr = kr.reshape(-1, 2) if kr.size == 0 else kr
+    s = _real_array(scores, "scores").reshape(-1)
+    len = _len(len)  # noqa: A001
     has_classes = class_q is not None or class_r is not None
     has_labels = labels_q is not None or labels_r is not None
     if has_classes == has_labels:
@@ -135,15 +180,16 @@ def build_dkpm_batch(
     Image sizes are ``(W, H)`` for all pairs or ``(B, 2)`` per pair. Returns
     ``(rows (B, len, 7) float32, mask (B, len) bool, n_kpm (B,) int64)``.
     """
-    o = np.asarray(match_offsets, np.int64).reshape(-1)
-    kq = np.asarray(kp_q, np.float32).reshape(-1, 2)
-    kr = np.asarray(kp_r, np.float32).reshape(-1, 2)
-    s = np.asarray(scores, np.float32).reshape(-1)
+    o = _int_array(match_offsets, "match_offsets", 0, np.iinfo(np.int64).max).reshape(-1)
+    kq = _real_array(kp_q, "kp_q").reshape(-1, 2)
+    kr = _real_array(kp_r, "kp_r").reshape(-1, 2)
+    s = _real_array(scores, "scores").reshape(-1)
     cq = _classes(class_q, "class_q").reshape(-1)
     cr = _classes(class_r, "class_r").reshape(-1)
-    sq = np.asarray(image_size_q, np.int32)
-    sr = np.asarray(image_size_r, np.int32)
-    return _core._build_dkpm_batch(o, kq, kr, s, cq, cr, sq, sr, len)  # type: ignore[no-any-return]
+    sq = _int_array(image_size_q, "image_size_q", 1, _INT32_MAX).astype(np.int32)
+    sr = _int_array(image_size_r, "image_size_r", 1, _INT32_MAX).astype(np.int32)
+    n = _len(len)
+    return _core._build_dkpm_batch(o, kq, kr, s, cq, cr, sq, sr, n)  # type: ignore[no-any-return]
 
 
 def dkpm_for_traversal(

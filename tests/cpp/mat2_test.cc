@@ -54,7 +54,7 @@ TEST(Mat2, MixtureRowValidationNamesTheRowAndComponent) {
     FAIL() << "no throw";
   } catch (const kse::InvalidArgument& e) {
     EXPECT_EQ(std::string(e.what()),
-              "mixtures[3]: sigma_y must be finite and > 0, got component 1 sigma_y = -2");
+              "mixtures[3]: sigma_y must lie in [1e-50, 1e+50] m, got component 1 sigma_y = -2");
   }
   const double one[1][4] = {{1.0, 1.0, 1.0, 0.0}};
   EXPECT_NO_THROW(kse::detail::check_mixture_rows(

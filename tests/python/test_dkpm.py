@@ -150,7 +150,7 @@ def test_bad_input_raises_value_error(rng: np.random.Generator) -> None:
         build(class_r=np.full(10, 19, np.uint8))
     with pytest.raises(ValueError, match="scores must have shape"):
         build(scores=m["scores"][:9])
-    with pytest.raises(ValueError, match="len must be > 0"):
+    with pytest.raises(ValueError, match=r"len: must be an integer in \[1, 1048576\]"):
         build(len=0)
     with pytest.raises(ValueError, match="image_size_q"):
         build(sq=(1, 480))

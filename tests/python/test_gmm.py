@@ -655,10 +655,13 @@ def test_gmm2_rejects(kwargs: dict, pattern: str) -> None:
 @pytest.mark.parametrize(
     ("row", "pattern"),
     [
-        ([1.0, 0.0, 1.0, 0.0], "sigma_x.*> 0"),
-        ([1.0, 1.0, -1.0, 0.0], "sigma_y.*> 0"),
-        ([1.0, 1.0, 1.0, 1.0], r"\|rho\| < 1"),
-        ([1.0, 1.0, 1.0, -1.5], r"\|rho\| < 1"),
+        ([1.0, 0.0, 1.0, 0.0], r"sigma_x must lie in \[1e-50, 1e\+50\] m"),
+        ([1.0, 1.0, -1.0, 0.0], r"sigma_y must lie in \[1e-50, 1e\+50\] m"),
+        ([1.0, 1e51, 1.0, 0.0], r"sigma_x must lie in \[1e-50, 1e\+50\] m"),
+        ([1.0, 1.0, 1e-51, 0.0], r"sigma_y must lie in \[1e-50, 1e\+50\] m"),
+        ([1.0, 1.0, 1.0, 1.0], r"\|rho\| <= 1 - 1e-12"),
+        ([1.0, 1.0, 1.0, -(1 - 1e-16)], r"\|rho\| <= 1 - 1e-12"),
+        ([1.0, 1.0, 1.0, -1.5], r"\|rho\| <= 1 - 1e-12"),
         ([0.9, 1.0, 1.0, 0.0], "sum to 1"),
         ([1.0, np.nan, 1.0, 0.0], "finite"),
     ],
@@ -702,13 +705,13 @@ def test_other_argument_rules() -> None:
         kse.gm_gate([np.nan, 0.0], g2, g2, 0.01)
     with pytest.raises(ValueError, match="p: must satisfy 0 <= p < 1"):
         kse.chi2_quantile(1.0)
-    with pytest.raises(ValueError, match="nu: must be >= 1"):
+    with pytest.raises(ValueError, match=r"nu: must be an integer in \[1, 1000000\]"):
         kse.chi2_cdf(1.0, 0)
     with pytest.raises(ValueError, match="heading: must be finite"):
         g2.car_to_inertial(np.inf)
     with pytest.raises(ValueError, match="R: must be invertible"):
         g2.transformed(np.zeros((2, 2)))
-    with pytest.raises(ValueError, match="n: must be >= 0"):
+    with pytest.raises(ValueError, match=r"n: must be an integer in \[0, 100000000\]"):
         g2.sample(-1, seed=0)
     with pytest.raises(ValueError, match="p: must satisfy 0 < p < 1"):
         kse.normal_quantile(0.0)

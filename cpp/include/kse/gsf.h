@@ -23,7 +23,8 @@ enum class MergeCriterion { kRunnalls, kSalmond };
 /// components with weight < prune_weight, then merge (moment matching) the pair with the
 /// smallest dissimilarity (MergeCriterion) until at most max_components remain.
 struct GsfOptions {
-  int max_components = 6;      ///< cap on the bank size after reduction (>= 1)
+  static constexpr int kMaxComponents = 1000;  ///< the largest cap check() accepts
+  int max_components = 6;      ///< cap on the bank size after reduction, in [1, kMaxComponents]
   double prune_weight = 1e-5;  ///< normalised weight below which a component is dropped, [0, 1)
   MergeCriterion merge = MergeCriterion::kRunnalls;  ///< which pair to merge first
   /// Throws InvalidArgument naming the field ("<name>.max_components: must be >= 1, got 0")

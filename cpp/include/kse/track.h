@@ -48,7 +48,7 @@ struct TrackConfig {
   double init_sigma_yaw_rate = 0.1;   ///< rad/s
   double init_baseline = 5.0;         ///< m, least distance between the two initialising fixes
   double init_window = 10.0;          ///< s, most time between the two initialising fixes
-  double max_predict_dt = 0.2;        ///< s, longer predictions are cut into equal sub-steps
+  double max_predict_dt = 0.2;        ///< s, >= 1e-4; longer predictions are cut into sub-steps
   double reinit_gap = 5.0;            ///< s, a longer gap restarts the filter; inf = never
   bool canonical_speed = true;        ///< flip (v, theta) -> (-v, theta + pi) when v < 0
   /// Time-correlated fix errors (docs/filters.md): each fix's error is b + w, with b a
