@@ -51,6 +51,9 @@ void TrackConfig::check() const {
 
 namespace {
 
+// The sharpest fix the filters take (see check_inputs).
+constexpr double kTrackSigmaMin = 1e-6;
+
 using detail::RowsX2;
 using detail::RowsX4;
 using detail::StepNoise;
@@ -90,6 +93,16 @@ std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& 
               "fixes[" << i << "]: must be finite or NaN, got inf");
     detail::check_mixture_rows(
         k_count, [&](int k) { return mixtures.row(i * k_count + k).data(); }, "mixtures", i);
+    // A fix sharper than a micrometre would make the filter's covariance singular next to its
+    // heading and speed variances (a condition number beyond 1e30): refuse it here, by name,
+    // rather than fail later on a covariance the caller never passed.
+    for (int k = 0; k < k_count; ++k) {
+      const auto row = mixtures.row(i * k_count + k);
+      KSE_CHECK(row(1) >= kTrackSigmaMin && row(2) >= kTrackSigmaMin,
+                "mixtures[" << i << "]: sigma_x and sigma_y must be >= " << kTrackSigmaMin
+                            << " m for the filters, got component " << k << " (" << row(1) << ", "
+                            << row(2) << ")");
+    }
     has_fix[i] = 1;
   }
   return has_fix;

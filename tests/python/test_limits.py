@@ -89,6 +89,9 @@ def test_rho_near_one_is_refused_where_it_is_passed() -> None:
     mix = np.tile([[1.0, 1.0, 1.0, -(1 - 1e-16)]], (n, 1, 1))
     with pytest.raises(ValueError, match=r"mixtures\[0\]: rho"):
         kse.run_track(np.arange(n) * 1.0, np.c_[np.arange(n), np.zeros(n)], mix)
+    mix = np.tile([[1.0, 1e-20, 1.0, 0.0]], (n, 1, 1))
+    with pytest.raises(ValueError, match=r"mixtures\[0\]: sigma_x and sigma_y must be >= 1e-06 m"):
+        kse.run_track(np.arange(n) * 1.0, np.c_[np.arange(n), np.zeros(n)], mix)
     for sig in (1e-60, 1e60):
         mix = np.tile([[1.0, sig, 1.0, 0.0]], (n, 1, 1))
         with pytest.raises(ValueError, match=r"mixtures\[0\]: sigma_x must lie in"):

@@ -115,7 +115,8 @@ inline constexpr double kCredibilityLevels[3] = {0.683, 0.954, 0.997};
 /// mixtures (N*K, 4) rows (w, sigma_x, sigma_y, rho) in the car frame, step-major (row i*K + k),
 /// rotated to inertial with the predicted heading; ground_truth (N, 2) or empty. SPF updates
 /// with the condensed mixture (eq. 9); GSF with the mixture. Credibility: SPF by Mahalanobis
-/// (chi2_2), GSF by the bank's position mixture (kse::probability_level). Weights must sum to 1
+/// (chi2_2), GSF by the bank's position mixture (kse::probability_level). Sigmas must be at
+/// least 1e-6 m (a sharper fix would make the filter's covariance singular). Weights must sum to 1
 /// within kWeightSumTol (1e-6: float32 network output) and are renormalised. Throws InvalidArgument
 /// naming the argument.
 [[nodiscard]] TrackResult run_track(
