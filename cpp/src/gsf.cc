@@ -57,32 +57,35 @@ BasicGaussianSumFilter<N>::BasicGaussianSumFilter(const Vec& state, const Mat& c
   bank_.push_back(Component{1.0, BasicSquareRootUkf<N>(state, cov, params)});
 }
 
+namespace {
+
+// Applies one prediction step to every component of the bank, adding the repairs it needed to
+// the counters of the retired (merged or pruned) history.
+template <class Bank, class Step>
+void predict_each(Bank& bank, FilterCounters& retired, Step step) {
+  for (auto& c : bank) {
+    const FilterCounters before = c.filter.counters();
+    step(c.filter);
+    add_delta(retired, c.filter.counters(), before);
+  }
+}
+
+}  // namespace
+
 template <int N>
 void BasicGaussianSumFilter<N>::predict(double dt, const CtrvNoise& noise) {
-  for (auto& c : bank_) {
-    const FilterCounters before = c.filter.counters();
-    c.filter.predict(dt, noise);
-    add_delta(retired_, c.filter.counters(), before);
-  }
+  predict_each(bank_, retired_, [&](auto& f) { f.predict(dt, noise); });
 }
 
 template <int N>
 void BasicGaussianSumFilter<N>::predict(double dt, const CtrvNoise& noise, double phi,
                                         const Mat2& b_cov) {
-  for (auto& c : bank_) {
-    const FilterCounters before = c.filter.counters();
-    c.filter.predict(dt, noise, phi, b_cov);
-    add_delta(retired_, c.filter.counters(), before);
-  }
+  predict_each(bank_, retired_, [&](auto& f) { f.predict(dt, noise, phi, b_cov); });
 }
 
 template <int N>
 void BasicGaussianSumFilter<N>::predict_fix_error(double phi, const Mat2& b_cov) {
-  for (auto& c : bank_) {
-    const FilterCounters before = c.filter.counters();
-    c.filter.predict_fix_error(phi, b_cov);
-    add_delta(retired_, c.filter.counters(), before);
-  }
+  predict_each(bank_, retired_, [&](auto& f) { f.predict_fix_error(phi, b_cov); });
 }
 
 template <int N>
