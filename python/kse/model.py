@@ -12,9 +12,12 @@ w by softmax, sigma = sigma_floor + sigma_init exp(.), rho = rho_max tanh(.). Ca
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -30,6 +33,22 @@ __all__ = [
     "mixture_log_prob",
     "mixture_nll",
 ]
+
+
+@contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Flush float denormals to zero inside the block (``torch.set_flush_denormal``; on x86 the
+    FTZ and DAZ flags) and restore the caller's setting afterwards. Training and prediction use it:
+    heavy-tailed errors drive some float32 terms into denormals, ~100x slower on x86. The flag is
+    process-wide, so leaving it on would make every later double computation in the process
+    (numpy, scipy, kse._core) read 5e-324 as 0."""
+    tiny = np.nextafter(np.float64(0.0), np.float64(1.0))
+    was_on = bool(tiny * np.float64(1.0) == 0.0)
+    torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        torch.set_flush_denormal(was_on)
 
 
 @dataclass

@@ -37,7 +37,7 @@ from kse._io import atomic_write, check_sha256
 from kse.calibration import Recalibration
 from kse.checkpoint import load_checkpoint, model_from_checkpoint
 from kse.dkpm import build_dkpm
-from kse.model import KseNet
+from kse.model import KseNet, flush_denormals
 from kse.semantics import CLASS_TABLE_VERSION
 
 META_FILE = "kse_meta.json"
@@ -212,7 +212,7 @@ class Predictor:
             raise ValueError(f"mask must have shape {x.shape[:2]}, got {np.shape(mask)}")
         if not np.all(np.isfinite(x)):
             raise ValueError("dkpm must be finite")
-        with torch.no_grad():
+        with flush_denormals(), torch.no_grad():
             out = self.module(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(m))
         res = out.numpy().astype(np.float64)
         # float32 softmax weights sum to 1 within ~1e-7; renormalise in float64 so that the

@@ -46,7 +46,7 @@ from kse.checkpoint import (
 )
 from kse.dataset import Dataset
 from kse.dkpm import dkpm_for_traversal
-from kse.model import KseNet, ModelConfig, l2_penalty, mixture_log_prob
+from kse.model import KseNet, ModelConfig, flush_denormals, l2_penalty, mixture_log_prob
 
 __all__ = [
     "TrainConfig",
@@ -282,7 +282,20 @@ def train(
     stop_after: int | None = None,
 ) -> TrainResult:
     """Train KSE-Net; see the module doc. ``stop_after`` ends the run after that many epochs in
-    this call (as an interruption would); ``resume`` continues from out_dir/checkpoint.pt."""
+    this call (as an interruption would); ``resume`` continues from out_dir/checkpoint.pt.
+    Denormals are flushed to zero during training only (kse.model.flush_denormals)."""
+    with flush_denormals():
+        return _train(config, data, val, out_dir, resume, stop_after)
+
+
+def _train(
+    config: TrainConfig,
+    data: TrainData,
+    val: TrainData | None,
+    out_dir: str | os.PathLike[str] | None,
+    resume: bool,
+    stop_after: int | None,
+) -> TrainResult:
     rank, world = _dist()
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and rank == 0:
@@ -300,9 +313,6 @@ def train(
 
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
-    # Heavy-tailed errors drive some terms of the mixture likelihood into float32 denormals,
-    # which are ~100x slower on x86; flushing them to zero changes nothing that matters here.
-    torch.set_flush_denormal(True)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % 2**32)
     random.seed(config.seed)
