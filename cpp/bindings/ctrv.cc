@@ -19,14 +19,7 @@ const Fields<CtrvNoise>& ctrv_noise_fields() {
   return f;
 }
 
-void check_ctrv_noise(const CtrvNoise& n, const std::string& prefix) {
-  KSE_CHECK(std::isfinite(n.sigma_accel) && n.sigma_accel >= 0.0,
-            join_path(prefix, "sigma_accel") << ": must be >= 0, got " << n.sigma_accel);
-  KSE_CHECK(std::isfinite(n.sigma_yaw_accel) && n.sigma_yaw_accel >= 0.0,
-            join_path(prefix, "sigma_yaw_accel") << ": must be >= 0, got " << n.sigma_yaw_accel);
-  KSE_CHECK(n.yaw_rate_tau > 0.0, join_path(prefix, "yaw_rate_tau")
-                                      << ": must be > 0 (inf = CTRV), got " << n.yaw_rate_tau);
-}
+void check_ctrv_noise(const CtrvNoise& n, const std::string& prefix) { n.check(prefix.c_str()); }
 
 void bind_ctrv(py::module_& m) {
   m.def("wrap_angle", &wrap_angle, py::arg("theta"), "theta wrapped to (-pi, pi].");

@@ -21,12 +21,7 @@ const Fields<GsfOptions>& gsf_options_fields() {
   return f;
 }
 
-void check_gsf_options(const GsfOptions& o, const std::string& prefix) {
-  KSE_CHECK(o.max_components >= 1, join_path(prefix, "max_components")
-                                       << ": must be >= 1, got " << o.max_components);
-  KSE_CHECK(o.prune_weight >= 0.0 && o.prune_weight < 1.0,
-            join_path(prefix, "prune_weight") << ": must lie in [0, 1), got " << o.prune_weight);
-}
+void check_gsf_options(const GsfOptions& o, const std::string& prefix) { o.check(prefix.c_str()); }
 
 namespace {
 

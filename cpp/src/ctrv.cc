@@ -10,11 +10,11 @@ namespace kse {
 
 void CtrvNoise::check(const char* name) const {
   KSE_CHECK(std::isfinite(sigma_accel) && sigma_accel >= 0.0,
-            name << ".sigma_accel: must be >= 0, got " << sigma_accel);
+            field_path(name, "sigma_accel") << ": must be >= 0, got " << sigma_accel);
   KSE_CHECK(std::isfinite(sigma_yaw_accel) && sigma_yaw_accel >= 0.0,
-            name << ".sigma_yaw_accel: must be >= 0, got " << sigma_yaw_accel);
-  KSE_CHECK(yaw_rate_tau > 0.0,
-            name << ".yaw_rate_tau: must be > 0 (inf = CTRV), got " << yaw_rate_tau);
+            field_path(name, "sigma_yaw_accel") << ": must be >= 0, got " << sigma_yaw_accel);
+  KSE_CHECK(yaw_rate_tau > 0.0, field_path(name, "yaw_rate_tau")
+                                    << ": must be > 0 (inf = CTRV), got " << yaw_rate_tau);
 }
 
 double wrap_angle(double theta) {

@@ -20,13 +20,14 @@ using detail::residual;
 void GsfOptions::check(const char* name) const {
   // The cap bounds the work per step (the reduction is quadratic in the bank size): 1000
   // components at K = 3 is already ~10 ms a step.
-  KSE_CHECK(
-      max_components >= 1 && max_components <= kMaxComponents,
-      name << ".max_components: must lie in [1, " << kMaxComponents << "], got " << max_components);
+  KSE_CHECK(max_components >= 1 && max_components <= kMaxComponents,
+            field_path(name, "max_components")
+                << ": must lie in [1, " << kMaxComponents << "], got " << max_components);
   KSE_CHECK(std::isfinite(prune_weight) && prune_weight >= 0.0 && prune_weight < 1.0,
-            name << ".prune_weight: must lie in [0, 1), got " << prune_weight);
+            field_path(name, "prune_weight") << ": must lie in [0, 1), got " << prune_weight);
   KSE_CHECK(merge == MergeCriterion::kRunnalls || merge == MergeCriterion::kSalmond,
-            name << ".merge: must be kRunnalls or kSalmond, got " << static_cast<int>(merge));
+            field_path(name, "merge")
+                << ": must be kRunnalls or kSalmond, got " << static_cast<int>(merge));
 }
 
 namespace {

@@ -205,3 +205,13 @@ def test_training_leaves_the_denormal_flag_as_it_found_it() -> None:
         assert tiny * np.float64(1.0) == 0.0
     assert tiny * np.float64(1.0) > 0.0
     assert np.isfinite(kse.normal_quantile(5e-324))
+
+
+def test_option_rules_are_the_structs_own_on_every_path() -> None:
+    """The constructor, the nested overrides and run_track apply the same C++ check() rules."""
+    with pytest.raises(ValueError, match=r"^prune_weight: must lie in \[0, 1\), got 1"):
+        kse.GsfOptions(prune_weight=1.0)
+    with pytest.raises(ValueError, match=r"^track\.gsf\.max_components: must lie in \[1, 1000\]"):
+        kse.TrackConfig().with_overrides({"gsf": {"max_components": 5000}}, prefix="track")
+    with pytest.raises(ValueError, match=r"^sigma_accel: must be >= 0, got -1"):
+        kse.CtrvNoise(sigma_accel=-1.0)

@@ -21,6 +21,11 @@ class NumericalError : public std::runtime_error {
   using std::runtime_error::runtime_error;
 };
 
+/// "<name>.<field>" for an option struct's check() messages; an empty name gives "<field>".
+inline std::string field_path(const char* name, const char* field) {
+  return name == nullptr || *name == '\0' ? std::string(field) : std::string(name) + "." + field;
+}
+
 }  // namespace kse
 
 /// KSE_CHECK(cond, "weights must sum to 1, got " << s) throws kse::InvalidArgument.
