@@ -46,10 +46,14 @@ def script(model: torch.nn.Module) -> torch.jit.ScriptModule:
         return torch.jit.script(model)
 
 
-def flip_middle_byte(src: Path, dst: Path) -> None:
+def flip_byte(src: Path, dst: Path, offset: int) -> None:
     data = bytearray(src.read_bytes())
-    data[len(data) // 2] ^= 0xFF
+    data[offset] ^= 0xFF
     dst.write_bytes(bytes(data))
+
+
+def flip_middle_byte(src: Path, dst: Path) -> None:
+    flip_byte(src, dst, src.stat().st_size // 2)
 
 
 def raw_torchscript_output(path: Path, x: np.ndarray, m: np.ndarray) -> np.ndarray:
@@ -70,10 +74,22 @@ def test_model_with_a_flipped_byte_is_refused(tmp_path: Path) -> None:
 
     good = export_model(net(), tmp_path / "model.pt")
     bad = tmp_path / "flipped.pt"
-    flip_middle_byte(good, bad)
     x, m = inputs(8, 1)
-    # torch alone loads the damaged file and predicts something else: only the digest sees it
-    assert not np.array_equal(raw_torchscript_output(bad, x, m), raw_torchscript_output(good, x, m))
+    want = raw_torchscript_output(good, x, m)
+    # A single flipped byte near the middle that torch alone loads and that changes what it
+    # predicts (a byte in a weight no output depends on would change nothing): only the digest
+    # can see it. The first candidate is the middle byte; later ones step through the payload.
+    data = good.read_bytes()
+    for offset in range(len(data) // 2, len(data) // 2 + 4 * 64, 4):
+        flip_byte(good, bad, offset)
+        try:
+            got = raw_torchscript_output(bad, x, m)
+        except RuntimeError:
+            continue  # the zip itself broke: torch refuses it, no silent load to test
+        if not np.array_equal(got, want):
+            break
+    else:
+        pytest.fail("no single-byte flip near the middle changed torch's output")
     with pytest.raises(ValueError, match=r"flipped\.pt: checksum mismatch \(file corrupted or "
                        r"modified\): expected [0-9a-f]{64}, got [0-9a-f]{64}"):  # fmt: skip
         load_model(bad)
