@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Unit tests of the image front end: geodesy, manifest, matching, VLAD, retrieval index,
-semantics, plug-in extractors. Oracles: closed-form WGS84 formulas, brute-force loops, SVD."""
+semantics, plug-in extractors. Oracles: brute-force loops, SVD, byte-level file surgery."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ import torch
 from kse.frontend import (
     Features,
     GlobalIndex,
-    LocalFrame,
     MnnRatioMatcher,
     NoLabels,
     PngLabels,
@@ -32,55 +31,7 @@ from kse.frontend.retrieval import faiss_available, fit_pca
 
 # -- geodesy -----------------------------------------------------------------------------------
 
-_A, _F = 6378137.0, 1 / 298.257223563  # WGS84
-
-
-def _ecef(lat: np.ndarray, lon: np.ndarray, h: np.ndarray) -> np.ndarray:
-    e2 = _F * (2 - _F)
-    la, lo = np.deg2rad(lat), np.deg2rad(lon)
-    n = _A / np.sqrt(1 - e2 * np.sin(la) ** 2)
-    return np.stack(
-        [
-            (n + h) * np.cos(la) * np.cos(lo),
-            (n + h) * np.cos(la) * np.sin(lo),
-            (n * (1 - e2) + h) * np.sin(la),
-        ],
-        -1,
-    )
-
-
-def _enu_oracle(lat, lon, h, lat0, lon0, h0):  # type: ignore[no-untyped-def]
-    d = _ecef(lat, lon, h) - _ecef(np.array(lat0), np.array(lon0), np.array(h0))
-    la, lo = np.deg2rad(lat0), np.deg2rad(lon0)
-    r = np.array(
-        [
-            [-np.sin(lo), np.cos(lo), 0],
-            [-np.sin(la) * np.cos(lo), -np.sin(la) * np.sin(lo), np.cos(la)],
-            [np.cos(la) * np.cos(lo), np.cos(la) * np.sin(lo), np.sin(la)],
-        ]
-    )
-    return d @ r.T
-
-
-def test_enu_matches_closed_form(rng: np.random.Generator) -> None:
-    lat0, lon0, h0 = 42.2936, -83.7134, 250.0
-    lat = lat0 + rng.uniform(-0.02, 0.02, 50)
-    lon = lon0 + rng.uniform(-0.02, 0.02, 50)
-    h = h0 + rng.uniform(-20, 20, 50)
-    frame = LocalFrame(lat0, lon0, h0)
-    got = frame.to_enu(lat, lon, h)
-    np.testing.assert_allclose(got, _enu_oracle(lat, lon, h, lat0, lon0, h0), atol=1e-6)
-    back = frame.to_latlon(got[:, :2], got[:, 2])
-    np.testing.assert_allclose(back, np.stack([lat, lon], 1), atol=1e-10)
-
-
-def test_enu_rejects_bad_input() -> None:
-    with pytest.raises(ValueError, match="origin latitude"):
-        LocalFrame(95.0, 0.0)
-    with pytest.raises(ValueError, match="lat must lie"):
-        LocalFrame(0.0, 0.0).to_xy(np.array([91.0]), np.array([0.0]))
-    with pytest.raises(ValueError, match="same length"):
-        LocalFrame(0.0, 0.0).to_xy(np.array([1.0, 2.0]), np.array([0.0]))
+# the frame itself (aeqd on WGS84 against pyproj.Geod): tests/python/test_geodesy.py
 
 
 def test_heading_from_track_on_a_circle() -> None:
@@ -142,8 +93,38 @@ def test_manifest_heading_from_track_and_xy(tmp_path: Path) -> None:
     [
         ("path,x,y\na.png,0,0\n", "missing manifest column.*timestamp"),
         ("path,timestamp,lat\na.png,0,1\n", r"lat\+lon or x\+y"),
-        ("path,timestamp,x,y,heading\na.png,0,0,0,0\nb.png,0,1,0,0\n", "timestamps must be"),
-        ("path,timestamp,x,y,heading\na.png,zero,0,0,0\n", "'timestamp' must be a number"),
+        (
+            "path,timestamp,x,y,heading\na.png,0,0,0,0\nb.png,0,1,0,0\n",
+            r"bad\.csv:3: column 2 'timestamp': traversal 'bad': timestamps must be distinct, "
+            "lines 2 and 3 share 0.0",
+        ),
+        (
+            "path,timestamp,x,y,heading\na.png,zero,0,0,0\n",
+            r"bad\.csv:2: column 2 'timestamp': must be a number, got 'zero'",
+        ),
+        (
+            "path,Time,X,y,heading\na.png,0,0,0,0\nb.png,1,1e999,0,0\n",
+            r"bad\.csv:3: column 3 'X': must be finite, got '1e999'",
+        ),
+        (
+            "path,t,x,y,bearing_deg\na.png,0,0,0,0\nb.png,1,1,0,east\n",
+            r"bad\.csv:3: column 5 'bearing_deg': must be a number, got 'east'",
+        ),
+        (
+            "path,t,latitude,longitude\na.png,0,42,-83\nb.png,1,42,-83.0.1\n",
+            r"bad\.csv:3: column 4 'longitude': must be a number, got '-83.0.1'",
+        ),
+        (
+            "path,t,x,y,role\na.png,0,0,0,reference\nb.png,1,1,0,refrence\n",
+            r"bad\.csv:3: column 5 'role': must be 'reference' or 'query', got 'refrence'",
+        ),
+        (
+            "path,t,x,y,role\na.png,0,0,0,reference\nb.png,1,1,0,query\n",
+            r"bad\.csv:3: column 5 'role': traversal 'bad' must have one role, got 'query' here "
+            "and 'reference' on line 2",
+        ),
+        ("t,path,x,y\n0,a.png,0,0\n1, ,1,0\n", r"bad\.csv:3: column 2 'path': empty image path"),
+        ("path,t,x,y,traversal\na.png,0,0,0, \n", r"bad\.csv:2: column 5 'traversal': empty"),
         ("path,timestamp,x,y\n", "lists no images"),
         ("path,timestamp,x,y\na.png,0,0,0\n", "never moves|at least 2"),
     ],

@@ -36,7 +36,10 @@ def _origin(text: str | None) -> Any:
         raise ValueError(f"--origin must be LAT,LON[,H] in degrees, got {text!r}") from None
     if len(parts) not in (2, 3):
         raise ValueError(f"--origin must be LAT,LON[,H] in degrees, got {text!r}")
-    return LocalFrame(*parts)
+    try:
+        return LocalFrame(*parts)
+    except ValueError as exc:  # latitude / longitude out of range
+        raise ValueError(f"--origin {text!r}: {exc}") from None
 
 
 def _extractor(args: argparse.Namespace) -> Any:

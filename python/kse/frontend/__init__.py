@@ -2,7 +2,9 @@
 """The image front end (paper §III-A): from a folder of images with GPS to fixes and keypoint
 matches in the kse dataset format. See docs/frontend.md.
 
-- :mod:`~kse.frontend.manifest` / :mod:`~kse.frontend.geodesy`: the CSV manifest, lat/lon to ENU
+- :mod:`~kse.frontend.manifest` / :mod:`~kse.frontend.geodesy`: the CSV manifest, lat/lon to the
+  local plane (azimuthal equidistant at an origin)
+- :mod:`~kse.frontend.imagefile`: truncated / corrupt JPEG and PNG files found before decoding
 - :mod:`~kse.frontend.features` / :mod:`~kse.frontend.matching`: SIFT + mutual NN + ratio test,
   and the Extractor / Matcher interfaces for learned features
 - :mod:`~kse.frontend.retrieval`: VLAD and the cosine top-n index (numpy or faiss)
@@ -21,7 +23,7 @@ from kse.frontend.features import (
     XFeatExtractor,
     read_image,
 )
-from kse.frontend.geodesy import LocalFrame, heading_from_track
+from kse.frontend.geodesy import FrameExtentWarning, LocalFrame, heading_from_track
 from kse.frontend.index import ReferenceIndex, ReferenceTable, build_index
 from kse.frontend.manifest import Manifest, ManifestTraversal, read_manifest, write_manifest
 from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher
@@ -45,6 +47,7 @@ from kse.frontend.semantics import (
 __all__ = [
     "Extractor",
     "Features",
+    "FrameExtentWarning",
     "GlobalIndex",
     "LabelSource",
     "LocalFrame",

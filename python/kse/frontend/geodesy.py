@@ -1,85 +1,209 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Latitude/longitude to a local metric ENU plane (x east, y north), with pyproj.
+"""Latitude/longitude to the local metric plane of kse (x east, y north), with pyproj.
 
-The frame is a local tangent plane (PROJ ``topocentric``) at an origin on the WGS84 ellipsoid:
-geodetic -> Earth-centred Cartesian (``cart``) -> east/north/up at the origin. Over the few
-kilometres of a drive the plane and the ellipsoid differ by millimetres. The origin is the first
-reference image unless the user gives one (``kse index --origin LAT,LON``).
+The frame is the **azimuthal equidistant** projection of the WGS84 ellipsoid centred at the
+origin (PROJ ``aeqd``, ellipsoidal form: PROJ solves the geodesic problems with Karney's
+algorithms). Why this projection:
+
+- the distance of a projected point from the origin *is* its geodesic distance, and its
+  direction from the origin its geodesic azimuth, at any distance (not only near the origin);
+- forward and inverse are one exact pair, so lat/lon -> x/y -> lat/lon round-trips to
+  nanometres at 1, 100 or 1,000 km (a tangent plane that drops "up" does not: 2 m off at
+  55 km, 2.1 km off at 555 km);
+- its only distortion is a stretch across the radial direction, 1 + (s/R)^2 / 6 at distance
+  s from the origin (9.2e-5 at 150 km), smaller than transverse Mercator's 1 + (x/R)^2 / 2
+  away from its central meridian.
+
+Beyond :data:`SAFE_EXTENT_M` (150 km) from the origin that stretch exceeds 1e-4, i.e. more than
+a centimetre on the hundred metres that separate a query from the references around it; the
+manifest reader warns (:class:`FrameExtentWarning`). Positions stay exact (round trip and
+distance from the origin); only lengths and angles measured far from the origin stretch.
+
+Grid north equals true north on the origin's meridian only: away from it the two differ by the
+meridian convergence (about 0.8 degrees 100 km east or west of an origin at 42 degrees
+latitude). Headings given in a manifest are used as headings in the grid, uncorrected.
+
+The origin is the first reference image unless the user gives one (``kse index --origin
+LAT,LON[,H]``). Latitudes must lie in [-90, 90] and longitudes in [-180, 180] degrees; a
+longitude in (180, 360] is refused rather than wrapped (subtract 360 to use it).
 """
 
 from __future__ import annotations
 
+import functools
+import math
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-__all__ = ["LocalFrame", "heading_from_track"]
+__all__ = [
+    "FrameExtentWarning",
+    "LocalFrame",
+    "PROJECTION",
+    "SAFE_EXTENT_M",
+    "check_latlon",
+    "heading_from_track",
+    "latlon_problem",
+    "scale_error",
+]
+
+PROJECTION = "aeqd"  # recorded in the index: an index of another frame is refused
+SAFE_EXTENT_M = 150_000.0  # the scale error (scale_error) stays below 1e-4 inside it
+_EARTH_RADIUS_M = 6_371_008.8  # mean radius (IUGG), for the scale error's closed form
+
+
+class FrameExtentWarning(UserWarning):
+    """Points lie farther from the frame's origin than SAFE_EXTENT_M."""
+
+
+def scale_error(distance_m: float) -> float:
+    """Relative stretch across the radial direction of the azimuthal equidistant projection at
+    ``distance_m`` from its origin (spherical closed form (s/R) / sin(s/R) - 1)."""
+    a = abs(float(distance_m)) / _EARTH_RADIUS_M
+    return a / math.sin(a) - 1.0 if a > 0 else 0.0
+
+
+def latlon_problem(lat: Any, lon: Any) -> str | None:
+    """What is wrong with these latitudes/longitudes (degrees; scalars or arrays), or None."""
+    lat = np.asarray(lat, np.float64).ravel()
+    lon = np.asarray(lon, np.float64).ravel()
+    bad_lat = ~(np.isfinite(lat) & (np.abs(lat) <= 90.0))
+    if np.any(bad_lat):
+        return f"latitude must lie in [-90, 90] degrees, got {float(lat[bad_lat][0])!r}"
+    bad_lon = ~(np.isfinite(lon) & (np.abs(lon) <= 180.0))
+    if np.any(bad_lon):
+        v = float(lon[bad_lon][0])
+        hint = (
+            " (longitudes in 0..360: subtract 360 from those above 180)" if 180 < v <= 360 else ""
+        )
+        return f"longitude must lie in [-180, 180] degrees, got {v!r}{hint}"
+    return None
+
+
+def check_latlon(lat: Any, lon: Any, where: str = "") -> tuple[np.ndarray, np.ndarray]:
+    """(N,) float64 latitudes and longitudes in degrees, checked: same length, finite, latitude in
+    [-90, 90], longitude in [-180, 180]; ValueError (prefixed by ``where``) otherwise."""
+    la = np.asarray(lat, np.float64).ravel()
+    lo = np.asarray(lon, np.float64).ravel()
+    pre = f"{where}: " if where else ""
+    if la.shape != lo.shape:
+        raise ValueError(f"{pre}lat and lon must have the same length, got {la.size}, {lo.size}")
+    problem = latlon_problem(la, lo)
+    if problem is not None:
+        raise ValueError(pre + problem)
+    return la, lo
+
+
+@functools.lru_cache(maxsize=16)
+def _transformer(lat0: float, lon0: float) -> Any:
+    from pyproj import Transformer
+
+    return Transformer.from_pipeline(
+        "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
+        f"+step +proj=aeqd +ellps=WGS84 +lat_0={lat0!r} +lon_0={lon0!r} +x_0=0 +y_0=0"
+    )
 
 
 @dataclass(frozen=True)
 class LocalFrame:
-    """A local ENU frame at (lat0, lon0, h0): degrees, degrees, metres above the ellipsoid."""
+    """The kse plane at the origin (lat0, lon0) in degrees: azimuthal equidistant on WGS84, x
+    east, y north, metres. ``h0`` (metres above the ellipsoid) is recorded with the origin; a
+    map projection has no height, so it does not change x/y."""
 
     lat0: float
     lon0: float
     h0: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (np.isfinite(self.lat0) and -90.0 <= self.lat0 <= 90.0):
-            raise ValueError(f"origin latitude must lie in [-90, 90] degrees, got {self.lat0}")
-        if not (np.isfinite(self.lon0) and -180.0 <= self.lon0 <= 360.0):
-            raise ValueError(f"origin longitude must lie in [-180, 360] degrees, got {self.lon0}")
+        problem = latlon_problem(self.lat0, self.lon0)
+        if problem is not None:
+            raise ValueError(f"origin {problem}")
         if not np.isfinite(self.h0):
             raise ValueError(f"origin height must be finite, got {self.h0}")
 
-    def _pipeline(self) -> str:
-        return (
-            "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad "
-            "+step +proj=cart +ellps=WGS84 "
-            f"+step +proj=topocentric +ellps=WGS84 +lat_0={self.lat0!r} +lon_0={self.lon0!r} "
-            f"+h_0={self.h0!r}"
-        )
-
-    def _transformer(self) -> Any:
-        from pyproj import Transformer
-
-        return Transformer.from_pipeline(self._pipeline())
-
-    def to_enu(self, lat: np.ndarray, lon: np.ndarray, h: np.ndarray | None = None) -> np.ndarray:
-        """(N,) latitudes and longitudes in degrees (heights in metres, default h0) -> (N, 3)
-        east, north, up in metres."""
-        lat = np.asarray(lat, np.float64).ravel()
-        lon = np.asarray(lon, np.float64).ravel()
-        if lat.shape != lon.shape:
-            raise ValueError(f"lat and lon must have the same length, got {lat.size}, {lon.size}")
-        if not (np.all(np.isfinite(lat)) and np.all(np.isfinite(lon))):
-            raise ValueError("lat and lon must be finite")
-        if np.any(np.abs(lat) > 90.0):
-            raise ValueError("lat must lie in [-90, 90] degrees")
-        hh = np.full_like(lat, self.h0) if h is None else np.asarray(h, np.float64).ravel()
-        if hh.shape != lat.shape:
-            raise ValueError(f"h must have the length of lat ({lat.size}), got {hh.size}")
-        e, n, u = self._transformer().transform(lon, lat, hh)
-        return np.stack([np.asarray(e), np.asarray(n), np.asarray(u)], axis=1)
-
-    def to_xy(self, lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    def to_xy(self, lat: Any, lon: Any) -> np.ndarray:
         """Degrees -> (N, 2) east, north in metres (the kse inertial frame)."""
-        return self.to_enu(lat, lon)[:, :2]
+        la, lo = check_latlon(lat, lon)
+        x, y = _transformer(float(self.lat0), float(self.lon0)).transform(lo, la)
+        return np.stack([np.asarray(x, np.float64), np.asarray(y, np.float64)], axis=1)
 
-    def to_latlon(self, xy: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:
-        """(N, 2) east, north in metres (up default 0) -> (N, 2) latitude, longitude degrees."""
+    def to_latlon(self, xy: Any) -> np.ndarray:
+        """(N, 2) east, north in metres -> (N, 2) latitude, longitude in degrees. Rows with a
+        NaN (no fix) stay NaN; a finite point outside the projection (farther than the antipode,
+        about 20,000 km: PROJ's inverse would wrap it round the Earth) is a ValueError."""
         xy = np.asarray(xy, np.float64).reshape(-1, 2)
-        u = np.zeros(len(xy)) if up is None else np.asarray(up, np.float64).ravel()
-        lon, lat, _ = self._transformer().transform(xy[:, 0], xy[:, 1], u, direction="INVERSE")
-        return np.stack([np.asarray(lat), np.asarray(lon)], axis=1)
+        ok = np.all(np.isfinite(xy), axis=1)
+        out = np.full((len(xy), 2), np.nan)
+        bad = np.zeros(len(xy), bool)
+        if np.any(ok):
+            t = _transformer(float(self.lat0), float(self.lon0))
+            lon, lat = t.transform(xy[ok, 0], xy[ok, 1], direction="INVERSE")
+            out[ok] = np.stack([np.asarray(lat), np.asarray(lon)], axis=1)
+            # one-to-one only inside the antipode: a point that does not map back is outside
+            x2, y2 = t.transform(np.asarray(lon), np.asarray(lat))
+            miss = np.hypot(np.asarray(x2) - xy[ok, 0], np.asarray(y2) - xy[ok, 1])
+            bad[ok] = ~(miss <= 1e-3)
+        if np.any(bad):
+            p = xy[np.flatnonzero(bad)[0]]
+            raise ValueError(
+                f"xy ({p[0]!r}, {p[1]!r}) lies outside the azimuthal equidistant projection at "
+                f"({self.lat0}, {self.lon0}) (farther from the origin than its antipode)"
+            )
+        return out
 
-    def to_json(self) -> dict[str, float]:
-        return {"lat0": self.lat0, "lon0": self.lon0, "h0": self.h0}
+    def check_extent(self, xy: Any, where: str) -> None:
+        """Warn (FrameExtentWarning) when a point of ``xy`` lies farther than SAFE_EXTENT_M
+        from the origin."""
+        xy = np.asarray(xy, np.float64).reshape(-1, 2)
+        if len(xy) == 0:
+            return
+        far = float(np.max(np.hypot(xy[:, 0], xy[:, 1])))
+        if far > SAFE_EXTENT_M:
+            warnings.warn(
+                f"{where}: a point lies {far / 1e3:.0f} km from the origin "
+                f"({self.lat0}, {self.lon0}); beyond {SAFE_EXTENT_M / 1e3:.0f} km the local "
+                f"frame stretches lengths across the radial direction by more than 1e-4 "
+                f"({scale_error(far):.1e} there): give a nearer origin (kse index --origin)",
+                FrameExtentWarning,
+                stacklevel=2,
+            )
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "projection": PROJECTION,
+            "ellps": "WGS84",
+            "lat0": self.lat0,
+            "lon0": self.lon0,
+            "h0": self.h0,
+        }
 
     @classmethod
-    def from_json(cls, obj: dict[str, float] | None) -> LocalFrame | None:
-        return None if obj is None else cls(float(obj["lat0"]), float(obj["lon0"]), obj["h0"])
+    def from_json(cls, obj: dict[str, Any] | None, where: str = "frame") -> LocalFrame | None:
+        """The frame of :meth:`to_json` (None stays None). A frame without ``projection`` is the
+        tangent plane (PROJ topocentric) of older kse versions, whose x/y do not round-trip to
+        lat/lon far from the origin: ValueError asking to rebuild."""
+        if obj is None:
+            return None
+        if not isinstance(obj, dict):
+            raise ValueError(f"{where}: must be an object with lat0, lon0, got {obj!r}")
+        proj = obj.get("projection")
+        if proj is None:
+            raise ValueError(
+                f"{where}: built with the tangent-plane (topocentric) frame of an older kse, "
+                f"whose x/y do not round-trip to lat/lon far from the origin; rebuild it "
+                f"(kse index) to use the '{PROJECTION}' frame"
+            )
+        if proj != PROJECTION or obj.get("ellps", "WGS84") != "WGS84":
+            raise ValueError(
+                f"{where}: projection must be {PROJECTION!r} on WGS84, got {proj!r} on "
+                f"{obj.get('ellps')!r}"
+            )
+        try:
+            return cls(float(obj["lat0"]), float(obj["lon0"]), float(obj.get("h0", 0.0)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{where}: {exc}") from None
 
 
 def heading_from_track(xy: np.ndarray, baseline: float = 2.0) -> np.ndarray:

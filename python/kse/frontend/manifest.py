@@ -8,7 +8,7 @@ column          required    meaning
 ==============  ==========  ================================================================
 path            yes         image path relative to the image root (or absolute)
 timestamp       yes         seconds (any epoch), strictly increasing within a traversal
-lat, lon        one pair    WGS84 degrees; mapped to local ENU metres (see kse.frontend.geodesy)
+lat, lon        one pair    WGS84 degrees; mapped to local metres (see kse.frontend.geodesy)
 x, y            of these    local metres, x east, y north (already in the kse frame)
 heading         no          radians CCW from east; or ``heading_deg`` (degrees CCW from east);
                             or ``bearing_deg`` (compass degrees, clockwise from north)
@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kse.frontend.geodesy import LocalFrame, heading_from_track
+from kse.frontend.geodesy import LocalFrame, heading_from_track, latlon_problem
 
 __all__ = ["ManifestTraversal", "Manifest", "read_manifest", "write_manifest"]
 
@@ -43,7 +43,8 @@ _ALIASES = {
 
 @dataclass
 class ManifestTraversal:
-    """The images of one traversal, in time order, with positions in the local ENU frame."""
+    """The images of one traversal, in time order; positions in the local frame (x east, y
+    north, metres)."""
 
     name: str
     condition: str
@@ -77,45 +78,85 @@ class Manifest:
         return p if p.is_absolute() else self.root / p
 
 
-def _column(header: dict[str, int], key: str) -> int | None:
-    for alias in _ALIASES.get(key, (key,)):
-        if alias in header:
-            return header[alias]
-    return None
+_KEYS = (
+    "path", "timestamp", "lat", "lon", "x", "y", "heading", "heading_deg", "bearing_deg",
+    "traversal", "condition", "role",
+)  # fmt: skip
+_Rows = list[tuple[int, list[str]]]  # (line number, cells) of one traversal, in file order
 
 
-def _float(value: str, column: str, line: int, src: str) -> float:
-    try:
-        v = float(value)
-    except ValueError:
-        raise ValueError(
-            f"{src}:{line}: column {column!r} must be a number, got {value!r}"
-        ) from None
-    if not np.isfinite(v):
-        raise ValueError(f"{src}:{line}: column {column!r} must be finite, got {value!r}")
-    return v
+@dataclass
+class _Table:
+    """A manifest's header: the file's name, the header cells and the column of each key (None
+    when absent). Values read through it are checked with errors that name the file, the line,
+    the column (number and header) and the value."""
+
+    src: str
+    names: list[str]
+    cols: dict[str, int | None]
+
+    @classmethod
+    def parse(cls, src: str, header_row: list[str]) -> _Table:
+        header = {h.strip().lower(): i for i, h in enumerate(header_row)}
+        cols: dict[str, int | None] = {}
+        for key in _KEYS:
+            cols[key] = next((header[a] for a in _ALIASES.get(key, (key,)) if a in header), None)
+        return cls(src, [h.strip() for h in header_row], cols)
+
+    def has(self, *keys: str) -> bool:
+        return all(self.cols[k] is not None for k in keys)
+
+    def at(self, line: int, key: str) -> str:
+        c = self.cols[key]
+        assert c is not None
+        return f"{self.src}:{line}: column {c + 1} {self.names[c]!r}"
+
+    def text(self, r: list[str], key: str) -> str:
+        c = self.cols[key]
+        assert c is not None
+        return r[c].strip()
+
+    def number(self, r: list[str], line: int, key: str) -> float:
+        value = self.text(r, key)
+        try:
+            v = float(value)
+        except ValueError:
+            raise ValueError(f"{self.at(line, key)}: must be a number, got {value!r}") from None
+        if not np.isfinite(v):
+            raise ValueError(f"{self.at(line, key)}: must be finite, got {value!r}")
+        return v
+
+    def degrees(self, r: list[str], line: int, key: str) -> float:
+        """A latitude (key 'lat') or longitude ('lon'), range-checked as LocalFrame does."""
+        v = self.number(r, line, key)
+        problem = latlon_problem(v, 0.0) if key == "lat" else latlon_problem(0.0, v)
+        if problem is not None:
+            raise ValueError(f"{self.at(line, key)}: {problem}")
+        return v
 
 
-def _role(items: list[tuple[int, list[str]]], c_role: int | None, src: str) -> str | None:
-    if c_role is None:
+def _role(items: _Rows, tab: _Table, name: str) -> str | None:
+    if not tab.has("role"):
         return None
-    roles = {r[c_role].strip().lower() for _, r in items}
-    if len(roles) != 1 or not roles <= {"reference", "query"}:
-        raise ValueError(
-            f"{src}: traversal role must be one 'reference' or 'query' per traversal, "
-            f"got {sorted(roles)}"
-        )
-    return roles.pop()
+    first = tab.text(items[0][1], "role").lower()
+    for line, r in items:
+        v = tab.text(r, "role").lower()
+        if v not in ("reference", "query"):
+            raise ValueError(f"{tab.at(line, 'role')}: must be 'reference' or 'query', got {v!r}")
+        if v != first:
+            raise ValueError(
+                f"{tab.at(line, 'role')}: traversal {name!r} must have one role, got {v!r} "
+                f"here and {first!r} on line {items[0][0]}"
+            )
+    return first
 
 
-def _heading_column(
-    items: list[tuple[int, list[str]]], c_head: dict[str, int | None], src: str
-) -> np.ndarray | None:
+def _heading_column(items: _Rows, tab: _Table) -> np.ndarray | None:
     """Headings (rad, CCW from east) from the first heading column present, else None."""
-    for key, c in c_head.items():
-        if c is None:
+    for key in ("heading", "heading_deg", "bearing_deg"):
+        if not tab.has(key):
             continue
-        v = np.array([_float(r[c], key, ln, src) for ln, r in items])
+        v = np.array([tab.number(r, ln, key) for ln, r in items])
         if key == "heading":
             heading = v
         elif key == "heading_deg":
@@ -126,19 +167,71 @@ def _heading_column(
     return None
 
 
-def _group_rows(
-    body: list[list[str]], n_cols: int, c_trav: int | None, stem: str, src: str
-) -> dict[str, list[tuple[int, list[str]]]]:
+def _group_rows(body: list[list[str]], tab: _Table, stem: str) -> dict[str, _Rows]:
     """Traversal id -> its (line number, row) pairs, in file order."""
-    groups: dict[str, list[tuple[int, list[str]]]] = {}
+    groups: dict[str, _Rows] = {}
+    n_cols = len(tab.names)
     for line, r in enumerate(body, start=2):
         if len(r) < n_cols:
-            raise ValueError(f"{src}:{line}: expected {n_cols} columns, got {len(r)}")
-        name = r[c_trav].strip() if c_trav is not None else stem
+            raise ValueError(f"{tab.src}:{line}: expected {n_cols} columns, got {len(r)}")
+        name = tab.text(r, "traversal") if tab.has("traversal") else stem
         if not name:
-            raise ValueError(f"{src}:{line}: empty traversal id")
+            raise ValueError(f"{tab.at(line, 'traversal')}: empty traversal id")
         groups.setdefault(name, []).append((line, r))
     return groups
+
+
+def _positions(items: _Rows, tab: _Table, frame: LocalFrame | None, name: str) -> np.ndarray:
+    """(N, 2) x/y of the rows in file order: lat/lon mapped with the frame, else x/y."""
+    if frame is not None:
+        lat = np.array([tab.degrees(r, ln, "lat") for ln, r in items])
+        lon = np.array([tab.degrees(r, ln, "lon") for ln, r in items])
+        xy = frame.to_xy(lat, lon)
+        frame.check_extent(xy, f"{tab.src}: traversal {name!r}")
+        return xy
+    return np.array([[tab.number(r, ln, "x"), tab.number(r, ln, "y")] for ln, r in items])
+
+
+def _traversal(
+    name: str,
+    items: _Rows,
+    tab: _Table,
+    frame: LocalFrame | None,
+    role: str | None,
+    heading_baseline: float,
+) -> ManifestTraversal:
+    """One traversal of the manifest, rows sorted by time."""
+    lines = [ln for ln, _ in items]
+    t = np.array([tab.number(r, ln, "timestamp") for ln, r in items])
+    order = np.argsort(t, kind="stable")
+    if len(t) > 1 and np.any(np.diff(t[order]) <= 0):
+        k = int(np.flatnonzero(np.diff(t[order]) <= 0)[0])
+        raise ValueError(
+            f"{tab.at(lines[order[k + 1]], 'timestamp')}: traversal {name!r}: timestamps must "
+            f"be distinct, lines {lines[order[k]]} and {lines[order[k + 1]]} share "
+            f"{float(t[order[k]])!r}"
+        )
+    xy = _positions(items, tab, frame, name)[order]
+    heading = _heading_column(items, tab)
+    for i in order:
+        if not tab.text(items[i][1], "path"):
+            raise ValueError(f"{tab.at(lines[i], 'path')}: empty image path")
+    paths = [tab.text(items[i][1], "path") for i in order]
+    if heading is None:
+        try:
+            h = heading_from_track(xy, heading_baseline)
+        except ValueError as exc:
+            raise ValueError(
+                f"{tab.src}: traversal {name!r} has no heading column and {exc}; "
+                "add a 'heading' column"
+            ) from None
+        source = "track"
+    else:
+        h = heading[order]
+        source = "manifest"
+    conds = {tab.text(items[i][1], "condition") for i in order} if tab.has("condition") else set()
+    cond = conds.pop() if len(conds) == 1 else ("unknown" if not conds else "mixed")
+    return ManifestTraversal(name, cond or "unknown", role, paths, t[order], xy, h, source)
 
 
 def read_manifest(
@@ -150,7 +243,8 @@ def read_manifest(
     """Read a manifest CSV. ``image_root`` defaults to the CSV's folder. Latitudes/longitudes go
     to ``frame`` if given, else to a new frame at the first row of the first traversal whose
     role is ``reference`` (or the first row, without a role column). Errors name the file, the
-    line and the column."""
+    line, the column and the value; points farther than geodesy.SAFE_EXTENT_M from the origin
+    give a FrameExtentWarning."""
     csv_path = Path(csv_path)
     src = str(csv_path)
     if not csv_path.is_file():
@@ -160,80 +254,29 @@ def read_manifest(
     rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows:
         raise ValueError(f"{src}: empty manifest (a header row is required)")
-    header = {h.strip().lower(): i for i, h in enumerate(rows[0])}
+    tab = _Table.parse(src, rows[0])
     body = rows[1:]
     if not body:
         raise ValueError(f"{src}: the manifest lists no images")
-    c_path = _column(header, "path")
-    c_t = _column(header, "timestamp")
-    c_lat, c_lon = _column(header, "lat"), _column(header, "lon")
-    c_x, c_y = _column(header, "x"), _column(header, "y")
-    missing = [n for n, c in (("path", c_path), ("timestamp", c_t)) if c is None]
-    geodetic = c_lat is not None and c_lon is not None
-    local = c_x is not None and c_y is not None
-    if not geodetic and not local:
+    missing = [k for k in ("path", "timestamp") if not tab.has(k)]
+    geodetic = tab.has("lat", "lon")
+    if not geodetic and not tab.has("x", "y"):
         missing.append("lat+lon or x+y")
     if missing:
+        found = ", ".join(n.lower() for n in tab.names) or "none"
         raise ValueError(
-            f"{src}: missing manifest column(s): {', '.join(missing)} "
-            f"(found: {', '.join(header) or 'none'})"
+            f"{src}: missing manifest column(s): {', '.join(missing)} (found: {found})"
         )
-    assert c_path is not None and c_t is not None
-    c_head = {k: header.get(k) for k in ("heading", "heading_deg", "bearing_deg")}
-    c_trav, c_cond, c_role = header.get("traversal"), header.get("condition"), header.get("role")
-
-    groups = _group_rows(body, len(rows[0]), c_trav, csv_path.stem, src)
-
-    roles = {name: _role(items, c_role, src) for name, items in groups.items()}
+    groups = _group_rows(body, tab, csv_path.stem)
+    roles = {name: _role(items, tab, name) for name, items in groups.items()}
     if geodetic and frame is None:
         first = next((n for n, rr in roles.items() if rr == "reference"), next(iter(groups)))
         line, r = groups[first][0]
-        assert c_lat is not None and c_lon is not None
-        frame = LocalFrame(_float(r[c_lat], "lat", line, src), _float(r[c_lon], "lon", line, src))
-
-    out: list[ManifestTraversal] = []
-    for name, items in groups.items():
-        lines = [ln for ln, _ in items]
-        t = np.array([_float(r[c_t], "timestamp", ln, src) for ln, r in items])
-        order = np.argsort(t, kind="stable")
-        if len(t) > 1 and np.any(np.diff(t[order]) <= 0):
-            k = int(np.flatnonzero(np.diff(t[order]) <= 0)[0])
-            raise ValueError(
-                f"{src}: traversal {name!r}: timestamps must be distinct, lines "
-                f"{lines[order[k]]} and {lines[order[k + 1]]} share {t[order[k]]}"
-            )
-        if geodetic:
-            assert c_lat is not None and c_lon is not None and frame is not None
-            lat = np.array([_float(r[c_lat], "lat", ln, src) for ln, r in items])
-            lon = np.array([_float(r[c_lon], "lon", ln, src) for ln, r in items])
-            xy = frame.to_xy(lat, lon)
-        else:
-            assert c_x is not None and c_y is not None
-            xy = np.array(
-                [[_float(r[c_x], "x", ln, src), _float(r[c_y], "y", ln, src)] for ln, r in items]
-            )
-        heading = _heading_column(items, c_head, src)
-        paths = [items[i][1][c_path].strip() for i in order]
-        if any(not p for p in paths):
-            raise ValueError(f"{src}: traversal {name!r}: empty image path")
-        xy = xy[order]
-        if heading is None:
-            try:
-                h = heading_from_track(xy, heading_baseline)
-            except ValueError as exc:
-                raise ValueError(
-                    f"{src}: traversal {name!r} has no heading column and {exc}; "
-                    "add a 'heading' column"
-                ) from None
-            source = "track"
-        else:
-            h = heading[order]
-            source = "manifest"
-        conds = {items[i][1][c_cond].strip() for i in order} if c_cond is not None else set()
-        cond = conds.pop() if len(conds) == 1 else ("unknown" if not conds else "mixed")
-        out.append(
-            ManifestTraversal(name, cond or "unknown", roles[name], paths, t[order], xy, h, source)
-        )
+        frame = LocalFrame(tab.degrees(r, line, "lat"), tab.degrees(r, line, "lon"))
+    out = [
+        _traversal(name, items, tab, frame if geodetic else None, roles[name], heading_baseline)
+        for name, items in groups.items()
+    ]
     root = Path(image_root) if image_root is not None else csv_path.parent
     return Manifest(root=root, traversals=out, frame=frame, source=src)
 
