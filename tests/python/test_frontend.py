@@ -318,6 +318,50 @@ def test_read_image_errors(tmp_path: Path) -> None:
         read_image(tmp_path / "junk.png")
 
 
+def _photo(rng: np.random.Generator, ext: str, **kw: int) -> bytes:
+    img = cv2.GaussianBlur(rng.integers(0, 256, (120, 160, 3), dtype=np.uint8), (5, 5), 2)
+    ok, buf = cv2.imencode(ext, img, [int(k) for kv in kw.items() for k in kv])
+    assert ok
+    return buf.tobytes()
+
+
+def test_truncated_and_corrupt_images_name_the_file(
+    tmp_path: Path, rng: np.random.Generator
+) -> None:
+    """cv2.imread decodes a cut JPEG into a partly grey image (libjpeg only prints a warning):
+    read_image must refuse it, naming the file. Oracle: the bytes cut by hand."""
+    jpg = _photo(rng, ".jpg")
+    progressive = _photo(rng, ".jpg", **{str(cv2.IMWRITE_JPEG_PROGRESSIVE): 1})
+    png = _photo(rng, ".png")
+    # an EXIF-like APP1 segment holding a whole small JPEG (a thumbnail, with its own FF D9)
+    thumb = _photo(rng, ".jpg")
+    app1 = b"\xff\xe1" + (len(thumb) + 8).to_bytes(2, "big") + b"Exif\0\0" + thumb
+    with_thumb = jpg[:2] + app1 + jpg[2:]
+    good = {"a.jpg": jpg, "p.jpg": progressive, "t.jpg": with_thumb, "b.png": png}
+    good["motion.jpg"] = jpg + b"\0\0ftypmp42" + bytes(100)  # data after the end marker
+    for name, data in good.items():
+        (tmp_path / name).write_bytes(data)
+        assert read_image(tmp_path / name).shape[:2] == (120, 160), name
+    idat = png.index(b"IDAT")
+    flipped = bytearray(png)
+    flipped[idat + 20] ^= 0x01
+    bad = {
+        "cut.jpg": (jpg[: len(jpg) * 2 // 3], r"truncated JPEG: .*FF D9"),
+        "cut_end.jpg": (jpg[:-2], r"truncated JPEG"),
+        "cut_prog.jpg": (progressive[: len(progressive) // 2], r"truncated JPEG"),
+        "cut_thumb.jpg": (with_thumb[: len(with_thumb) - 500], r"truncated JPEG"),
+        "cut_header.jpg": (jpg[:40], r"truncated JPEG"),
+        "cut.png": (png[: len(png) // 2], r"truncated PNG: .*IEND"),
+        "flipped.png": (bytes(flipped), r"corrupt PNG: chunk 'IDAT' at byte \d+ fails its CRC"),
+    }
+    for name, (data, message) in bad.items():
+        (tmp_path / name).write_bytes(data)
+        if name == "cut.jpg":  # what the check is for: OpenCV returns an image
+            assert cv2.imread(str(tmp_path / name)) is not None
+        with pytest.raises(ValueError, match=message + r".*: .*" + name.replace(".", r"\.")):
+            read_image(tmp_path / name)
+
+
 class _TinyExtractor(torch.nn.Module):
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         kp = torch.tensor([[1.0, 2.0], [3.0, 4.0]])

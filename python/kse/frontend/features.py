@@ -18,6 +18,8 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from kse.frontend.imagefile import image_file_problem
+
 __all__ = [
     "Features",
     "Extractor",
@@ -80,10 +82,15 @@ class Extractor(Protocol):
 
 
 def read_image(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read an image as BGR uint8; a clear error for a missing or unreadable file."""
+    """Read an image as BGR uint8; a clear error naming the file for a missing, unreadable,
+    truncated or corrupt one (JPEG and PNG structure checked first, kse.frontend.imagefile:
+    OpenCV would decode a truncated JPEG into a partly grey image)."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"image not found: {p}")
+    problem = image_file_problem(p.read_bytes())
+    if problem is not None:
+        raise ValueError(f"{problem}: {p}")
     img = cv2.imread(str(p), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError(f"unreadable image (not a format OpenCV can decode): {p}")

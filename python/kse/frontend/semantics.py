@@ -17,6 +17,8 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from kse.frontend.imagefile import image_file_problem
+
 __all__ = [
     "LabelSource",
     "TorchScriptSegmenter",
@@ -79,6 +81,9 @@ class PngLabels:
         p = self.path_for(rel_path)
         if not p.is_file():
             raise FileNotFoundError(f"label map not found for {rel_path}: {p}")
+        problem = image_file_problem(p.read_bytes())
+        if problem is not None:
+            raise ValueError(f"label map: {problem}: {p}")
         lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
         if lab is None:
             raise ValueError(f"unreadable label map: {p}")
