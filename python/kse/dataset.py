@@ -26,7 +26,10 @@ import numpy as np
 from kse._io import atomic_write, write_json_atomic
 
 FORMAT = "kse-dataset"
-VERSION = 1
+VERSION = 1  # of manifest.json
+# of a traversal file: 2 when it has per-frame image sizes (``image_sizes``), written only then,
+# so that a kse reading version 1 refuses such a file instead of using one size for all frames
+TRAVERSAL_VERSION = 2
 CLASS_TABLE = "cityscapes-19"
 ROLES = ("reference", "query")
 SPLITS = ("db", "train", "val", "eval")
@@ -62,6 +65,9 @@ class Traversal:
     class_r: np.ndarray | None = None  # (M,) uint8
     images: list[str] | None = None  # optional image paths (real data)
     attrs: dict[str, Any] = field(default_factory=dict)
+    # (N, 2) int32 (W, H) of each frame's image when they differ (phone photos in portrait and
+    # landscape); None: every frame is image_size. frame_sizes() gives the (N, 2) either way.
+    image_sizes: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -79,6 +85,12 @@ class Traversal:
             raise ValueError(f"traversal {self.name!r}: not a query traversal (no matches)")
         a, b = int(self.match_offsets[i]), int(self.match_offsets[i + 1])
         return {k: getattr(self, k)[a:b] for k in ("kp_q", "kp_r", "scores", "class_q", "class_r")}
+
+    def frame_sizes(self) -> np.ndarray:
+        """(N, 2) int32 image size (W, H) of every frame: image_sizes, else image_size."""
+        if self.image_sizes is not None:
+            return np.asarray(self.image_sizes, np.int32).reshape(-1, 2)
+        return np.tile(np.asarray(self.image_size, np.int32), (len(self), 1))
 
     def error_car(self) -> np.ndarray:
         """e = r_gt - r_hat (eq. 1) in the query's car frame (x lateral right, y forward),
@@ -105,6 +117,10 @@ class Traversal:
         for name in ("t", "gt_xy", "gt_heading"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise ValueError(f"{name} must be finite")
+        if self.image_sizes is not None:
+            _shape("image_sizes", self.image_sizes, (n, 2))
+            if not np.all(np.asarray(self.image_sizes) >= 1):
+                raise ValueError("image_sizes must be positive (W, H) per frame")
         if self.role == "reference":
             if self.gps_xy is None:
                 raise ValueError("gps_xy is required for a reference traversal")
@@ -161,6 +177,7 @@ _ARRAYS = {
     "scores": np.float32,
     "class_q": np.uint8,
     "class_r": np.uint8,
+    "image_sizes": np.int32,
 }
 
 
@@ -171,7 +188,7 @@ def write_traversal(path: str | os.PathLike[str], tr: Traversal) -> None:
         f.attrs.update(
             {
                 "format": FORMAT,
-                "version": VERSION,
+                "version": TRAVERSAL_VERSION if tr.image_sizes is not None else 1,
                 "name": tr.name,
                 "role": tr.role,
                 "condition": tr.condition,
@@ -208,8 +225,8 @@ def read_traversal(path: str | os.PathLike[str]) -> Traversal:
             version = int(f.attrs["version"])
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{path}: version: must be an integer attribute") from exc
-        if version > VERSION:
-            raise ValueError(f"{path}: format version {version} is newer than {VERSION}")
+        if version > TRAVERSAL_VERSION:
+            raise ValueError(f"{path}: format version {version} is newer than {TRAVERSAL_VERSION}")
         tr = _read_fields(path, f)
     try:
         tr.validate()

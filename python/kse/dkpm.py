@@ -195,20 +195,16 @@ def build_dkpm_batch(
 def dkpm_for_traversal(
     tr: Traversal,
     len: int = DEFAULT_LEN,  # noqa: A002
-    reference_sizes: Sequence[tuple[int, int]] | None = None,
+    reference_sizes: Sequence[Sequence[int] | np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """D_kpm of every frame of a query traversal (one C++ call). ``reference_sizes[j]`` is the
-    image size of reference traversal j (Dataset.references() order); default: the query's."""
+    """D_kpm of every frame of a query traversal (one C++ call), each frame's keypoints divided
+    by its own image's size (``tr.frame_sizes()``). ``reference_sizes[j]`` is the image size of
+    reference traversal j (Dataset.references() order): one (W, H), or (N_j, 2) per frame
+    (``Traversal.frame_sizes()``) when its images differ; default: the query frame's."""
     if tr.match_offsets is None:
         raise ValueError(f"traversal {tr.name!r}: not a query traversal (no matches)")
-    n = tr.match_offsets.shape[0] - 1
-    size_q = np.broadcast_to(np.asarray(tr.image_size, np.int32), (n, 2))
-    if reference_sizes is None:
-        size_r = size_q
-    else:
-        table = np.asarray(reference_sizes, np.int32).reshape(-1, 2)
-        ref = np.asarray(tr.ref_traversal, np.int64)
-        size_r = np.where((ref >= 0)[:, None], table[np.clip(ref, 0, None)], size_q)
+    size_q = tr.frame_sizes()
+    size_r = _reference_frame_sizes(tr, size_q, reference_sizes)
     assert tr.kp_q is not None and tr.kp_r is not None and tr.scores is not None
     assert tr.class_q is not None and tr.class_r is not None
     return build_dkpm_batch(
@@ -222,3 +218,35 @@ def dkpm_for_traversal(
         np.ascontiguousarray(size_r),
         len,
     )
+
+
+def _reference_frame_sizes(
+    tr: Traversal,
+    size_q: np.ndarray,
+    reference_sizes: Sequence[Sequence[int] | np.ndarray] | None,
+) -> np.ndarray:
+    """(N, 2) image size of the reference image each query frame was matched with."""
+    if reference_sizes is None:
+        return size_q
+    assert tr.ref_traversal is not None and tr.ref_index is not None
+    ref = np.asarray(tr.ref_traversal, np.int64)
+    idx = np.asarray(tr.ref_index, np.int64)
+    if np.any(ref >= len(reference_sizes)):
+        raise ValueError(
+            f"traversal {tr.name!r}: ref_traversal {int(ref.max())} but reference_sizes has "
+            f"{len(reference_sizes)} entries"
+        )
+    out = size_q.copy()
+    for j, entry in enumerate(reference_sizes):
+        e = np.asarray(entry, np.int32)
+        sel = ref == j
+        if e.shape == (2,):
+            out[sel] = e
+            continue
+        e = e.reshape(-1, 2)
+        if np.any(idx[sel] >= len(e)) or np.any(idx[sel] < 0):
+            raise ValueError(
+                f"traversal {tr.name!r}: ref_index past the {len(e)} frames of reference_sizes[{j}]"
+            )
+        out[sel] = e[idx[sel]]
+    return out

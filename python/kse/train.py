@@ -140,7 +140,7 @@ def load_training_data(
 ) -> TrainData:
     """All query frames with a fix in the given splits of a kse.dataset folder."""
     ds = Dataset.open(root)
-    ref_sizes = [ds.load(name).image_size for name in ds.references()]
+    ref_sizes = [ds.load(name).frame_sizes() for name in ds.references()]
     parts: list[TrainData] = []
     for split in splits:
         for tr in ds.queries(split=split):

@@ -333,7 +333,6 @@ def test_cli_errors_are_clear(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     (tmp_path / "junk.csv").write_text("path,timestamp,x,y\njunk.png,0,0,0\n0.png,1,1,0\n")
     cases = [
         ("nocol.csv", "missing manifest column"),
-        ("sizes.csv", "mismatched image sizes"),
         ("junk.csv", "unreadable image"),
     ]
     for name, message in cases:
@@ -341,17 +340,19 @@ def test_cli_errors_are_clear(tmp_path: Path, capsys: pytest.CaptureFixture[str]
                        str(tmp_path / f"idx_{name}"), "--no-progress"])  # fmt: skip
         assert rc == 2
         assert message in capsys.readouterr().err
-    # queries: an index of the two good images, then queries of two sizes
-    (tmp_path / "good.csv").write_text("path,timestamp,x,y\n0.png,0,0,0\n1.png,1,1,0\n")
+    # images of two sizes in one traversal are fine, as references and as queries
     (tmp_path / "q2.csv").write_text("path,timestamp,x,y\n0.png,0,0,0\n2.png,1,1,0\n")
-    idx = str(tmp_path / "idx_good")
-    assert kse_main(["index", "--manifest", str(tmp_path / "good.csv"), "--out", idx,
+    idx = str(tmp_path / "idx_sizes")
+    assert kse_main(["index", "--manifest", str(tmp_path / "sizes.csv"), "--out", idx,
                      "--clusters", "4", "--pca", "0", "--no-progress"]) == 0  # fmt: skip
-    for name, message in (("q2.csv", "mismatched image sizes"), ("junk.csv", "unreadable image")):
-        rc = kse_main(["match", "--index", idx, "--manifest", str(tmp_path / name), "--out",
-                       str(tmp_path / f"ds_{name}"), "--no-progress"])  # fmt: skip
-        assert rc == 2
-        assert message in capsys.readouterr().err
+    assert kse_main(["match", "--index", idx, "--manifest", str(tmp_path / "q2.csv"), "--out",
+                     str(tmp_path / "ds_q2"), "--no-progress"]) == 0  # fmt: skip
+    q2 = Dataset.open(tmp_path / "ds_q2").load("q2")
+    assert q2.frame_sizes().tolist() == [[64, 48], [64, 40]]
+    rc = kse_main(["match", "--index", idx, "--manifest", str(tmp_path / "junk.csv"), "--out",
+                   str(tmp_path / "ds_junk"), "--no-progress"])  # fmt: skip
+    assert rc == 2
+    assert "unreadable image" in capsys.readouterr().err
 
 
 def test_user_global_descriptors(drive: dict[str, Any], tmp_path: Path) -> None:
@@ -394,3 +395,194 @@ def test_user_global_descriptors(drive: dict[str, Any], tmp_path: Path) -> None:
     np.testing.assert_array_equal(res.ref, nearest)
     with pytest.raises(ValueError, match="user-supplied global descriptors"):
         localize_images(idx, q.paths[:1], m.root, progress=False)
+
+
+# -- real photos: truncated files, mixed sizes, few references (issue 10) -----------------------
+
+
+def _sub_manifest(m: Any, trs: list[Any], root: Path | None = None) -> Any:
+    return type(m)(root or m.root, trs, m.frame, m.source)
+
+
+def _with_paths(tr: Any, paths: list[str], n: int | None = None) -> Any:
+    n = len(paths) if n is None else n
+    return type(tr)(
+        tr.name, tr.condition, tr.role, paths[:n], tr.t[:n], tr.xy[:n], tr.heading[:n],
+        tr.heading_source,
+    )  # fmt: skip
+
+
+def _flip_png_byte(data: bytes) -> bytes:
+    out = bytearray(data)
+    out[data.index(b"IDAT") + 30] ^= 0x04
+    return bytes(out)
+
+
+def test_truncated_or_corrupt_images_fail_naming_the_file(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """A JPEG cut short (cv2.imread would return a partly grey image) and a PNG with a flipped
+    byte are errors that name the file, as references (build_index) and as queries."""
+    m = drive["m"]
+    ref = _head(m.select("reference")[0], 6)
+    paths = []
+    for i, p in enumerate(ref.paths):
+        ok, buf = cv2.imencode(".jpg", cv2.imread(str(m.resolve(p))))
+        data = buf.tobytes()
+        rel = f"jpg/{i:03d}.jpg"
+        (tmp_path / "jpg").mkdir(exist_ok=True)
+        (tmp_path / rel).write_bytes(data[: len(data) // 2] if i == 4 else data)
+        paths.append(rel)
+    msub = _sub_manifest(m, [_with_paths(ref, paths)], tmp_path)
+    ext = SiftExtractor(max_keypoints=300)
+    with pytest.raises(ValueError, match=r"truncated JPEG: .*jpg/004\.jpg"):
+        build_index(msub, tmp_path / "idx", ext, vlad_config=VLAD, progress=False)
+    q = [t for t in m.select("query") if t.name == "eval_sunny"][0]
+    (tmp_path / "q").mkdir()
+    (tmp_path / "q" / "cut.jpg").write_bytes((tmp_path / "jpg/004.jpg").read_bytes())
+    (tmp_path / "q" / "bad.png").write_bytes(_flip_png_byte(m.resolve(q.paths[0]).read_bytes()))
+    (tmp_path / "q" / "ok.png").write_bytes(m.resolve(q.paths[1]).read_bytes())
+    idx = drive["idx"]
+    for name, message in (("cut.jpg", "truncated JPEG"), ("bad.png", "corrupt PNG")):
+        with pytest.raises(ValueError, match=message + r".*q/" + name.replace(".", r"\.")):
+            localize_images(idx, ["ok.png", name], tmp_path / "q", top_n=2, progress=False)
+
+
+def _mixed_images(drive: dict[str, Any], tr: Any, out: Path, kinds: list[int]) -> list[str]:
+    """Copies of the traversal's images and label maps under out/, each as kind: 0 as rendered
+    (480x300), 1 turned to portrait (300x480, rotated as a phone in portrait would store it),
+    2 smaller (360x225)."""
+    src = drive["out"]
+    paths = []
+    for p, kind in zip(tr.paths, kinds, strict=False):
+        img = cv2.imread(str(src / p))
+        lab = cv2.imread(str(src / "labels" / p), cv2.IMREAD_UNCHANGED)
+        if kind == 1:
+            img, lab = cv2.rotate(img, cv2.ROTATE_90_CLOCKWISE), cv2.rotate(lab, 0)
+        elif kind == 2:
+            img = cv2.resize(img, (360, 225), interpolation=cv2.INTER_AREA)
+            lab = cv2.resize(lab, (360, 225), interpolation=cv2.INTER_NEAREST)
+        for root, a in ((out, img), (out / "labels", lab)):
+            (root / p).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / p), a)
+        paths.append(p)
+    return paths
+
+
+def test_mixed_image_sizes_end_to_end(drive: dict[str, Any], tmp_path: Path) -> None:
+    """Portrait, landscape and smaller photos in one reference and one query traversal: index,
+    localise, dataset, D_kpm. Oracles: the sizes of the files themselves, keypoints divided by
+    their own image's (W - 1, H - 1), the rendered drive's true positions."""
+    from kse.dkpm import dkpm_for_traversal
+
+    m, world, frames = drive["m"], drive["world"], drive["frames"]
+    ref = _head(m.select("reference")[0], 24)
+    q = [t for t in m.select("query") if t.name == "eval_sunny"][0]
+    s_ref = world.traversal("ref_sunny").s[frames["ref_sunny"][:24]]
+    s_q = world.traversal("eval_sunny").s[frames["eval_sunny"]]
+    keep = np.flatnonzero((s_q > s_ref[1]) & (s_q < s_ref[-2]))[:9]
+    q = type(q)(
+        q.name, q.condition, q.role, [q.paths[i] for i in keep], q.t[keep], q.xy[keep],
+        q.heading[keep], q.heading_source,
+    )  # fmt: skip
+    ref = _with_paths(ref, _mixed_images(drive, ref, tmp_path, [0, 1, 2] * 8))
+    q = _with_paths(q, _mixed_images(drive, q, tmp_path, [1, 0, 2] * 3))
+    labels = PngLabels(tmp_path / "labels")
+    idx = build_index(
+        _sub_manifest(m, [ref], tmp_path), tmp_path / "idx", SiftExtractor(max_keypoints=400),
+        labels, VLAD, progress=False,
+    )  # fmt: skip
+
+    def size(p: str) -> list[int]:
+        h, w = cv2.imread(str(tmp_path / p)).shape[:2]
+        return [w, h]
+
+    assert idx.refs.image_size is not None
+    assert idx.refs.image_size.tolist() == [size(p) for p in ref.paths]
+    again = ReferenceIndex.load(tmp_path / "idx")
+    assert again.refs.image_size is not None
+    np.testing.assert_array_equal(again.refs.image_size, idx.refs.image_size)
+    res = localize_images(idx, q.paths, tmp_path, labels=labels, top_n=TOP_N, progress=False)
+    assert res.image_size.tolist() == [size(p) for p in q.paths]
+    ref_true = world.traversal("ref_sunny").xy[frames["ref_sunny"][:24]]
+    q_true = world.traversal("eval_sunny").xy[frames["eval_sunny"][keep]]
+    dist = np.hypot(*(ref_true[idx.refs.frame[res.ref]] - q_true).T)
+    assert np.mean(dist < 5.0) >= 0.6, dist
+
+    ds = write_dataset(tmp_path / "ds", idx.refs, [to_traversal(idx.refs, q, res)])
+    tq, tr = Dataset.open(ds.root).load(q.name), Dataset.open(ds.root).load("ref_sunny")
+    assert tq.image_sizes is not None and tr.image_sizes is not None
+    assert tq.frame_sizes().tolist() == [size(p) for p in q.paths]
+    assert tr.frame_sizes().tolist() == [size(p) for p in ref.paths]
+    import h5py
+
+    with h5py.File(ds.root / f"{q.name}.h5", "r") as f:
+        assert int(f.attrs["version"]) == 2  # a kse reading version 1 refuses it, not misreads
+    rows, mask, n_kpm = dkpm_for_traversal(tq, len=64, reference_sizes=[tr.frame_sizes()])
+    portrait_y = []
+    for i in range(len(tq)):
+        mm = tq.matches(i)
+        k = int(mask[i].sum())
+        order = np.argsort(-mm["scores"], kind="stable")[:k]
+        wq, hq = size(q.paths[i])
+        wr, hr = size(ref.paths[int(tq.ref_index[i])])
+        np.testing.assert_allclose(
+            rows[i, :k, 0:2], mm["kp_q"][order] / [wq - 1, hq - 1], atol=1e-6
+        )
+        np.testing.assert_allclose(
+            rows[i, :k, 2:4], mm["kp_r"][order] / [wr - 1, hr - 1], atol=1e-6
+        )
+        if hq > wq:
+            portrait_y.append(float(mm["kp_q"][:, 1].max(initial=0)))
+    assert max(portrait_y) > 300  # beyond a landscape frame: one size for all would not do
+
+
+def test_vlad_pca_capped_by_the_reference_count(drive: dict[str, Any], tmp_path: Path) -> None:
+    """pca_dim 256 with 11 references becomes 10 (a warning says so) and keeps every distance
+    between the references' VLADs (11 centred points span 10 dimensions: the oracle); one
+    reference builds an index with no PCA, and queries localise against it."""
+    from kse.frontend.retrieval import VladPcaWarning
+
+    m = drive["m"]
+    ref = m.select("reference")[0]
+    cfg = VladConfig(n_clusters=16, pca_dim=256, max_train_descriptors=20_000)
+    ext = SiftExtractor(max_keypoints=300)
+    with pytest.warns(VladPcaWarning, match="pca_dim 256 reduced to 10: only 11 reference images"):
+        idx = build_index(_sub_manifest(m, [_head(ref, 11)]), tmp_path / "i11", ext, None, cfg,
+                          progress=False)  # fmt: skip
+    assert idx.global_index.dim == 10 and idx.vlad is not None
+    raw = np.stack([idx.vlad.encode_raw(idx.features(i).descriptors) for i in range(11)])
+    assert idx.vlad.pca_components is not None
+    proj = (raw - raw.mean(0)) @ idx.vlad.pca_components.T
+    d_raw = np.linalg.norm(raw[:, None] - raw[None], axis=2)
+    d_proj = np.linalg.norm(proj[:, None] - proj[None], axis=2)
+    np.testing.assert_allclose(d_proj, d_raw, atol=1e-4)
+
+    with pytest.warns(VladPcaWarning, match=r"pca_dim 256 not applied \(no PCA\): only 1 refer"):
+        one = build_index(_sub_manifest(m, [_head(ref, 1)]), tmp_path / "i1", ext, None, cfg,
+                          progress=False)  # fmt: skip
+    assert one.global_index.dim == 16 * 128 and one.vlad is not None
+    assert one.vlad.pca_components is None
+    q = [t for t in m.select("query") if t.name == "eval_sunny"][0]
+    res = localize_images(one, q.paths[:2], m.root, top_n=TOP_N, progress=False)
+    assert res.ref.tolist() == [0, 0]
+    np.testing.assert_array_equal(res.fix_xy, np.repeat(one.refs.xy[:1], 2, axis=0))
+
+
+def test_index_of_the_old_tangent_plane_frame_is_refused(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """An index.json of kse's tangent-plane frame (no 'projection'): its x/y would not match
+    queries mapped with the azimuthal equidistant frame far from the origin, so it is refused
+    with a message naming the file and asking for a rebuild."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(drive["idx"].root, old)
+    meta = json.loads((old / "index.json").read_text())
+    assert meta["version"] == 2 and meta["frame"]["projection"] == "aeqd"
+    meta["version"] = 1
+    meta["frame"] = {k: meta["frame"][k] for k in ("lat0", "lon0", "h0")}
+    (old / "index.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"old/index\.json: frame: built with the tangent-plane"):
+        ReferenceIndex.load(old)

@@ -274,20 +274,15 @@ def _table_from_hloc(ref_travs: list[Any], features: str) -> Any:
 
     from kse.frontend.index import ReferenceTable
 
-    sizes: dict[str, tuple[int, int]] = {}
+    sizes: list[tuple[int, int]] = []  # per image: a traversal may mix sizes
     with h5py.File(features, "r") as f:
         for tr in ref_travs:
             for p in tr.paths:
                 if p not in f or "image_size" not in f[p]:
                     raise ValueError(f"{features}: no features (image_size) for reference {p}")
                 w, h = (int(v) for v in f[p]["image_size"][()][:2])
-                first = sizes.setdefault(tr.name, (w, h))
-                if first != (w, h):
-                    raise ValueError(
-                        f"mismatched image sizes in traversal {tr.name!r}: {p} is {w}x{h}, "
-                        f"the first is {first[0]}x{first[1]}"
-                    )
-    return ReferenceTable.from_manifest(ref_travs, sizes)
+                sizes.append((w, h))
+    return ReferenceTable.from_manifest(ref_travs, np.array(sizes, np.int32).reshape(-1, 2))
 
 
 # -- kse localize ------------------------------------------------------------------------------

@@ -104,7 +104,7 @@ class _Query:
 
 
 def _prepare(ds: Dataset, split: str, length: int) -> list[_Query]:
-    ref_sizes = [ds.load(name).image_size for name in ds.references()]
+    ref_sizes = [ds.load(name).frame_sizes() for name in ds.references()]
     out = []
     for tr in ds.queries(split=split):
         rows, mask, n_kpm = dkpm_for_traversal(tr, length, ref_sizes or None)

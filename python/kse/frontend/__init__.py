@@ -35,7 +35,7 @@ from kse.frontend.pipeline import (
     to_traversal,
     write_dataset,
 )
-from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig
+from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, VladPcaWarning
 from kse.frontend.semantics import (
     LabelSource,
     NoLabels,
@@ -66,6 +66,7 @@ __all__ = [
     "TorchScriptSegmenter",
     "Vlad",
     "VladConfig",
+    "VladPcaWarning",
     "XFeatExtractor",
     "build_index",
     "heading_from_track",

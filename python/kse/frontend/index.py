@@ -3,7 +3,8 @@
 queries. A folder::
 
     index.json     format, extractor and global-descriptor settings, geodetic origin, traversals
-    refs.npz       per reference image: traversal id, frame index, time, GPS x/y, heading, path
+    refs.npz       per reference image: traversal id, frame index, time, GPS x/y, heading,
+                   path, image size (W, H)
     global.npy     (N, D) float32 global descriptors (VLAD or the user's), L2-normalised
     vlad.npz       the VLAD codebook and PCA (absent with user-supplied global descriptors)
     features.h5    local features of every reference image, in hloc's layout (+ semantic_class)
@@ -32,13 +33,13 @@ from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
 from kse.frontend.manifest import Manifest, ManifestTraversal
-from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, fit_pca, l2_normalize
+from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, l2_normalize
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
 
 __all__ = ["ReferenceIndex", "ReferenceTable", "build_index", "extract_image"]
 
 INDEX_FORMAT = "kse-index"
-INDEX_VERSION = 1
+INDEX_VERSION = 2  # 2: aeqd frame (geodesy.PROJECTION), per-image image_size in refs.npz
 
 
 def extract_image(
@@ -57,21 +58,11 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
-def _check_size(
-    sizes: dict[str, tuple[int, int]], trav: str, rel: str, size: tuple[int, int]
-) -> None:
-    first = sizes.setdefault(trav, size)
-    if first != size:
-        raise ValueError(
-            f"mismatched image sizes in traversal {trav!r}: {rel} is {size[0]}x{size[1]}, "
-            f"its first image is {first[0]}x{first[1]} (resize them to one size)"
-        )
-
-
 @dataclass
 class ReferenceTable:
     """Every reference image: its traversal (row of ``traversals``), frame index in it, time,
-    GPS x/y, heading and path; ``traversals`` holds name, condition, count, image_size."""
+    GPS x/y, heading, path and image size; ``traversals`` holds name, condition, count,
+    image_size (of its first image: the images of a traversal may differ in size)."""
 
     traversal: np.ndarray  # (N,) int32 into traversals
     frame: np.ndarray  # (N,) int64
@@ -80,15 +71,37 @@ class ReferenceTable:
     heading: np.ndarray
     paths: list[str]
     traversals: list[dict[str, Any]]
+    image_size: np.ndarray | None = None  # (N, 2) int32 (W, H); None: the traversals' sizes
+
+    def __post_init__(self) -> None:
+        if self.image_size is None:  # index version 1 stored one size per traversal
+            table = np.array([t["image_size"] for t in self.traversals], np.int32).reshape(-1, 2)
+            self.image_size = table[np.asarray(self.traversal, np.int64)]
+        self.image_size = np.asarray(self.image_size, np.int32).reshape(-1, 2)
+        if len(self.image_size) != len(self.paths):
+            raise ValueError(
+                f"image_size has {len(self.image_size)} rows for {len(self.paths)} references"
+            )
 
     @classmethod
     def from_manifest(
-        cls, travs: list[ManifestTraversal], sizes: dict[str, tuple[int, int]]
+        cls,
+        travs: list[ManifestTraversal],
+        sizes: dict[str, tuple[int, int]] | np.ndarray,
     ) -> ReferenceTable:
-        """From reference traversals and their image sizes (name -> (W, H))."""
-        for tr in travs:
-            if tr.name not in sizes:
-                raise ValueError(f"no image size for reference traversal {tr.name!r}")
+        """From reference traversals and their image sizes: (N, 2) (W, H) per image in
+        traversal order, or one (W, H) per traversal name."""
+        if isinstance(sizes, dict):
+            for tr in travs:
+                if tr.name not in sizes:
+                    raise ValueError(f"no image size for reference traversal {tr.name!r}")
+            per = np.array([sizes[tr.name] for tr in travs for _ in tr.paths], np.int32)
+        else:
+            per = np.asarray(sizes, np.int32).reshape(-1, 2)
+        n = sum(len(tr) for tr in travs)
+        if len(per) != n:
+            raise ValueError(f"sizes has {len(per)} rows for {n} reference images")
+        starts = np.cumsum([0] + [len(tr) for tr in travs])
         return cls(
             traversal=np.concatenate([np.full(len(tr), k, np.int32) for k, tr in enumerate(travs)]),
             frame=np.concatenate([np.arange(len(tr), dtype=np.int64) for tr in travs]),
@@ -101,11 +114,12 @@ class ReferenceTable:
                     "name": tr.name,
                     "condition": tr.condition,
                     "count": len(tr),
-                    "image_size": list(sizes[tr.name]),
+                    "image_size": [int(v) for v in per[starts[k]]],
                     "heading_source": tr.heading_source,
                 }
-                for tr in travs
+                for k, tr in enumerate(travs)
             ],
+            image_size=per,
         )
 
     def row_of(self) -> dict[str, int]:
@@ -128,8 +142,9 @@ class ReferenceIndex:
             z["heading"],
             [str(p) for p in z["paths"]],
             list(meta["traversals"]),
+            z["image_size"] if "image_size" in z else None,
         )
-        self.frame = LocalFrame.from_json(meta.get("frame"))
+        self.frame = LocalFrame.from_json(meta.get("frame"), f"{self.root / 'index.json'}: frame")
         self.global_index = GlobalIndex(np.load(self.root / "global.npy"), backend=backend)
         self.vlad: Vlad | None = None
         if meta["global"]["kind"] == "vlad":
@@ -193,33 +208,31 @@ def _chunks(n: int, size: int) -> list[tuple[int, int]]:
 
 def _extract_chunks(
     manifest: Manifest,
-    travs: list[ManifestTraversal],
+    paths: list[str],
     chunks: list[tuple[int, int]],
     partial: Path,
     extractor: Extractor,
     labels: LabelSource,
     progress: bool,
     on_chunk: Callable[[int], None] | None,
-) -> dict[str, tuple[int, int]]:
+) -> np.ndarray:
     """Features of every reference image into partial/features_<first>.h5 per chunk (chunks
-    already there are kept); returns the image size of each traversal."""
-    paths: list[str] = [p for tr in travs for p in tr.paths]
-    trav_of = np.concatenate([np.full(len(tr), k, np.int32) for k, tr in enumerate(travs)])
-    sizes: dict[str, tuple[int, int]] = {}
+    already there are kept); returns the (N, 2) image size (W, H) of each image (the images of
+    a traversal may differ in size: phone photos in portrait and landscape)."""
+    sizes = np.zeros((len(paths), 2), np.int32)
     bar = tqdm(total=len(paths), desc="index: features", unit="img", disable=not progress)
     for a, b in chunks:
         cf = partial / f"features_{a:09d}.h5"
         if cf.is_file():
             with h5py.File(cf, "r") as f:
                 for i in range(a, b):
-                    size = tuple(int(v) for v in f[paths[i]]["image_size"][()])
-                    _check_size(sizes, travs[trav_of[i]].name, paths[i], (size[0], size[1]))
+                    sizes[i] = np.asarray(f[paths[i]]["image_size"][()]).reshape(-1)[:2]
             bar.update(b - a)
             continue
         feats = {}
         for i in range(a, b):
             feat, _ = extract_image(manifest.resolve(paths[i]), paths[i], extractor, labels)
-            _check_size(sizes, travs[trav_of[i]].name, paths[i], feat.image_size)
+            sizes[i] = feat.image_size
             feats[paths[i]] = feat
             bar.update(1)
         with atomic_write(cf, "path") as tmp:
@@ -228,7 +241,6 @@ def _extract_chunks(
         if on_chunk is not None:
             on_chunk(b)
     bar.close()
-
     return sizes
 
 
@@ -265,7 +277,7 @@ def _learn_vlad(
             pick = np.sort(rng.choice(pick, vlad_config.max_pca_images, replace=False))
         chosen = set(pick.tolist())
         raw = [vlad.encode_raw(d) for i, d in each_descriptors() if i in chosen]
-        vlad.pca_mean, vlad.pca_components = fit_pca(np.stack(raw), vlad_config.pca_dim)
+        vlad.fit_pca(np.stack(raw))
         del raw
     rows = [
         vlad.encode(d)
@@ -316,7 +328,7 @@ def build_index(
     write_json_atomic(plan_file, plan)
 
     chunks = _chunks(len(paths), chunk)
-    sizes = _extract_chunks(manifest, travs, chunks, partial, extractor, labels, progress, on_chunk)
+    sizes = _extract_chunks(manifest, paths, chunks, partial, extractor, labels, progress, on_chunk)
 
     def each_descriptors() -> Iterator[tuple[int, np.ndarray]]:
         return _chunk_descriptors(partial, chunks, paths)
@@ -345,6 +357,7 @@ def build_index(
         with atomic_write(out / "vlad.npz", "wb") as fh:
             np.savez(fh, **vlad.to_arrays())  # type: ignore[arg-type]
     table = ReferenceTable.from_manifest(travs, sizes)
+    assert table.image_size is not None
     with atomic_write(out / "refs.npz", "wb") as fh:
         np.savez(
             fh,
@@ -354,6 +367,7 @@ def build_index(
             xy=table.xy,
             heading=table.heading,
             paths=np.array(table.paths, dtype=str),
+            image_size=table.image_size,
         )
     meta = {
         "format": INDEX_FORMAT,

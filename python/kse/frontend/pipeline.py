@@ -148,7 +148,6 @@ def localize_images(
             checkpoint.mkdir(parents=True)
         write_json_atomic(pf, plan)
     parts: list[QueryResults] = []
-    first_size: tuple[int, int] | None = None
     bar = tqdm(total=len(paths), desc="match", unit="img", disable=not progress)
     for a in range(0, len(paths), chunk):
         b = min(len(paths), a + chunk)
@@ -163,13 +162,6 @@ def localize_images(
             row = _one_query(
                 index, root / paths[i], paths[i], extractor, matcher, labels, top_n, g, on_query
             )
-            size = (int(row.image_size[0, 0]), int(row.image_size[0, 1]))
-            first_size = first_size or size
-            if size != first_size:
-                raise ValueError(
-                    f"mismatched image sizes: {paths[i]} is {size[0]}x{size[1]}, the first "
-                    f"query image is {first_size[0]}x{first_size[1]} (resize them to one size)"
-                )
             rows.append(row)
             bar.update(1)
         part = QueryResults.concat(rows)
@@ -235,7 +227,10 @@ def reference_traversals(refs: ReferenceTable) -> list[Traversal]:
     for k, meta in enumerate(refs.traversals):
         sel = np.flatnonzero(refs.traversal == k)
         sel = sel[np.argsort(refs.frame[sel])]
-        w, h = meta["image_size"]
+        assert refs.image_size is not None
+        sizes = refs.image_size[sel]
+        mixed = len(sel) > 0 and bool(np.any(sizes != sizes[0]))
+        w, h = sizes[0] if len(sel) else meta["image_size"]
         out.append(
             Traversal(
                 name=meta["name"],
@@ -249,6 +244,7 @@ def reference_traversals(refs: ReferenceTable) -> list[Traversal]:
                 gps_xy=refs.xy[sel],
                 images=[refs.paths[i] for i in sel],
                 attrs={"source": "kse index", "heading_source": meta.get("heading_source")},
+                image_sizes=sizes.astype(np.int32) if mixed else None,
             )
         )
     return out
@@ -265,14 +261,11 @@ def to_traversal(
     query's own GPS stands in for ground truth (gt_xy), as in the paper's datasets."""
     if len(res) != len(query):
         raise ValueError(f"{len(res)} results for {len(query)} query images")
-    sizes = {tuple(s) for s in res.image_size.tolist()}
-    if len(sizes) > 1:
-        raise ValueError(
-            f"mismatched image sizes in query traversal {query.name!r}: {sorted(sizes)}"
-        )
+    sizes = np.asarray(res.image_size, np.int32).reshape(-1, 2)
+    mixed = bool(np.any(sizes != sizes[0]))  # phone photos in portrait and landscape
     ok = res.ref >= 0
     rows = np.clip(res.ref, 0, None)
-    w, h = sizes.pop()
+    w, h = sizes[0]
     return Traversal(
         name=query.name,
         role="query",
@@ -297,6 +290,7 @@ def to_traversal(
             "heading_source": query.heading_source,
             **(attrs or {}),
         },
+        image_sizes=sizes if mixed else None,
     )
 
 

@@ -19,7 +19,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["VladConfig", "Vlad", "GlobalIndex", "l2_normalize", "faiss_available"]
+__all__ = [
+    "VladConfig",
+    "Vlad",
+    "VladPcaWarning",
+    "GlobalIndex",
+    "l2_normalize",
+    "faiss_available",
+]
+
+
+class VladPcaWarning(UserWarning):
+    """The VLAD PCA got fewer dimensions than asked (or none): too few reference images."""
 
 
 def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -135,8 +146,51 @@ class Vlad:
             if len(idx) > config.max_pca_images:
                 idx = np.sort(rng.choice(idx, config.max_pca_images, replace=False))
             raw = np.stack([vlad.encode_raw(descriptor_sets[i]) for i in idx])
-            vlad.pca_mean, vlad.pca_components = fit_pca(raw, config.pca_dim)
+            vlad.fit_pca(raw)
         return vlad
+
+    def fit_pca(self, raw: np.ndarray) -> None:
+        """Fit the PCA of ``config.pca_dim`` on raw VLADs (m, K*D) of m reference images. The
+        centred VLADs of m images span at most m - 1 dimensions, so the dimension is capped
+        there with a VladPcaWarning ("pca_dim 256 reduced to 10: only 11 reference images");
+        with fewer than 2 images, or all VLADs identical, there is no PCA (also a warning)."""
+        want = self.config.pca_dim
+        assert want is not None
+        m = len(raw)
+        if m < 2:
+            warnings.warn(
+                f"VLAD: pca_dim {want} not applied (no PCA): only {m} reference image, a PCA "
+                "needs at least 2",
+                VladPcaWarning,
+                stacklevel=2,
+            )
+            return
+        cap = min(want, m - 1)
+        if cap < want:
+            warnings.warn(
+                f"VLAD: pca_dim {want} reduced to {cap}: only {m} reference images (the VLADs "
+                f"of n images span at most n - 1 dimensions)",
+                VladPcaWarning,
+                stacklevel=2,
+            )
+        try:
+            mean, comps = fit_pca(raw, cap)
+        except ValueError:
+            warnings.warn(
+                f"VLAD: pca_dim {want} not applied (no PCA): the {m} reference VLADs are all "
+                "identical",
+                VladPcaWarning,
+                stacklevel=2,
+            )
+            return
+        if len(comps) < cap:
+            warnings.warn(
+                f"VLAD: pca_dim {want} reduced to {len(comps)}: the {m} reference VLADs span "
+                f"only {len(comps)} dimensions",
+                VladPcaWarning,
+                stacklevel=2,
+            )
+        self.pca_mean, self.pca_components = mean, comps
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         out = {"centers": self.centers}
