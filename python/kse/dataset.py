@@ -62,6 +62,9 @@ class Traversal:
     class_r: np.ndarray | None = None  # (M,) uint8
     images: list[str] | None = None  # optional image paths (real data)
     attrs: dict[str, Any] = field(default_factory=dict)
+    # Optional, query traversals from kse match (absent in older files and the simulator's):
+    n_inliers: np.ndarray | None = None  # (N,) int64 verified inliers of the best candidate
+    inlier_ratio: np.ndarray | None = None  # (N,) float32 their share of its raw matches
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -124,6 +127,9 @@ class Traversal:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} is required for a query traversal")
         assert self.match_offsets is not None and self.scores is not None
+        for name in ("n_inliers", "inlier_ratio"):
+            if getattr(self, name) is not None:
+                _shape(name, getattr(self, name), (n,))
         _shape("fix_xy", self.fix_xy, (n, 2))
         _shape("ref_traversal", self.ref_traversal, (n,))
         _shape("ref_index", self.ref_index, (n,))
@@ -161,6 +167,8 @@ _ARRAYS = {
     "scores": np.float32,
     "class_q": np.uint8,
     "class_r": np.uint8,
+    "n_inliers": np.int64,
+    "inlier_ratio": np.float32,
 }
 
 

@@ -88,8 +88,10 @@ def test_sunny_retrieval_picks_a_nearby_reference(drive: dict[str, Any]) -> None
     assert len(dist) >= 10
     assert np.mean(dist < 5.0) >= 0.8, dist
     assert np.median(res.n_kpm) >= 20
-    # the closest reference is the one with the most matches among the top-n (re-match oracle)
+    # the closest reference is the one with the most verified inliers among the top-n
+    # (re-match and re-verify oracle; the verifier itself is checked on known geometry)
     from kse.frontend import MnnRatioMatcher
+    from kse.frontend.verify import VerifyConfig, verify_matches
 
     m = drive["m"]
     q = m.select("query")[[t.name for t in m.select("query")].index("eval_sunny")]
@@ -97,8 +99,15 @@ def test_sunny_retrieval_picks_a_nearby_reference(drive: dict[str, Any]) -> None
     i = len(q) // 2
     fq = ext.extract(cv2.imread(str(m.resolve(q.paths[i]))))
     cand, _ = idx.retrieve(idx.global_descriptor(fq)[None], TOP_N)
-    counts = [len(mt.match(fq, idx.features(int(j)))) for j in cand[0]]
+    counts = []
+    for j in cand[0]:
+        fr = idx.features(int(j))
+        mm = mt.match(fq, fr)
+        v = verify_matches(fq.keypoints[mm.idx_q], fr.keypoints[mm.idx_r], VerifyConfig())
+        counts.append(v.n_inliers)
     assert res.ref[i] == cand[0][int(np.argmax(counts))] and res.n_kpm[i] == max(counts)
+    np.testing.assert_array_equal(res.cand_inliers[i], counts)
+    assert res.n_inliers[i] == max(counts) and 0 < res.inlier_ratio[i] <= 1
 
 
 def test_dataset_and_dkpm_classes_match_label_maps(drive: dict[str, Any], tmp_path: Path) -> None:

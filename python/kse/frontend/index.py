@@ -18,6 +18,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -137,6 +138,7 @@ class ReferenceIndex:
                 np.load(self.root / "vlad.npz"), meta["global"].get("config")
             )
         self._h5: h5py.File | None = None
+        self._h5_lock = threading.Lock()  # features() is called from the front end's threads
 
     @classmethod
     def load(cls, root: str | os.PathLike[str], backend: str = "auto") -> ReferenceIndex:
@@ -165,8 +167,9 @@ class ReferenceIndex:
     def features(self, i: int) -> Features:
         from kse.frontend.hloc import _features_of
 
-        if self._h5 is None:
-            self._h5 = h5py.File(self.root / "features.h5", "r")
+        with self._h5_lock:
+            if self._h5 is None:
+                self._h5 = h5py.File(self.root / "features.h5", "r")
         name = self.refs.paths[int(i)]
         return _features_of(self._h5[name], name, str(self.root / "features.h5"))
 

@@ -2,10 +2,15 @@
 """Localising query images against a reference index (the paper's §III-A front end).
 
 For each query image: local features (and keypoint classes), a global descriptor, the top-n
-references by cosine, keypoint matching with each, and the closest reference = the one with the
-most matches (ties: the better retrieval rank). The fix is that reference's GPS position. The
-results go to the kse dataset format (kse.dataset), so training, experiments and filters run on
-real drives unchanged. Work is checkpointed in chunks: an interrupted run resumes.
+references by cosine, keypoint matching with each, **geometric verification** of each pair
+(kse.frontend.verify: USAC/MAGSAC fundamental matrix or homography), and the closest reference
+= the one with the most verified inliers (ties: the better retrieval rank), as hloc and
+Patch-NetVLAD re-rank. The fix is that reference's GPS position -- or no fix (NaN) when even
+the best has fewer than ``min_inliers`` verified inliers. The stored matches (the rows of
+D_kpm) are the verified ones. The results go to the kse dataset format (kse.dataset), so
+training, experiments and filters run on real drives unchanged. Frames are processed by a pool
+of ``jobs`` threads (SIFT, BLAS and USAC release the GIL) with results in input order,
+identical to a serial run. Work is checkpointed in chunks: an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -14,25 +19,34 @@ import hashlib
 import json
 import os
 import shutil
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+import threading
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 from tqdm import tqdm
 
 from kse._io import atomic_write, write_json_atomic
 from kse.dataset import Dataset, Traversal
-from kse.frontend.features import Extractor, make_extractor
+from kse.frontend.features import Extractor, Features, SiftExtractor, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
-from kse.frontend.matching import Matcher, MnnRatioMatcher
+from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher
 from kse.frontend.semantics import LabelSource, NoLabels
+from kse.frontend.verify import VerifyConfig, verify_matches
 
 __all__ = [
+    "DEFAULT_MIN_INLIERS",
     "QueryResults",
+    "default_jobs",
     "localize_images",
+    "match_pair",
+    "pair_result",
     "to_traversal",
     "write_dataset",
     "index_extractor",
@@ -40,15 +54,24 @@ __all__ = [
     "results_from_hloc",
 ]
 
-_PER_QUERY = ("fix_xy", "ref", "n_kpm", "similarity", "image_size")
+# The fewest verified inliers for a fix (docs/frontend.md: chosen on rendered drives).
+DEFAULT_MIN_INLIERS = 15
+
+_PER_QUERY = (
+    "fix_xy", "ref", "n_kpm", "similarity", "image_size", "n_inliers", "inlier_ratio",
+    "cand_ref", "cand_inliers",
+)  # fmt: skip
 _PER_MATCH = ("kp_q", "kp_r", "scores", "class_q", "class_r")
 
 
 @dataclass
 class QueryResults:
-    """Per query: the fix (GPS of the closest reference), which reference (row of the index,
-    -1 for none), n_kpm, the retrieval similarity of that reference, the image size; and the
-    matches in CSR layout (query i owns rows offsets[i]:offsets[i+1])."""
+    """Per query: the fix (GPS of the closest reference; NaN = no fix), which reference (row of
+    the index, -1 for none), n_kpm, the retrieval similarity of that reference, the image size;
+    the verified inliers of the best candidate and their share of its raw matches (also kept
+    for a query without a fix; -1 and NaN where nothing was verified); the top-n candidates'
+    index rows and verified inliers in retrieval order (-1 padded); and the matches in CSR
+    layout (query i owns rows offsets[i]:offsets[i+1])."""
 
     fix_xy: np.ndarray  # (N, 2) float64, NaN = no fix
     ref: np.ndarray  # (N,) int64 index row
@@ -61,17 +84,44 @@ class QueryResults:
     scores: np.ndarray  # (M,) float32
     class_q: np.ndarray  # (M,) uint8
     class_r: np.ndarray  # (M,) uint8
+    n_inliers: np.ndarray = None  # type: ignore[assignment]  # (N,) int64
+    inlier_ratio: np.ndarray = None  # type: ignore[assignment]  # (N,) float32
+    cand_ref: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
+    cand_inliers: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
+
+    def __post_init__(self) -> None:
+        n = len(self.ref)
+        if self.n_inliers is None:
+            self.n_inliers = np.full(n, -1, np.int64)
+        if self.inlier_ratio is None:
+            self.inlier_ratio = np.full(n, np.nan, np.float32)
+        if self.cand_ref is None:
+            self.cand_ref = np.zeros((n, 0), np.int64)
+        if self.cand_inliers is None:
+            self.cand_inliers = np.zeros((n, 0), np.int64)
 
     def __len__(self) -> int:
         return len(self.ref)
+
+    @property
+    def has_fix(self) -> np.ndarray:
+        return np.all(np.isfinite(self.fix_xy), axis=1)
 
     @classmethod
     def concat(cls, parts: Sequence[QueryResults]) -> QueryResults:
         if not parts:
             raise ValueError("no query results")
-        n_kpm = np.concatenate([p.n_kpm for p in parts])
+        width = max(p.cand_ref.shape[1] for p in parts)
+
+        def pad(a: np.ndarray) -> np.ndarray:
+            return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=-1)
+
+        per = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_QUERY[:7]}
+        for k in ("cand_ref", "cand_inliers"):
+            per[k] = np.concatenate([pad(getattr(p, k)) for p in parts])
+        n_kpm = per["n_kpm"]
         return cls(
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_QUERY},  # type: ignore[arg-type]
+            **per,  # type: ignore[arg-type]
             offsets=np.concatenate([[0], np.cumsum(n_kpm)]).astype(np.int64),
             **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_MATCH},
         )
@@ -82,8 +132,9 @@ class QueryResults:
 
     @classmethod
     def load(cls, path: Path) -> QueryResults:
+        """Files written before verification (no n_inliers, ...) load with their defaults."""
         z = np.load(path, allow_pickle=False)
-        return cls(**{k: z[k] for k in (*_PER_QUERY, "offsets", *_PER_MATCH)})
+        return cls(**{k: z[k] for k in (*_PER_QUERY, "offsets", *_PER_MATCH) if k in z})
 
 
 def index_extractor(index: ReferenceIndex, extractor: Extractor | None) -> Extractor:
@@ -96,6 +147,87 @@ def index_extractor(index: ReferenceIndex, extractor: Extractor | None) -> Extra
             f"{index.meta['extractor']}: query and reference descriptors must come from one"
         )
     return extractor
+
+
+def default_jobs() -> int:
+    """The number of CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextmanager
+def _cv_threads(jobs: int) -> Iterator[None]:
+    """OpenCV's own thread pool off while ``jobs`` > 1 frames run at once (no
+    oversubscription); restored afterwards."""
+    before = cv2.getNumThreads()
+    if jobs > 1:
+        cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+@dataclass
+class _Job:
+    """What every query of one localize_images call shares."""
+
+    index: ReferenceIndex
+    root: Path
+    extractor: Extractor
+    matcher: Matcher
+    labels: LabelSource
+    top_n: int
+    verify: VerifyConfig
+    min_inliers: int
+    local: threading.local = field(default_factory=threading.local)
+
+    def thread_extractor(self) -> Extractor:
+        """SIFT gets one instance per thread (OpenCV's object is not documented thread-safe);
+        other extractors are shared (torch modules run concurrently)."""
+        ex = self.extractor
+        if not isinstance(ex, SiftExtractor):
+            return ex
+        if getattr(self.local, "extractor", None) is None:
+            cfg = ex.config()
+            self.local.extractor = SiftExtractor(
+                cfg["max_keypoints"], cfg["root_sift"], cfg["contrast_threshold"],
+                cfg["edge_threshold"],
+            )  # fmt: skip
+        return self.local.extractor  # type: ignore[no-any-return]
+
+
+def _plan(
+    index: ReferenceIndex,
+    paths: Sequence[str],
+    job: _Job,
+    global_given: bool,
+) -> dict[str, Any]:
+    return {
+        "index": index.meta.get("count"),
+        "index_global": index.meta["global"],
+        "extractor": job.extractor.config(),
+        "matcher": job.matcher.config(),
+        "labels": job.labels.name,
+        "top_n": job.top_n,
+        "verify": job.verify.config(),
+        "min_inliers": job.min_inliers,
+        "user_global": global_given,
+        "paths": hashlib.sha256("\n".join(paths).encode()).hexdigest()[:16],
+    }
+
+
+def _open_checkpoint(checkpoint: Path | None, plan: dict[str, Any]) -> None:
+    if checkpoint is None:
+        return
+    checkpoint.mkdir(parents=True, exist_ok=True)
+    pf = checkpoint / "plan.json"
+    if pf.is_file() and json.loads(pf.read_text()) != plan:
+        shutil.rmtree(checkpoint)
+        checkpoint.mkdir(parents=True)
+    write_json_atomic(pf, plan)
 
 
 def localize_images(
@@ -112,17 +244,31 @@ def localize_images(
     progress: bool = True,
     on_chunk: Callable[[int], None] | None = None,
     on_query: Callable[[str, Any, int, Any], None] | None = None,
+    *,
+    verify: VerifyConfig | None = None,
+    min_inliers: int | None = None,
+    jobs: int | None = None,
 ) -> QueryResults:
     """Localise images (paths relative to ``root``) against the index. ``global_descriptors``
-    (N, D): the user's own, instead of the index's VLAD. ``checkpoint``: a folder for partial
-    results (resumed when the settings match, restarted otherwise; removed when done).
-    ``on_query(path, query Features, index row of the closest reference, Matches)`` is called
-    for every query processed (not for those restored from a checkpoint)."""
-    extractor = index_extractor(index, extractor)
-    matcher = matcher or MnnRatioMatcher()
-    labels = labels or NoLabels()
+    (N, D): the user's own, instead of the index's VLAD. ``verify``: the geometric
+    verification (default on: ``VerifyConfig()``; ``VerifyConfig(method="none")`` ranks by raw
+    matches). ``min_inliers``: a query whose best candidate has fewer verified inliers (raw
+    matches without verification) gets no fix (default DEFAULT_MIN_INLIERS with verification,
+    0 without). ``jobs``: frames processed at once (default: the usable cores); the result
+    does not depend on it. ``checkpoint``: a folder for partial results (resumed when the
+    settings match, restarted otherwise; removed when done). ``on_query(path, query Features,
+    index row of the closest reference, Matches)`` is called, in input order, for every query
+    processed that got a fix (not for those restored from a checkpoint)."""
+    verify = verify if verify is not None else VerifyConfig()
+    if min_inliers is None:
+        min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
+    jobs = default_jobs() if jobs is None else int(jobs)
     if top_n < 1:
         raise ValueError(f"top_n must be >= 1, got {top_n}")
+    if min_inliers < 0:
+        raise ValueError(f"min_inliers must be >= 0, got {min_inliers}")
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
     if global_descriptors is not None and len(global_descriptors) != len(paths):
         raise ValueError(
             f"global_descriptors has {len(global_descriptors)} rows for {len(paths)} images"
@@ -131,53 +277,41 @@ def localize_images(
         raise ValueError(
             "the index holds user-supplied global descriptors: give the queries' as well"
         )
-    plan = {
-        "index": index.meta.get("count"),
-        "index_global": index.meta["global"],
-        "extractor": extractor.config(),
-        "matcher": matcher.config(),
-        "labels": labels.name,
-        "top_n": top_n,
-        "paths": hashlib.sha256("\n".join(paths).encode()).hexdigest()[:16],
-    }
-    if checkpoint is not None:
-        checkpoint.mkdir(parents=True, exist_ok=True)
-        pf = checkpoint / "plan.json"
-        if pf.is_file() and json.loads(pf.read_text()) != plan:
-            shutil.rmtree(checkpoint)
-            checkpoint.mkdir(parents=True)
-        write_json_atomic(pf, plan)
+    job = _Job(
+        index, Path(root), index_extractor(index, extractor), matcher or MnnRatioMatcher(),
+        labels or NoLabels(), top_n, verify, int(min_inliers),
+    )  # fmt: skip
+    _open_checkpoint(checkpoint, _plan(index, paths, job, global_descriptors is not None))
     parts: list[QueryResults] = []
-    first_size: tuple[int, int] | None = None
+    first_size: list[tuple[int, int]] = []
     bar = tqdm(total=len(paths), desc="match", unit="img", disable=not progress)
-    for a in range(0, len(paths), chunk):
-        b = min(len(paths), a + chunk)
-        cf = checkpoint / f"chunk_{a:09d}.npz" if checkpoint is not None else None
-        if cf is not None and cf.is_file():
-            parts.append(QueryResults.load(cf))
-            bar.update(b - a)
-            continue
-        rows = []
-        for i in range(a, b):
-            g = None if global_descriptors is None else global_descriptors[i]
-            row = _one_query(
-                index, root / paths[i], paths[i], extractor, matcher, labels, top_n, g, on_query
-            )
-            size = (int(row.image_size[0, 0]), int(row.image_size[0, 1]))
-            first_size = first_size or size
-            if size != first_size:
-                raise ValueError(
-                    f"mismatched image sizes: {paths[i]} is {size[0]}x{size[1]}, the first "
-                    f"query image is {first_size[0]}x{first_size[1]} (resize them to one size)"
-                )
-            rows.append(row)
-            bar.update(1)
-        part = QueryResults.concat(rows)
-        if cf is not None:
-            part.save(cf)
-        parts.append(part)
-        if on_chunk is not None:
-            on_chunk(b)
+    with _cv_threads(jobs), ThreadPoolExecutor(max_workers=jobs) as pool:
+        for a in range(0, len(paths), chunk):
+            b = min(len(paths), a + chunk)
+            cf = checkpoint / f"chunk_{a:09d}.npz" if checkpoint is not None else None
+            if cf is not None and cf.is_file():
+                parts.append(QueryResults.load(cf))
+                bar.update(b - a)
+                continue
+
+            def one(i: int) -> tuple[QueryResults, Features, int, Matches]:
+                g = None if global_descriptors is None else global_descriptors[i]
+                return _one_query(job, paths[i], g)
+
+            outs = pool.map(one, range(a, b)) if jobs > 1 else map(one, range(a, b))
+            rows = []
+            for i, (row, fq, j, m) in zip(range(a, b), outs, strict=True):
+                _check_query_size(first_size, paths[i], row)
+                if on_query is not None and j >= 0:
+                    on_query(paths[i], fq, j, m)
+                rows.append(row)
+                bar.update(1)
+            part = QueryResults.concat(rows)
+            if cf is not None:
+                part.save(cf)
+            parts.append(part)
+            if on_chunk is not None:
+                on_chunk(b)
     bar.close()
     if not parts:
         raise ValueError("no query images")
@@ -187,45 +321,82 @@ def localize_images(
     return res
 
 
+def _check_query_size(first: list[tuple[int, int]], rel: str, row: QueryResults) -> None:
+    size = (int(row.image_size[0, 0]), int(row.image_size[0, 1]))
+    if not first:
+        first.append(size)
+    if size != first[0]:
+        raise ValueError(
+            f"mismatched image sizes: {rel} is {size[0]}x{size[1]}, the first "
+            f"query image is {first[0][0]}x{first[0][1]} (resize them to one size)"
+        )
+
+
+def match_pair(
+    index: ReferenceIndex, fq: Features, j: int, matcher: Matcher, verify: VerifyConfig
+) -> tuple[Matches, Features, int]:
+    """The verified matches of the query features with reference row j, the reference's
+    features and the number of raw matches."""
+    fr = index.features(int(j))
+    m = matcher.match(fq, fr)
+    v = verify_matches(fq.keypoints[m.idx_q], fr.keypoints[m.idx_r], verify)
+    keep = v.inliers
+    return Matches(m.idx_q[keep], m.idx_r[keep], m.scores[keep]), fr, len(m)
+
+
 def _one_query(
+    job: _Job, rel: str, gdesc: np.ndarray | None
+) -> tuple[QueryResults, Features, int, Matches]:
+    """One query: (its result row, its features, the chosen index row or -1, the matches)."""
+    fq, _ = extract_image(job.root / rel, rel, job.thread_extractor(), job.labels)
+    g = job.index.global_descriptor(fq) if gdesc is None else gdesc
+    cand, sims = job.index.retrieve(np.asarray(g, np.float32)[None], job.top_n)
+    scored = [match_pair(job.index, fq, int(j), job.matcher, job.verify) for j in cand[0]]
+    counts = np.array([len(m) for m, _, _ in scored], np.int64)
+    k = int(np.argmax(counts))  # the first of the most: ties go to the better retrieval rank
+    m, fr, n_raw = scored[k]
+    j = int(cand[0][k])
+    ok = bool(counts[k] >= job.min_inliers)
+    row = pair_result(job.index, fq, j, m, float(sims[0][k]), n_raw, ok)
+    pad = job.top_n - len(counts)
+    row.cand_ref = np.pad(cand[0].astype(np.int64), (0, pad), constant_values=-1)[None]
+    row.cand_inliers = np.pad(counts, (0, pad), constant_values=-1)[None]
+    return row, fq, (j if ok else -1), m
+
+
+def pair_result(
     index: ReferenceIndex,
-    path: Path,
-    rel: str,
-    extractor: Extractor,
-    matcher: Matcher,
-    labels: LabelSource,
-    top_n: int,
-    gdesc: np.ndarray | None,
-    on_query: Callable[[str, Any, int, Any], None] | None = None,
+    fq: Features,
+    j: int,
+    m: Matches,
+    similarity: float,
+    n_raw: int,
+    fix: bool = True,
 ) -> QueryResults:
-    fq, _ = extract_image(path, rel, extractor, labels)
-    g = index.global_descriptor(fq) if gdesc is None else gdesc
-    cand, sims = index.retrieve(np.asarray(g, np.float32)[None], top_n)
-    best: tuple[int, Any, Any, float] | None = None
-    for j, s in zip(cand[0], sims[0], strict=True):
-        fr = index.features(int(j))
-        m = matcher.match(fq, fr)
-        if best is None or len(m) > len(best[1]):
-            best = (int(j), m, fr, float(s))
-    assert best is not None
-    j, m, fr, s = best
-    if on_query is not None:
-        on_query(rel, fq, j, m)
+    """One query's result row for reference row j and its (verified) matches m; ``fix=False``:
+    no fix (NaN, reference -1, no matches stored; the inlier count is kept)."""
+    n_inl = len(m)
+    ratio = np.float32(n_inl / n_raw) if n_raw > 0 else np.float32(np.nan)
+    if not fix:
+        m = Matches.empty()
+    fr = index.features(j)
     assert fq.classes is not None
     cr = fr.classes if fr.classes is not None else np.full(len(fr), 255, np.uint8)
     n = len(m)
     return QueryResults(
-        fix_xy=index.refs.xy[j][None].astype(np.float64),
-        ref=np.array([j], np.int64),
+        fix_xy=(index.refs.xy[j][None] if fix else np.full((1, 2), np.nan)).astype(np.float64),
+        ref=np.array([j if fix else -1], np.int64),
         n_kpm=np.array([n], np.int64),
-        similarity=np.array([s], np.float32),
+        similarity=np.array([similarity], np.float32),
         image_size=np.array([fq.image_size], np.int32),
         offsets=np.array([0, n], np.int64),
-        kp_q=fq.keypoints[m.idx_q].reshape(-1, 2),
-        kp_r=fr.keypoints[m.idx_r].reshape(-1, 2),
+        kp_q=fq.keypoints[m.idx_q].reshape(-1, 2).astype(np.float32),
+        kp_r=fr.keypoints[m.idx_r].reshape(-1, 2).astype(np.float32),
         scores=m.scores.astype(np.float32),
         class_q=fq.classes[m.idx_q].astype(np.uint8),
         class_r=cr[m.idx_r].astype(np.uint8),
+        n_inliers=np.array([n_inl], np.int64),
+        inlier_ratio=np.array([ratio], np.float32),
     )
 
 
@@ -292,6 +463,8 @@ def to_traversal(
         class_q=res.class_q,
         class_r=res.class_r,
         images=list(query.paths),
+        n_inliers=res.n_inliers,
+        inlier_ratio=res.inlier_ratio,
         attrs={
             "source": "kse match",
             "heading_source": query.heading_source,
