@@ -58,6 +58,45 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
+def _add_jobs(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--jobs", type=int, default=None,
+        help="frames processed at once (default: the usable cores; results do not depend on it)",
+    )  # fmt: skip
+
+
+def _add_verify(p: argparse.ArgumentParser) -> None:
+    from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
+    from kse.frontend.verify import METHODS, VerifyConfig
+
+    d = VerifyConfig()
+    g = p.add_argument_group("geometric verification of each candidate pair (USAC)")
+    g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
+    g.add_argument("--verify-threshold", type=float, default=d.threshold, help="inlier px")
+    g.add_argument("--verify-confidence", type=float, default=d.confidence)
+    g.add_argument("--verify-iterations", type=int, default=d.max_iterations)
+    g.add_argument("--verify-min-matches", type=int, default=d.min_matches)
+    g.add_argument("--verify-seed", type=int, default=d.seed, help="USAC random state")
+    g.add_argument(
+        "--min-inliers", type=int, default=None,
+        help=f"no fix below this many verified inliers (default {DEFAULT_MIN_INLIERS}; "
+        "0 with --verify none)",
+    )  # fmt: skip
+
+
+def _verify(args: argparse.Namespace) -> Any:
+    from kse.frontend.verify import VerifyConfig
+
+    return VerifyConfig(
+        method=args.verify,
+        threshold=args.verify_threshold,
+        confidence=args.verify_confidence,
+        max_iterations=args.verify_iterations,
+        min_matches=args.verify_min_matches,
+        seed=args.verify_seed,
+    )
+
+
 # -- kse index ---------------------------------------------------------------------------------
 
 
@@ -78,6 +117,7 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--pca", type=int, default=256, help="VLAD PCA dimension (0: none)")
     p.add_argument("--global-descriptors", default=None, help="hloc global-descriptor h5")
     p.add_argument("--seed", type=int, default=0)
+    _add_jobs(p)
     _add_common(p)
     p.set_defaults(func=_run_index)
 
@@ -97,6 +137,7 @@ def _run_index(args: argparse.Namespace) -> int:
         vlad_config=vc,
         global_descriptors=args.global_descriptors,
         progress=not args.no_progress,
+        jobs=args.jobs,
     )
     print(
         f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
@@ -132,6 +173,8 @@ def register_match(subparsers: Any) -> None:
     g.add_argument("--hloc-matches", default=None, help="matches.h5")
     g.add_argument("--hloc-pairs", default=None, help="pairs .txt (query reference)")
     g.add_argument("--references", default=None, help="CSV of the reference images")
+    _add_verify(p)
+    _add_jobs(p)
     _add_common(p)
     p.set_defaults(func=_run_match)
 
@@ -155,6 +198,7 @@ def _run_match(args: argparse.Namespace) -> int:
     check_same_frame(idx.frame, m)
     labels = _labels(args)
     matcher = MnnRatioMatcher(ratio=args.ratio)
+    verify = _verify(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
@@ -177,13 +221,17 @@ def _run_match(args: argparse.Namespace) -> int:
             checkpoint=ck,
             progress=not args.no_progress,
             on_query=exporter.add if exporter is not None else None,
+            verify=verify,
+            min_inliers=args.min_inliers,
+            jobs=args.jobs,
         )
-        tr = to_traversal(idx.refs, q, res, split=args.split, attrs={"top_n": args.top_n})
+        attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers}
+        tr = to_traversal(idx.refs, q, res, split=args.split, attrs=attrs)
         trs.append(tr)
         print(
             f"kse match: {q.name}: {len(tr)} queries, median n_kpm "
             f"{float(np.median(tr.n_kpm)) if len(tr) else 0:.0f}, median |fix - GPS| "
-            f"{float(np.nanmedian(np.hypot(*(tr.fix_xy - tr.gt_xy).T))):.2f} m"
+            f"{_median_fix_error(tr)}, no fix {int(np.sum(res.ref < 0))}"
         )
     write_dataset(out, idx.refs, trs, meta={"index": str(Path(args.index).resolve())})
     if (out / ".partial").is_dir() and not any((out / ".partial").iterdir()):
@@ -193,6 +241,11 @@ def _run_match(args: argparse.Namespace) -> int:
         print(f"kse match: hloc files in {args.export_hloc}")
     print(f"kse match: dataset {out}")
     return 0
+
+
+def _median_fix_error(tr: Any) -> str:
+    d = np.hypot(*(tr.fix_xy - tr.gt_xy).T)
+    return f"{float(np.median(d[np.isfinite(d)])):.2f} m" if np.isfinite(d).any() else "-"
 
 
 class _HlocExporter:
@@ -313,6 +366,16 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
     p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
     p.add_argument("--restart", action="store_true", help="ignore partial results")
+    p.add_argument(
+        "--prior", action="store_true",
+        help="skip candidates outside the filter's 99.7%% prediction region",
+    )  # fmt: skip
+    p.add_argument(
+        "--heading-sigma", type=float, default=None,
+        help="spread (rad) of the manifest heading the filter starts from (default 0.1)",
+    )  # fmt: skip
+    _add_verify(p)
+    _add_jobs(p)
     add_error_args(p)
     _add_common(p)
     p.set_defaults(func=_run_localize)
@@ -321,7 +384,7 @@ def register_localize(subparsers: Any) -> None:
 def _run_localize(args: argparse.Namespace) -> int:
     import kse
     from kse.frontend.index import ReferenceIndex
-    from kse.frontend.localize import localize, query_images, write_outputs
+    from kse.frontend.localize import localize, read_query_images, write_outputs
     from kse.frontend.matching import MnnRatioMatcher
     from kse.predictor import load_model
 
@@ -329,24 +392,21 @@ def _run_localize(args: argparse.Namespace) -> int:
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    paths, root, t, gps = query_images(idx, args.images, args.manifest, args.fps)
+    q = read_query_images(idx, args.images, args.manifest, args.fps)
     cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
     note = apply_error_args(cfg, args, args.model)
+    extra: dict[str, Any] = {}
+    if args.heading_sigma is not None:
+        extra["heading_sigma"] = args.heading_sigma
     loc = localize(
-        idx,
-        model,
-        paths,
-        root,
-        t,
-        cfg,
-        gps,
-        matcher=MnnRatioMatcher(ratio=args.ratio),
-        labels=_labels(args),
-        top_n=args.top_n,
-        checkpoint=out / ".partial",
-        restart=args.restart,
-        progress=not args.no_progress,
-    )
+        idx, model, q.paths, q.root, q.t, cfg, q.gps,
+        matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
+        checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
+        verify=_verify(args), min_inliers=args.min_inliers, jobs=args.jobs, heading=q.heading,
+        prior=args.prior, **extra,
+    )  # fmt: skip
+    if q.heading is not None:
+        print("kse localize: the filter starts from the manifest's heading")
     print(f"kse localize: {note}")
     summary = write_outputs(loc, out, args.filter, args.gating, every=args.every)
     print(f"kse localize: {json.dumps(summary)} -> {out}")

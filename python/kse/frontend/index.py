@@ -33,6 +33,7 @@ from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
 from kse.frontend.manifest import Manifest, ManifestTraversal
+from kse.frontend.parallel import ThreadExtractors, check_jobs, ordered_map
 from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, fit_pca, l2_normalize
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
 
@@ -203,9 +204,12 @@ def _extract_chunks(
     labels: LabelSource,
     progress: bool,
     on_chunk: Callable[[int], None] | None,
+    pmap: Callable[..., Iterator[Features]] = map,
 ) -> dict[str, tuple[int, int]]:
     """Features of every reference image into partial/features_<first>.h5 per chunk (chunks
-    already there are kept); returns the image size of each traversal."""
+    already there are kept), extracted through ``pmap`` (kse.frontend.parallel.ordered_map);
+    returns the image size of each traversal."""
+    per_thread = ThreadExtractors(extractor)
     paths: list[str] = [p for tr in travs for p in tr.paths]
     trav_of = np.concatenate([np.full(len(tr), k, np.int32) for k, tr in enumerate(travs)])
     sizes: dict[str, tuple[int, int]] = {}
@@ -220,8 +224,11 @@ def _extract_chunks(
             bar.update(b - a)
             continue
         feats = {}
-        for i in range(a, b):
-            feat, _ = extract_image(manifest.resolve(paths[i]), paths[i], extractor, labels)
+
+        def one(i: int) -> Features:
+            return extract_image(manifest.resolve(paths[i]), paths[i], per_thread.get(), labels)[0]
+
+        for i, feat in zip(range(a, b), pmap(one, range(a, b)), strict=True):
             _check_size(sizes, travs[trav_of[i]].name, paths[i], feat.image_size)
             feats[paths[i]] = feat
             bar.update(1)
@@ -288,12 +295,14 @@ def build_index(
     chunk: int = 256,
     progress: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    jobs: int | None = None,
 ) -> ReferenceIndex:
     """Build the index of the manifest's reference traversals into ``out_dir`` (resumable).
 
     ``global_descriptors``: an hloc global-descriptor h5 keyed by the manifest paths; without
     it, VLAD is learnt on the references (``vlad_config``). ``on_chunk`` is called after each
-    extracted chunk (used by tests to interrupt a build)."""
+    extracted chunk (used by tests to interrupt a build). ``jobs``: images extracted at once
+    (default: the usable cores; the index does not depend on it)."""
     labels = labels or NoLabels()
     vlad_config = vlad_config or VladConfig()
     out = Path(out_dir)
@@ -319,7 +328,10 @@ def build_index(
     write_json_atomic(plan_file, plan)
 
     chunks = _chunks(len(paths), chunk)
-    sizes = _extract_chunks(manifest, travs, chunks, partial, extractor, labels, progress, on_chunk)
+    with ordered_map(check_jobs(jobs)) as pmap:
+        sizes = _extract_chunks(
+            manifest, travs, chunks, partial, extractor, labels, progress, on_chunk, pmap
+        )
 
     def each_descriptors() -> Iterator[tuple[int, np.ndarray]]:
         return _chunk_descriptors(partial, chunks, paths)

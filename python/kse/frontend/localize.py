@@ -22,21 +22,24 @@ import numpy as np
 
 from kse._io import atomic_write, write_json_atomic
 from kse.dkpm import build_dkpm_batch
-from kse.frontend.index import ReferenceIndex
+from kse.frontend.index import ReferenceIndex, extract_image
 from kse.frontend.manifest import Manifest, ManifestTraversal, read_manifest
-from kse.frontend.matching import Matcher
-from kse.frontend.pipeline import QueryResults, localize_images
-from kse.frontend.semantics import LabelSource
+from kse.frontend.matching import Matcher, MnnRatioMatcher
+from kse.frontend.pipeline import DEFAULT_MIN_INLIERS, QueryResults, localize_images
+from kse.frontend.semantics import LabelSource, NoLabels
+from kse.frontend.verify import VerifyConfig
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 
 __all__ = [
     "IMAGE_SUFFIXES",
     "Localization",
+    "QueryImages",
     "check_same_frame",
     "list_images",
     "localize",
     "query_images",
+    "read_query_images",
     "query_traversals",
     "write_outputs",
 ]
@@ -94,14 +97,26 @@ def list_images(folder: Path) -> list[str]:
     return files
 
 
-def query_images(
+@dataclass
+class QueryImages:
+    """One query traversal: paths (relative to root), time stamps, and from a manifest its
+    positions (the index's frame) and, when the manifest has a heading column, its heading."""
+
+    paths: list[str]
+    root: Path
+    t: np.ndarray
+    gps: np.ndarray | None = None
+    heading: np.ndarray | None = None
+
+
+def read_query_images(
     index: ReferenceIndex,
     images: str | os.PathLike[str] | None = None,
     manifest: str | os.PathLike[str] | None = None,
     fps: float = 10.0,
-) -> tuple[list[str], Path, np.ndarray, np.ndarray | None]:
-    """(paths, root, t, gps) of one query traversal: from a manifest (its time stamps and
-    positions, in the index's frame) or else from an image folder at ``fps``."""
+) -> QueryImages:
+    """One query traversal from a manifest (its time stamps, positions and heading column) or
+    else from an image folder at ``fps``."""
     if manifest is not None:
         m = read_manifest(manifest, images, frame=index.frame)
         check_same_frame(index.frame, m)
@@ -110,14 +125,78 @@ def query_images(
             raise ValueError(
                 f"{manifest}: kse localize runs one traversal, found {[q.name for q in qs]}"
             )
-        return list(qs[0].paths), m.root, qs[0].t, qs[0].xy
+        q = qs[0]
+        heading = q.heading if q.heading_source == "manifest" else None
+        return QueryImages(list(q.paths), m.root, q.t, q.xy, heading)
     if images is None:
         raise ValueError("give --images (a folder) or --manifest")
     if not fps > 0:
         raise ValueError(f"--fps must be > 0, got {fps}")
     root = Path(images)
     paths = list_images(root)
-    return paths, root, np.arange(len(paths)) / fps, None
+    return QueryImages(paths, root, np.arange(len(paths)) / fps)
+
+
+def query_images(
+    index: ReferenceIndex,
+    images: str | os.PathLike[str] | None = None,
+    manifest: str | os.PathLike[str] | None = None,
+    fps: float = 10.0,
+) -> tuple[list[str], Path, np.ndarray, np.ndarray | None]:
+    """(paths, root, t, gps) of one query traversal (read_query_images without the heading)."""
+    q = read_query_images(index, images, manifest, fps)
+    return q.paths, q.root, q.t, q.gps
+
+
+# The manifest heading's spread for the filter's start (rad): a GPS/INS heading is good to a
+# few degrees; the speed starts at 0 with max(init_sigma_speed, HEADING_START_SPEED_SIGMA).
+HEADING_SIGMA = 0.1
+HEADING_START_SPEED_SIGMA = 10.0
+
+
+def _track_config(
+    config: Any, fix_xy: np.ndarray, heading: np.ndarray | None, heading_sigma: float
+) -> Any:
+    """The track configuration: with a manifest heading, a copy that starts the filter at t[0]
+    from the first fix's position and that heading (module doc of docs/frontend.md §5)."""
+    ok = np.flatnonzero(np.all(np.isfinite(fix_xy), axis=1))
+    if len(ok) == 0:
+        raise ValueError(
+            "no query image got a fix (every best candidate had fewer verified inliers than "
+            "min_inliers): nothing to track -- is the drive inside the index? (lower "
+            "--min-inliers to accept weaker fixes)"
+        )
+    if heading is None or config.initial_state is not None:
+        return config
+    if not (np.isfinite(heading_sigma) and heading_sigma > 0):
+        raise ValueError(f"heading_sigma must be > 0 rad, got {heading_sigma}")
+    cfg = config.with_overrides({})
+    x, y = fix_xy[ok[0]]
+    cfg.initial_state = [x, y, float(heading[0]), 0.0, 0.0]
+    sv = max(cfg.init_sigma_speed, HEADING_START_SPEED_SIGMA)
+    sig = [cfg.init_sigma_position] * 2 + [heading_sigma, sv, cfg.init_sigma_yaw_rate]
+    cfg.initial_cov = np.diag(np.square(sig))
+    return cfg
+
+
+def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, np.ndarray]:
+    """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures) of query results."""
+    size_r = np.array(
+        [index.traversals[int(index.refs.traversal[max(j, 0)])]["image_size"] for j in res.ref],
+        np.int32,
+    )
+    rows, mask, n_kpm = build_dkpm_batch(
+        res.offsets,
+        res.kp_q,
+        res.kp_r,
+        res.scores,
+        res.class_q,
+        res.class_r,
+        np.ascontiguousarray(res.image_size),
+        np.ascontiguousarray(size_r),
+        len=model.len,
+    )
+    return n_kpm, model.predict(rows, mask)  # (N, K, 4) car frame
 
 
 def localize(
@@ -135,46 +214,83 @@ def localize(
     checkpoint: str | os.PathLike[str] | None = None,
     restart: bool = False,
     progress: bool = True,
+    verify: VerifyConfig | None = None,
+    min_inliers: int | None = None,
+    jobs: int | None = None,
+    heading: np.ndarray | None = None,
+    heading_sigma: float = HEADING_SIGMA,
+    prior: bool = False,
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
     GSF with GM gating at 1 %). ``checkpoint``: a folder for partial results (``restart``
-    removes it first). ``gps`` (N, 2), if given, is the ground truth of the track's d_err."""
+    removes it first). ``gps`` (N, 2), if given, is the ground truth of the track's d_err.
+    ``verify``, ``min_inliers``, ``jobs``: as kse.frontend.localize_images. ``heading`` (N,)
+    (a manifest's heading column): the filter starts from heading[0] (spread
+    ``heading_sigma``) at the first fix. ``prior``: the location prior (kse.frontend.prior)."""
     import kse
 
     ck = Path(checkpoint) if checkpoint is not None else None
     if restart and ck is not None and ck.exists():
         shutil.rmtree(ck)
+    verify = verify if verify is not None else VerifyConfig()
+    if min_inliers is None:
+        min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
+    kw: dict[str, Any] = {"matcher": matcher, "labels": labels, "verify": verify}
     res = localize_images(
-        index,
-        paths,
-        Path(root),
-        matcher=matcher,
-        labels=labels,
-        top_n=top_n,
-        checkpoint=ck,
-        progress=progress,
-    )
-    size_r = np.array(
-        [index.traversals[int(index.refs.traversal[max(j, 0)])]["image_size"] for j in res.ref],
-        np.int32,
-    )
-    rows, mask, n_kpm = build_dkpm_batch(
-        res.offsets,
-        res.kp_q,
-        res.kp_r,
-        res.scores,
-        res.class_q,
-        res.class_r,
-        np.ascontiguousarray(res.image_size),
-        np.ascontiguousarray(size_r),
-        len=model.len,
-    )
-    mix = model.predict(rows, mask)  # (N, K, 4) car frame
+        index, paths, Path(root), top_n=top_n, checkpoint=ck, progress=progress,
+        min_inliers=min_inliers, jobs=jobs, **kw,
+    )  # fmt: skip
+    kw["min_inliers"] = min_inliers
+    n_kpm, mix = _mixtures(index, res, model)
     if track_config is None:
         track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
-    track = kse.run_track(t, res.fix_xy, mix, track_config, gps)
+    cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
+    if prior:
+        res, n_kpm, mix = _apply_prior(index, model, paths, Path(root), t, res, mix, cfg, kw)
+        cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
+    track = kse.run_track(t, res.fix_xy, mix, cfg, gps)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
+
+
+def _apply_prior(
+    index: ReferenceIndex,
+    model: Any,
+    paths: Sequence[str],
+    root: Path,
+    t: np.ndarray,
+    res: QueryResults,
+    mix: np.ndarray,
+    cfg: Any,
+    kw: dict[str, Any],
+) -> tuple[QueryResults, Any, np.ndarray]:
+    """The location prior over the front end's candidates; the frames it changes are matched
+    again with their new reference (their rows replaced in the results)."""
+    from kse.frontend.pipeline import index_extractor, match_pair, pair_result
+    from kse.frontend.prior import choose_with_prior
+
+    extractor = index_extractor(index, None)
+    matcher = kw["matcher"] or MnnRatioMatcher()
+    labels = kw["labels"] or NoLabels()
+    rows = [res.row(i) for i in range(len(res))]
+
+    def mixture_for(i: int, j: int) -> np.ndarray:
+        fq, _ = extract_image(root / paths[i], paths[i], extractor, labels)
+        m, _, n_raw = match_pair(index, fq, j, matcher, kw["verify"])
+        row = pair_result(index, fq, j, m, float("nan"), n_raw)  # similarity: not kept per pair
+        row.cand_ref, row.cand_inliers = res.cand_ref[i : i + 1], res.cand_inliers[i : i + 1]
+        rows[i] = row
+        return np.asarray(_mixtures(index, row, model)[1][0])
+
+    pc = choose_with_prior(
+        t, index.refs.xy, res.cand_ref, res.cand_inliers, res.ref, mix, mixture_for, cfg,
+        kw["min_inliers"],
+    )  # fmt: skip
+    for i in np.flatnonzero(pc.changed & (pc.ref < 0)):
+        rows[i] = rows[i].without_fix()
+    out = QueryResults.concat(rows)
+    n_kpm, _ = _mixtures(index, out, model)
+    return out, n_kpm, pc.mixtures
 
 
 def _write_csv(path: Path, header: list[str], cols: list[Any]) -> None:

@@ -19,24 +19,21 @@ import hashlib
 import json
 import os
 import shutil
-import threading
-from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
 from kse._io import atomic_write, write_json_atomic
 from kse.dataset import Dataset, Traversal
-from kse.frontend.features import Extractor, Features, SiftExtractor, make_extractor
+from kse.frontend.features import Extractor, Features, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
 from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher
+from kse.frontend.parallel import ThreadExtractors, check_jobs, default_jobs, ordered_map
 from kse.frontend.semantics import LabelSource, NoLabels
 from kse.frontend.verify import VerifyConfig, verify_matches
 
@@ -103,6 +100,27 @@ class QueryResults:
     def __len__(self) -> int:
         return len(self.ref)
 
+    def row(self, i: int) -> QueryResults:
+        """Query i alone."""
+        a, b = int(self.offsets[i]), int(self.offsets[i + 1])
+        return QueryResults(
+            **{k: getattr(self, k)[i : i + 1] for k in _PER_QUERY},
+            offsets=np.array([0, b - a], np.int64),
+            **{k: getattr(self, k)[a:b] for k in _PER_MATCH},
+        )
+
+    def without_fix(self) -> QueryResults:
+        """These queries with no fix (NaN, reference -1, no matches; inliers kept)."""
+        n = len(self)
+        return QueryResults(
+            **{k: getattr(self, k) for k in _PER_QUERY if k not in ("fix_xy", "ref", "n_kpm")},
+            fix_xy=np.full((n, 2), np.nan),
+            ref=np.full(n, -1, np.int64),
+            n_kpm=np.zeros(n, np.int64),
+            offsets=np.zeros(n + 1, np.int64),
+            **{k: getattr(self, k)[:0] for k in _PER_MATCH},
+        )
+
     @property
     def has_fix(self) -> np.ndarray:
         return np.all(np.isfinite(self.fix_xy), axis=1)
@@ -149,27 +167,6 @@ def index_extractor(index: ReferenceIndex, extractor: Extractor | None) -> Extra
     return extractor
 
 
-def default_jobs() -> int:
-    """The number of CPU cores this process may run on."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
-
-
-@contextmanager
-def _cv_threads(jobs: int) -> Iterator[None]:
-    """OpenCV's own thread pool off while ``jobs`` > 1 frames run at once (no
-    oversubscription); restored afterwards."""
-    before = cv2.getNumThreads()
-    if jobs > 1:
-        cv2.setNumThreads(1)
-    try:
-        yield
-    finally:
-        cv2.setNumThreads(before)
-
-
 @dataclass
 class _Job:
     """What every query of one localize_images call shares."""
@@ -182,21 +179,10 @@ class _Job:
     top_n: int
     verify: VerifyConfig
     min_inliers: int
-    local: threading.local = field(default_factory=threading.local)
+    extractors: ThreadExtractors = field(init=False)
 
-    def thread_extractor(self) -> Extractor:
-        """SIFT gets one instance per thread (OpenCV's object is not documented thread-safe);
-        other extractors are shared (torch modules run concurrently)."""
-        ex = self.extractor
-        if not isinstance(ex, SiftExtractor):
-            return ex
-        if getattr(self.local, "extractor", None) is None:
-            cfg = ex.config()
-            self.local.extractor = SiftExtractor(
-                cfg["max_keypoints"], cfg["root_sift"], cfg["contrast_threshold"],
-                cfg["edge_threshold"],
-            )  # fmt: skip
-        return self.local.extractor  # type: ignore[no-any-return]
+    def __post_init__(self) -> None:
+        self.extractors = ThreadExtractors(self.extractor)
 
 
 def _plan(
@@ -262,13 +248,11 @@ def localize_images(
     verify = verify if verify is not None else VerifyConfig()
     if min_inliers is None:
         min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
-    jobs = default_jobs() if jobs is None else int(jobs)
+    jobs = check_jobs(jobs)
     if top_n < 1:
         raise ValueError(f"top_n must be >= 1, got {top_n}")
     if min_inliers < 0:
         raise ValueError(f"min_inliers must be >= 0, got {min_inliers}")
-    if jobs < 1:
-        raise ValueError(f"jobs must be >= 1, got {jobs}")
     if global_descriptors is not None and len(global_descriptors) != len(paths):
         raise ValueError(
             f"global_descriptors has {len(global_descriptors)} rows for {len(paths)} images"
@@ -285,7 +269,7 @@ def localize_images(
     parts: list[QueryResults] = []
     first_size: list[tuple[int, int]] = []
     bar = tqdm(total=len(paths), desc="match", unit="img", disable=not progress)
-    with _cv_threads(jobs), ThreadPoolExecutor(max_workers=jobs) as pool:
+    with ordered_map(jobs) as pmap:
         for a in range(0, len(paths), chunk):
             b = min(len(paths), a + chunk)
             cf = checkpoint / f"chunk_{a:09d}.npz" if checkpoint is not None else None
@@ -298,7 +282,7 @@ def localize_images(
                 g = None if global_descriptors is None else global_descriptors[i]
                 return _one_query(job, paths[i], g)
 
-            outs = pool.map(one, range(a, b)) if jobs > 1 else map(one, range(a, b))
+            outs = pmap(one, range(a, b))
             rows = []
             for i, (row, fq, j, m) in zip(range(a, b), outs, strict=True):
                 _check_query_size(first_size, paths[i], row)
@@ -348,7 +332,7 @@ def _one_query(
     job: _Job, rel: str, gdesc: np.ndarray | None
 ) -> tuple[QueryResults, Features, int, Matches]:
     """One query: (its result row, its features, the chosen index row or -1, the matches)."""
-    fq, _ = extract_image(job.root / rel, rel, job.thread_extractor(), job.labels)
+    fq, _ = extract_image(job.root / rel, rel, job.extractors.get(), job.labels)
     g = job.index.global_descriptor(fq) if gdesc is None else gdesc
     cand, sims = job.index.retrieve(np.asarray(g, np.float32)[None], job.top_n)
     scored = [match_pair(job.index, fq, int(j), job.matcher, job.verify) for j in cand[0]]
