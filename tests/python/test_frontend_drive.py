@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import json
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ from kse.frontend import (
     PngLabels,
     ReferenceIndex,
     SiftExtractor,
+    VerifyConfig,
     VladConfig,
     build_index,
     localize_images,
@@ -47,10 +49,14 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     ref = world.traversal("ref_sunny")
     s0, s1 = 60.0, 105.0
     frames = {"ref_sunny": np.flatnonzero((ref.s > s0) & (ref.s < s1))}
-    for name in ("eval_sunny", "eval_night"):
+    for name in ("eval_sunny", "eval_night", "eval_snowy"):
         p = world.traversal(name)
         sel = np.flatnonzero((p.s > s0 + 4) & (p.s < s1 - 4))
         frames[name] = sel[::2] if name == "eval_sunny" else sel[::6]
+    # snowy also on the highway beyond the indexed stretch (a place not in the index)
+    p = world.traversal("eval_snowy")
+    beyond = np.flatnonzero((p.s > 380) & (p.s < 480))[::8]
+    frames["eval_snowy"] = np.r_[frames["eval_snowy"], beyond]
     mf = render_traversals(world, out, list(frames), frames, (480, 300), progress=False)
     # the same drive with lat/lon, as a GPS logger would give it
     xy_manifest = read_manifest(mf)
@@ -64,7 +70,22 @@ def drive(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         q.name: localize_images(idx, q.paths, m.root, labels=labels, top_n=TOP_N, progress=False)
         for q in m.select("query")
     }
-    return {"out": out, "world": world, "frames": frames, "m": m, "idx": idx, "res": results}
+    raw = {
+        q.name: localize_images(
+            idx,
+            q.paths,
+            m.root,
+            labels=labels,
+            top_n=TOP_N,
+            progress=False,
+            verify=VerifyConfig(method="none"),
+        )  # fmt: skip
+        for q in m.select("query")
+    }
+    return {
+        "out": out, "world": world, "frames": frames, "m": m, "idx": idx, "res": results,
+        "raw": raw, "s_index": (s0, s1),
+    }  # fmt: skip
 
 
 def test_manifest_round_trip_through_latlon(drive: dict[str, Any]) -> None:
@@ -72,9 +93,11 @@ def test_manifest_round_trip_through_latlon(drive: dict[str, Any]) -> None:
     m = drive["m"]
     assert m.frame is not None and abs(m.frame.lat0 - ORIGIN.lat0) < 1e-3
     for a, b in zip(xy.traversals, m.traversals, strict=True):
-        # the frame's origin is the first reference image, so positions shift by its offset
-        shift = ORIGIN.to_xy([m.frame.lat0], [m.frame.lon0])[0]
-        np.testing.assert_allclose(b.xy + shift, a.xy, atol=1e-3)
+        # the frame's origin is the first reference image: back through lat/lon into the
+        # frame the manifest was written in (exact; a plain shift ignores the planes' rotation,
+        # a millimetre at the highway frames 400 m away)
+        lat, lon = ORIGIN.to_latlon(a.xy).T
+        np.testing.assert_allclose(b.xy, m.frame.to_xy(lat, lon), atol=1e-3)
         np.testing.assert_allclose(b.heading, a.heading, atol=1e-12)
 
 
@@ -186,8 +209,8 @@ def test_index_resumes_after_interruption(drive: dict[str, Any], tmp_path: Path)
     with pytest.raises(_Stop):
         build_index(msub, tmp_path / "a", ext, on_chunk=_stop_after_first, **kw)
     assert len(list((tmp_path / "a" / ".partial").glob("features_*.h5"))) == 1
-    a = build_index(msub, tmp_path / "a", ext, **kw)
-    b = build_index(msub, tmp_path / "b", ext, **kw)
+    a = build_index(msub, tmp_path / "a", ext, jobs=2, **kw)
+    b = build_index(msub, tmp_path / "b", ext, jobs=1, **kw)  # serial: the same index
     np.testing.assert_array_equal(a.global_index.db, b.global_index.db)
     np.testing.assert_array_equal(a.features(7).descriptors, b.features(7).descriptors)
     loaded = ReferenceIndex.load(tmp_path / "a", backend="numpy")
@@ -403,3 +426,129 @@ def test_user_global_descriptors(drive: dict[str, Any], tmp_path: Path) -> None:
     np.testing.assert_array_equal(res.ref, nearest)
     with pytest.raises(ValueError, match="user-supplied global descriptors"):
         localize_images(idx, q.paths[:1], m.root, progress=False)
+
+
+def _right_place(
+    drive: dict[str, Any], name: str, res: Any, best: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """(inside the indexed stretch, at the right place: the chosen reference's true position
+    within 5 m of the query's true position) per query, from the world's geometry. ``best``:
+    the best-ranked candidate, whether or not it passed min_inliers."""
+    world, frames, idx = drive["world"], drive["frames"], drive["idx"]
+    q = world.traversal(name)
+    s0, s1 = drive["s_index"]
+    inside = (q.s[frames[name]] > s0) & (q.s[frames[name]] < s1)
+    ref_true = world.traversal("ref_sunny").xy[frames["ref_sunny"]]
+    rows = res.ref
+    if best:
+        rows = res.cand_ref[np.arange(len(res)), np.argmax(res.cand_inliers, axis=1)]
+    chosen = ref_true[idx.refs.frame[np.clip(rows, 0, None)]]
+    right = (rows >= 0) & (np.hypot(*(chosen - q.xy[frames[name]]).T) < 5.0)
+    return inside, right
+
+
+@pytest.mark.parametrize("name", ["eval_sunny", "eval_night", "eval_snowy"])
+def test_verification_finds_the_right_place_at_least_as_often(
+    drive: dict[str, Any], name: str
+) -> None:
+    # the ranking: the best candidate by verified inliers against the one by raw matches
+    inside, right = _right_place(drive, name, drive["res"][name], best=True)
+    _, right_raw = _right_place(drive, name, drive["raw"][name])
+    assert inside.sum() >= 4
+    assert right[inside].sum() >= right_raw[inside].sum()
+    # the fixes that pass min_inliers: right at least as often as the raw ranking's fixes
+    _, right_fix = _right_place(drive, name, drive["res"][name])
+    fixed = drive["res"][name].ref >= 0
+    assert right_fix[inside & fixed].mean() >= right_raw[inside & fixed].mean()
+    if name == "eval_sunny":
+        assert right_fix[inside].mean() >= 0.8
+    # every fix's stored matches are its verified inliers
+    res = drive["res"][name]
+    np.testing.assert_array_equal(res.n_kpm[res.ref >= 0], res.n_inliers[res.ref >= 0])
+
+
+def test_place_not_in_the_index_gets_no_fix(drive: dict[str, Any], tmp_path: Path) -> None:
+    from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
+
+    res = drive["res"]["eval_snowy"]
+    inside, _ = _right_place(drive, "eval_snowy", res)
+    assert (~inside).sum() >= 5
+    assert np.all(res.ref[~inside] == -1) and np.all(np.isnan(res.fix_xy[~inside]))
+    assert np.all(res.n_inliers[~inside] < DEFAULT_MIN_INLIERS)
+    assert np.all(res.n_kpm[~inside] == 0)
+    # without verification or threshold, every one of them got a (wrong) fix
+    raw = drive["raw"]["eval_snowy"]
+    assert np.all(raw.ref[~inside] >= 0)
+    # the dataset records them as no fix and keeps the inlier counts
+    m = drive["m"]
+    q = [t for t in m.select("query") if t.name == "eval_snowy"][0]
+    ds = write_dataset(
+        tmp_path / "ds", drive["idx"].refs, [to_traversal(drive["idx"].refs, q, res)]
+    )
+    tr = Dataset.open(ds.root).load("eval_snowy")
+    assert np.all(tr.ref_index[~inside] == -1) and np.all(np.isnan(tr.fix_xy[~inside]))
+    assert tr.n_inliers is not None and tr.inlier_ratio is not None
+    np.testing.assert_array_equal(tr.n_inliers, res.n_inliers)
+
+
+def test_parallel_and_serial_give_identical_datasets(drive: dict[str, Any], tmp_path: Path) -> None:
+    import h5py
+
+    m, idx = drive["m"], drive["idx"]
+    labels = PngLabels(drive["out"] / "labels")
+    q = [t for t in m.select("query") if t.name == "eval_night"][0]
+    out = {}
+    for jobs in (1, 2):
+        res = localize_images(
+            idx, q.paths, m.root, labels=labels, top_n=TOP_N, progress=False, jobs=jobs, chunk=3
+        )
+        ds = write_dataset(tmp_path / f"ds{jobs}", idx.refs, [to_traversal(idx.refs, q, res)])
+        out[jobs] = ds.root / "eval_night.h5"
+    with h5py.File(out[1], "r") as a, h5py.File(out[2], "r") as b:
+        assert sorted(a) == sorted(b)
+        for key in a:
+            np.testing.assert_array_equal(a[key][()], b[key][()], err_msg=key)
+    # and both equal the fixture's (default jobs) run
+    want = drive["res"]["eval_night"]
+    with h5py.File(out[2], "r") as b:
+        np.testing.assert_array_equal(b["kp_q"][()], want.kp_q)
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_cli_localize_starts_from_the_manifest_heading(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """A single image: without a heading column theta stays 0 (nothing else to go on); with
+    the manifest's heading it is that heading, which is the world's true heading."""
+    out = drive["out"]
+    model = _tiny_kse_net(tmp_path / "net.pt")
+    q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
+    one = _head(q, 1)
+    assert one.heading_source == "manifest"
+    world, frames = drive["world"], drive["frames"]
+    truth = world.traversal("eval_sunny").heading[frames["eval_sunny"][0]]
+    np.testing.assert_allclose(one.heading[0], truth, atol=1e-9)
+    write_manifest(tmp_path / "q.csv", [one], frame=drive["m"].frame)
+    folder = tmp_path / "folder" / Path(one.paths[0]).parent
+    folder.mkdir(parents=True)
+    shutil.copy(out / one.paths[0], folder)
+    labels = tmp_path / "folder_labels" / Path(one.paths[0]).parent
+    labels.mkdir(parents=True)
+    shutil.copy(out / "labels" / one.paths[0], labels)
+    sources = {
+        "manifest": ["--manifest", str(tmp_path / "q.csv"), "--images", str(out),
+                     "--labels", str(out / "labels")],
+        "folder": ["--images", str(tmp_path / "folder"),
+                   "--labels", str(tmp_path / "folder_labels")],
+    }  # fmt: skip
+    theta = {}
+    for name, src in sources.items():
+        rc = kse_main(
+            ["localize", "--index", str(out / "index"), *src, "--model", str(model),
+             "--out", str(tmp_path / name), "--top-n", str(TOP_N), "--no-progress"]
+        )  # fmt: skip
+        assert rc == 0
+        with (tmp_path / name / "track.csv").open() as fh:
+            theta[name] = float(next(csv.DictReader(fh))["theta"])
+    assert abs(np.angle(np.exp(1j * (theta["manifest"] - truth)))) < 0.05
+    assert theta["folder"] == 0.0 and abs(truth) > 0.5

@@ -266,8 +266,10 @@ class _HlocExporter:
     def add(self, rel: str, fq: Any, row: int, m: Any) -> None:
         from kse.frontend.hloc import write_features, write_matches
 
-        ref = self.idx.refs.paths[row]
         write_features(self.feat_tmp, {rel: fq}, float16=False)
+        if row < 0:  # no fix: the query's features, no pair
+            return
+        ref = self.idx.refs.paths[row]
         write_matches(self.match_tmp, {(rel, ref): (m, len(fq))}, float16=False)
         self.pairs.append((rel, ref))
 

@@ -8,6 +8,9 @@ matches in the kse dataset format. See docs/frontend.md.
 - :mod:`~kse.frontend.retrieval`: VLAD and the cosine top-n index (numpy or faiss)
 - :mod:`~kse.frontend.semantics`: label maps (TorchScript segmenter or trainId PNGs)
 - :mod:`~kse.frontend.index` / :mod:`~kse.frontend.pipeline`: the reference index, localisation
+- :mod:`~kse.frontend.verify`: geometric verification of candidate pairs (USAC/MAGSAC)
+- :mod:`~kse.frontend.prior`: the location prior of ``kse localize --prior``
+- :mod:`~kse.frontend.parallel`: frames in a thread pool (``--jobs``)
 - :mod:`~kse.frontend.hloc`: hloc's features / matches / pairs files
 """
 
@@ -41,6 +44,7 @@ from kse.frontend.semantics import (
     TorchScriptSegmenter,
     keypoint_classes,
 )
+from kse.frontend.verify import VerifyConfig, verify_matches
 
 __all__ = [
     "Extractor",
@@ -62,6 +66,7 @@ __all__ = [
     "TorchScriptExtractor",
     "TorchScriptSegmenter",
     "Vlad",
+    "VerifyConfig",
     "VladConfig",
     "XFeatExtractor",
     "build_index",
@@ -73,6 +78,7 @@ __all__ = [
     "reference_traversals",
     "results_from_hloc",
     "to_traversal",
+    "verify_matches",
     "write_dataset",
     "write_manifest",
 ]

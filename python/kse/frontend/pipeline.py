@@ -52,7 +52,7 @@ __all__ = [
 ]
 
 # The fewest verified inliers for a fix (docs/frontend.md: chosen on rendered drives).
-DEFAULT_MIN_INLIERS = 15
+DEFAULT_MIN_INLIERS = 25
 
 _PER_QUERY = (
     "fix_xy", "ref", "n_kpm", "similarity", "image_size", "n_inliers", "inlier_ratio",
@@ -243,8 +243,8 @@ def localize_images(
     0 without). ``jobs``: frames processed at once (default: the usable cores); the result
     does not depend on it. ``checkpoint``: a folder for partial results (resumed when the
     settings match, restarted otherwise; removed when done). ``on_query(path, query Features,
-    index row of the closest reference, Matches)`` is called, in input order, for every query
-    processed that got a fix (not for those restored from a checkpoint)."""
+    index row of the closest reference or -1 for no fix, Matches)`` is called, in input order,
+    for every query processed (not for those restored from a checkpoint)."""
     verify = verify if verify is not None else VerifyConfig()
     if min_inliers is None:
         min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
@@ -286,7 +286,7 @@ def localize_images(
             rows = []
             for i, (row, fq, j, m) in zip(range(a, b), outs, strict=True):
                 _check_query_size(first_size, paths[i], row)
-                if on_query is not None and j >= 0:
+                if on_query is not None:
                     on_query(paths[i], fq, j, m)
                 rows.append(row)
                 bar.update(1)

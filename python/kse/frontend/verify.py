@@ -109,6 +109,16 @@ def _mask(found: Any, mask: np.ndarray | None, n: int) -> np.ndarray:
     return np.asarray(mask).reshape(-1).astype(bool)
 
 
+def _fit(fn: Any, a: np.ndarray, b: np.ndarray, params: Any) -> np.ndarray:
+    """The inlier mask of one USAC model; none where USAC finds no model (OpenCV 5 raises an
+    assertion instead of returning an empty model on some degenerate samples)."""
+    try:
+        found, mask = fn(a, b, params)
+    except cv2.error:
+        return np.zeros(len(a), bool)
+    return _mask(found, mask, len(a))
+
+
 def verify_matches(kp_q: np.ndarray, kp_r: np.ndarray, cfg: VerifyConfig) -> Verification:
     """Verify matched keypoints (M, 2) of the query and the reference (pixels): see the module
     doc. Without verification every match is an inlier."""
@@ -122,10 +132,8 @@ def verify_matches(kp_q: np.ndarray, kp_r: np.ndarray, cfg: VerifyConfig) -> Ver
     if n < cfg.min_matches:
         return Verification(np.zeros(n, bool), "")
     params = _usac(cfg)
-    f, fm = cv2.findFundamentalMat(a, b, params)
-    in_f = _mask(f, fm, n)
-    h, hm = cv2.findHomography(a, b, params)
-    in_h = _mask(h, hm, n)
+    in_f = _fit(cv2.findFundamentalMat, a, b, params)
+    in_h = _fit(cv2.findHomography, a, b, params)
     if not in_f.any() and not in_h.any():
         return Verification(in_f, "")
     if in_h.sum() >= cfg.h_share * in_f.sum():
