@@ -75,6 +75,88 @@ def _features_section(quick: bool) -> str:
     return "\n".join(rows)
 
 
+def _pipeline_section(quick: bool) -> str:
+    """kse match's per-image path (SIFT 2000, VLAD, top-10 MNN matching, USAC verification of
+    every pair) at 960x600: one thread (OpenCV's threads off: one core), the thread pool over
+    all usable cores, and the peer (cv2.BFMatcher knnMatch + ratio + MNN, then the same
+    verification), serial."""
+    import tempfile
+    from pathlib import Path
+
+    from kse.frontend import PngLabels, SiftExtractor, VladConfig, build_index, read_manifest
+    from kse.frontend.pipeline import default_jobs, localize_images
+    from kse.frontend.verify import VerifyConfig, verify_matches
+    from kse.sim import SimConfig, build_world
+    from kse.sim.render import render_traversals
+
+    n_q = 6 if quick else 16
+    world = build_world(SimConfig.load(profile="quick"))
+    ref = world.traversal("ref_sunny")
+    q = world.traversal("eval_sunny")
+    frames = {
+        "ref_sunny": np.flatnonzero((ref.s > 60) & (ref.s < 60 + 2 * n_q + 20))[::2],
+        "eval_sunny": np.flatnonzero((q.s > 66) & (q.s < 66 + 2 * n_q))[:n_q],
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        mf = render_traversals(world, out, list(frames), frames, (960, 600), progress=False)
+        m = read_manifest(mf)
+        labels = PngLabels(out / "labels")
+        vlad = VladConfig(n_clusters=16, pca_dim=32, max_train_descriptors=20_000)
+        idx = build_index(m, out / "index", SiftExtractor(2000), labels, vlad, progress=False)
+        qs = m.select("query")[0]
+        jobs = default_jobs()
+        kw = {"labels": labels, "top_n": 10, "progress": False}
+        times, results = {}, {}
+        for name, j in (("1", 1), ("n", jobs)):
+            prev = cv2.getNumThreads()
+            if j == 1:
+                cv2.setNumThreads(1)  # the one-core path
+            t0 = time.perf_counter()
+            results[name] = localize_images(idx, qs.paths, m.root, jobs=j, **kw)  # type: ignore[arg-type]
+            times[name] = (time.perf_counter() - t0) / len(qs)
+            cv2.setNumThreads(prev)
+        assert np.array_equal(results["1"].kp_q, results["n"].kp_q)
+        ext, vc = SiftExtractor(2000), VerifyConfig()
+        cv2.setNumThreads(1)
+        t0 = time.perf_counter()
+        for p in qs.paths:
+            fq = ext.extract(cv2.imread(str(m.resolve(p))))
+            cand, _ = idx.retrieve(idx.global_descriptor(fq)[None], 10)
+            for r in cand[0]:
+                fr = idx.features(int(r))
+                kq, kr = _bf_pairs(fq.descriptors, fr.descriptors, 0.8)
+                verify_matches(fq.keypoints[kq], fr.keypoints[kr], vc)
+        t_peer = (time.perf_counter() - t0) / len(qs)
+        cv2.setNumThreads(prev)
+        idx.close()
+    rows = [
+        f"| kse match path (960x600, SIFT 2000, top-10, verified), {len(qs)} queries | "
+        "ms/image | images/s |",
+        "|---|---:|---:|",
+        f"| kse, 1 job, OpenCV 1 thread (one core) | {1e3 * times['1']:.0f} | "
+        f"{1 / times['1']:.2f} |",
+        f"| kse, {jobs} jobs (thread pool over frames) | {1e3 * times['n']:.0f} | "
+        f"{1 / times['n']:.2f} |",
+        f"| peer: cv2.BFMatcher knnMatch + ratio + MNN, same verification, one core | "
+        f"{1e3 * t_peer:.0f} | {1 / t_peer:.2f} |",
+        "| target (issue 10): >= 12 images/s on 2 cores | | 12 |",
+    ]
+    return "\n".join(rows)
+
+
+def _bf_pairs(q: np.ndarray, r: np.ndarray, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    fwd = bf.knnMatch(q, r, k=2)
+    back = {m.queryIdx: m.trainIdx for m in bf.match(r, q)}
+    keep = [
+        (a.queryIdx, a.trainIdx) for a, b in (p for p in fwd if len(p) == 2)
+        if a.distance < ratio * b.distance and back.get(a.trainIdx) == a.queryIdx
+    ]  # fmt: skip
+    arr = np.array(keep, np.int64).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
 def _retrieval_section(quick: bool) -> str:
     from kse.frontend import GlobalIndex
     from kse.frontend.retrieval import faiss_available
@@ -127,6 +209,8 @@ def run(quick: bool) -> str:
         "## frontend\n\nSIFT + matching on simulator renders at 960x600; retrieval over "
         "synthetic unit descriptors (best of several runs; results checked equal).\n\n"
         + _features_section(quick)
+        + "\n\n"
+        + _pipeline_section(quick)
         + "\n\n"
         + _retrieval_section(quick)
         + "\n"
