@@ -68,6 +68,9 @@ class Traversal:
     # (N, 2) int32 (W, H) of each frame's image when they differ (phone photos in portrait and
     # landscape); None: every frame is image_size. frame_sizes() gives the (N, 2) either way.
     image_sizes: np.ndarray | None = None
+    # Optional, query traversals from kse match (absent in older files and the simulator's):
+    n_inliers: np.ndarray | None = None  # (N,) int64 verified inliers of the best candidate
+    inlier_ratio: np.ndarray | None = None  # (N,) float32 their share of its raw matches
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -140,6 +143,9 @@ class Traversal:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} is required for a query traversal")
         assert self.match_offsets is not None and self.scores is not None
+        for name in ("n_inliers", "inlier_ratio"):
+            if getattr(self, name) is not None:
+                _shape(name, getattr(self, name), (n,))
         _shape("fix_xy", self.fix_xy, (n, 2))
         _shape("ref_traversal", self.ref_traversal, (n,))
         _shape("ref_index", self.ref_index, (n,))
@@ -178,6 +184,8 @@ _ARRAYS = {
     "class_q": np.uint8,
     "class_r": np.uint8,
     "image_sizes": np.int32,
+    "n_inliers": np.int64,
+    "inlier_ratio": np.float32,
 }
 
 

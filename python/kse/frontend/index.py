@@ -19,6 +19,7 @@ import hashlib
 import json
 import os
 import shutil
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +34,7 @@ from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
 from kse.frontend.manifest import Manifest, ManifestTraversal
+from kse.frontend.parallel import ThreadExtractors, check_jobs, ordered_map
 from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, l2_normalize
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
 
@@ -152,6 +154,7 @@ class ReferenceIndex:
                 np.load(self.root / "vlad.npz"), meta["global"].get("config")
             )
         self._h5: h5py.File | None = None
+        self._h5_lock = threading.Lock()  # features() is called from the front end's threads
 
     @classmethod
     def load(cls, root: str | os.PathLike[str], backend: str = "auto") -> ReferenceIndex:
@@ -180,8 +183,9 @@ class ReferenceIndex:
     def features(self, i: int) -> Features:
         from kse.frontend.hloc import _features_of
 
-        if self._h5 is None:
-            self._h5 = h5py.File(self.root / "features.h5", "r")
+        with self._h5_lock:
+            if self._h5 is None:
+                self._h5 = h5py.File(self.root / "features.h5", "r")
         name = self.refs.paths[int(i)]
         return _features_of(self._h5[name], name, str(self.root / "features.h5"))
 
@@ -215,10 +219,13 @@ def _extract_chunks(
     labels: LabelSource,
     progress: bool,
     on_chunk: Callable[[int], None] | None,
+    pmap: Callable[..., Iterator[Features]] = map,
 ) -> np.ndarray:
     """Features of every reference image into partial/features_<first>.h5 per chunk (chunks
-    already there are kept); returns the (N, 2) image size (W, H) of each image (the images of
-    a traversal may differ in size: phone photos in portrait and landscape)."""
+    already there are kept), extracted through ``pmap`` (kse.frontend.parallel.ordered_map);
+    returns the (N, 2) image size (W, H) of each image (the images of a traversal may differ in
+    size: phone photos in portrait and landscape)."""
+    per_thread = ThreadExtractors(extractor)
     sizes = np.zeros((len(paths), 2), np.int32)
     bar = tqdm(total=len(paths), desc="index: features", unit="img", disable=not progress)
     for a, b in chunks:
@@ -230,8 +237,11 @@ def _extract_chunks(
             bar.update(b - a)
             continue
         feats = {}
-        for i in range(a, b):
-            feat, _ = extract_image(manifest.resolve(paths[i]), paths[i], extractor, labels)
+
+        def one(i: int) -> Features:
+            return extract_image(manifest.resolve(paths[i]), paths[i], per_thread.get(), labels)[0]
+
+        for i, feat in zip(range(a, b), pmap(one, range(a, b)), strict=True):
             sizes[i] = feat.image_size
             feats[paths[i]] = feat
             bar.update(1)
@@ -287,6 +297,19 @@ def _learn_vlad(
     return vlad, g
 
 
+def _merge_chunks(
+    path: Path, partial: Path, chunks: list[tuple[int, int]], paths: list[str]
+) -> None:
+    """The chunk files merged into one hloc features.h5 (written atomically)."""
+    with atomic_write(path, "path") as tmp, h5py.File(tmp, "w") as dst:
+        for a, b in chunks:
+            with h5py.File(partial / f"features_{a:09d}.h5", "r") as src:
+                for i in range(a, b):
+                    parent = os.path.dirname(paths[i])
+                    grp = dst.require_group(parent) if parent else dst
+                    src.copy(src[paths[i]], grp, name=os.path.basename(paths[i]))
+
+
 def build_index(
     manifest: Manifest,
     out_dir: str | os.PathLike[str],
@@ -297,12 +320,14 @@ def build_index(
     chunk: int = 256,
     progress: bool = True,
     on_chunk: Callable[[int], None] | None = None,
+    jobs: int | None = None,
 ) -> ReferenceIndex:
     """Build the index of the manifest's reference traversals into ``out_dir`` (resumable).
 
     ``global_descriptors``: an hloc global-descriptor h5 keyed by the manifest paths; without
     it, VLAD is learnt on the references (``vlad_config``). ``on_chunk`` is called after each
-    extracted chunk (used by tests to interrupt a build)."""
+    extracted chunk (used by tests to interrupt a build). ``jobs``: images extracted at once
+    (default: the usable cores; the index does not depend on it)."""
     labels = labels or NoLabels()
     vlad_config = vlad_config or VladConfig()
     out = Path(out_dir)
@@ -328,7 +353,10 @@ def build_index(
     write_json_atomic(plan_file, plan)
 
     chunks = _chunks(len(paths), chunk)
-    sizes = _extract_chunks(manifest, paths, chunks, partial, extractor, labels, progress, on_chunk)
+    with ordered_map(check_jobs(jobs)) as pmap:
+        sizes = _extract_chunks(
+            manifest, paths, chunks, partial, extractor, labels, progress, on_chunk, pmap
+        )
 
     def each_descriptors() -> Iterator[tuple[int, np.ndarray]]:
         return _chunk_descriptors(partial, chunks, paths)
@@ -343,14 +371,7 @@ def build_index(
         vlad, g = _learn_vlad(each_descriptors, len(paths), vlad_config, progress)
         meta_global = {"kind": "vlad", "config": vlad.config_json(), "dim": int(g.shape[1])}
 
-    # merge the chunks into one hloc features.h5
-    with atomic_write(out / "features.h5", "path") as tmp, h5py.File(tmp, "w") as dst:
-        for a, b in chunks:
-            with h5py.File(partial / f"features_{a:09d}.h5", "r") as src:
-                for i in range(a, b):
-                    parent = os.path.dirname(paths[i])
-                    grp = dst.require_group(parent) if parent else dst
-                    src.copy(src[paths[i]], grp, name=os.path.basename(paths[i]))
+    _merge_chunks(out / "features.h5", partial, chunks, paths)
     with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
     if vlad is not None:
