@@ -6,15 +6,16 @@ zero-mean Gaussian family cannot express errors whose along-track offset the net
 whose sign it cannot state, nor the GPS label noise of the references that no input shows, and
 the mis-calibration differs per condition. The recalibration maps every component covariance as
 
-    R' = c_r^2 R + tau^2 I        (weights unchanged)
+    R' = c_r^2 R + tau_r^2 I        (weights unchanged)
 
 where r is the *regime* of the fix: the nearest of a few centroids in a space of input statistics
 that the model sees at run time (log(1 + n_valid), mean match score, share of matches whose two
-classes agree; no condition label). The regimes are found by k-means on the fitting data; tau
-(an isotropic floor in metres: what no input shows) is fitted once with a global scale, then each
-regime gets its own scale c_r, all so that the exact 2-D HPD coverage of the fitting fixes at
-``levels`` (default 68.3 / 95.4 / 99.7 %) is as close as possible to the nominal one (least
-squares; the estimator of ``kse.evaluation.hpd_level``). A regime with fewer than ``min_fixes``
+classes agree; no condition label). The regimes are found by k-means on the fitting data; each
+regime gets its floor tau_r (an isotropic floor in metres: what no input shows) and scale c_r
+(``floor_per_regime=False``: one floor for all, fitted with one global scale), all so that the
+exact 2-D HPD coverage of the fitting fixes at ``levels`` (default 68.3 / 95.4 / 99.7 %) is as
+close as possible to the nominal one (least squares; the estimator of
+``kse.evaluation.hpd_level``). A regime with fewer than ``min_fixes``
 fitting fixes is not formed; without inputs there is one regime.
 """
 
@@ -297,6 +298,20 @@ def _fit_scale(levels_of: _Levels, levels: np.ndarray, tau: float) -> tuple[floa
     return math.exp(float(r.x)), float(r.fun)
 
 
+def _fit_floor(
+    levels_of: _Levels, levels: np.ndarray, floors: list[float], typical: float
+) -> tuple[float, float]:
+    """The (floor in metres, scale) pair with the smallest coverage deviation over the candidate
+    floors (in units of ``typical``); a tiny pull picks the smallest of equally good floors."""
+    best = (math.inf, 1.0, 0.0)
+    for q in floors:
+        c, loss = _fit_scale(levels_of, levels, q * typical)
+        loss += 1e-6 * q**2
+        if loss < best[0]:
+            best = (loss, c, q * typical)
+    return best[2], best[1]
+
+
 def fit_recalibration(
     params: np.ndarray,
     errors: np.ndarray,
@@ -306,7 +321,8 @@ def fit_recalibration(
     regimes: int | None = None,
     levels: Sequence[float] = LEVELS,
     min_fixes: int = MIN_FIXES,
-    floors: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5),
+    floors: Sequence[float] = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25, 1.5, 2.0, 2.5, 3.0),
+    floor_per_regime: bool = True,
     samples: int = 1000,
     seed: int = 0,
     max_fixes: int = 5000,
@@ -315,9 +331,10 @@ def fit_recalibration(
     car-frame errors (N, 2) and, for regimes chosen from the inputs, their dkpm (N, Len, 7) and
     mask (N, Len). ``regimes``: number of k-means regimes (default 3 with inputs, 1 without);
     ``floors``: candidate floors tau in units of the typical predicted sigma (the median of the
-    dominant component's sqrt(sigma_x sigma_y)), one floor for all regimes; ``samples``/``seed``:
-    the Monte Carlo HPD levels of the fit; ``max_fixes``: larger fits (and regimes) use a seeded
-    subset of that many fixes. Never fit on the data you evaluate on."""
+    dominant component's sqrt(sigma_x sigma_y)); ``floor_per_regime``: each regime fits its own
+    floor with its scale (else one floor for all, fitted with one global scale);
+    ``samples``/``seed``: the Monte Carlo HPD levels of the fit; ``max_fixes``: larger fits (and
+    regimes) use a seeded subset of that many fixes. Never fit on the data you evaluate on."""
     p = _check_params(params)
     e = np.asarray(errors, np.float64)
     if e.shape != (p.shape[0], 2):
@@ -365,27 +382,25 @@ def fit_recalibration(
             k -= 1
         if k > 1:
             common.update(feature_mean=list(mu), feature_std=list(sd))
-    # The floor (what no input shows: label noise, lane offsets) is one for all fixes, fitted
-    # with one global scale; then each regime gets its own scale under that floor. Per-regime
-    # floors were tried and follow the noise of a few validation blocks (docs/kse-net.md).
+    # The floor (what no input shows: label noise, lane offsets) and the scale, per regime
+    # (floor_per_regime; fitted on whole held-out drives, docs/kse-net.md) or one floor for all
+    # fixes, fitted with one global scale, with a scale per regime under it.
     typical = _typical_sigma(p)
-    all_levels = _Levels(e, p, samples, seed, max_fixes)
-    best = (math.inf, 1.0, 0.0)
-    for q in fl:
-        c, loss = _fit_scale(all_levels, lv, q * typical)
-        loss += 1e-6 * q**2
-        if loss < best[0]:
-            best = (loss, c, q * typical)
-    tau = best[2]
-    scales, counts = [best[1]], [p.shape[0]]
+    tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes), lv, fl, typical)
+    scales, taus, counts = [c], [tau], [p.shape[0]]
     if k > 1:
-        scales, counts = [], []
+        scales, taus, counts = [], [], []
         for j in range(k):
             sel = assign == j
             levels_j = _Levels(e[sel], p[sel], samples, seed, max_fixes)
-            scales.append(_fit_scale(levels_j, lv, tau)[0])
+            tau_j, c_j = (
+                _fit_floor(levels_j, lv, fl, typical)
+                if floor_per_regime
+                else (tau, _fit_scale(levels_j, lv, tau)[0])
+            )
+            scales.append(c_j)
+            taus.append(tau_j)
             counts.append(int(sel.sum()))
-    taus = [tau] * k
     cents = [list(c) for c in centroids] if k > 1 else []
     return Recalibration(
         scale=scales, floor=taus, centroids=cents, n_fit=counts, method="coverage", **common

@@ -6,6 +6,8 @@
   measurement-level credibility), with ``chi2_2_ppf``;
 * ``nees`` (full state) and ``nees_position`` (position block, singular P handled),
   ``windowed_mean_nees`` and ``nees_band`` (filter consistency over a drive);
+* ``coverage_standard_error``: how precise one drive's coverage is, given that neighbouring
+  fixes share their errors (effective sample size and a moving-block bootstrap);
 * ``track_metrics``: Table I's cells of one filter run (kse.run_track with ground truth):
   d_err (mean position error, m), Cov-credibility and exact credibility (% of steps inside each
   level's region), ANEES and n_r (% of fixes rejected by the gate), as the C++ runner measures
@@ -27,6 +29,7 @@ __all__ = [
     "CREDIBILITY_LEVELS",
     "chi2_2_ppf",
     "coverage",
+    "coverage_standard_error",
     "nees",
     "nees_band",
     "nees_position",
@@ -49,6 +52,42 @@ def coverage(d2: np.ndarray, levels: Sequence[float] = CREDIBILITY_LEVELS) -> np
     """Fraction of d^2 values inside the chi2_2 region of each level."""
     d2 = np.asarray(d2)
     return np.array([np.mean(d2 <= chi2_2_ppf(p)) for p in levels])
+
+
+def coverage_standard_error(
+    inside: npt.ArrayLike, block: int = 150, resamples: int = 2000, seed: int = 0
+) -> dict[str, float]:
+    """The coverage of a drive's inside/outside indicator (N,) in time order, and how precise
+    it is when neighbouring fixes are correlated: ``n_eff = N / (1 + 2 sum_k rho_k)`` with the
+    indicator's autocorrelation summed up to its first lag below 0.05 [bartlett1946], the
+    standard error ``sqrt(c (1 - c) / n_eff)`` from it, and the standard error of a moving-block
+    bootstrap with ``block``-long blocks [kunsch1989] (seeded). Returns ``coverage``, ``n_eff``,
+    ``se_acf``, ``se_block`` (fractions, not %)."""
+    x = np.asarray(inside, np.float64).ravel()
+    if x.size < 2 or not np.all((x == 0) | (x == 1)):
+        raise ValueError("inside must hold at least 2 values, each 0 or 1 (or booleans)")
+    if block < 1 or resamples < 10:
+        raise ValueError(f"block must be >= 1 and resamples >= 10, got {block}, {resamples}")
+    n, c = x.size, float(x.mean())
+    d = x - c
+    denom = float(np.dot(d, d))
+    total = 0.0
+    for k in range(1, n - 1) if denom > 0 else ():
+        rho = float(np.dot(d[:-k], d[k:])) / denom
+        if rho < 0.05:
+            break
+        total += rho
+    n_eff = n / (1.0 + 2.0 * total)
+    b = min(block, n)
+    rng = np.random.default_rng(seed)
+    starts = rng.integers(0, n - b + 1, (resamples, max(1, n // b)))
+    boot = x[(starts[..., None] + np.arange(b)).reshape(resamples, -1)].mean(axis=1)
+    return {
+        "coverage": c,
+        "n_eff": n_eff,
+        "se_acf": float(np.sqrt(c * (1 - c) / n_eff)),
+        "se_block": float(boot.std()),
+    }
 
 
 def nees(

@@ -113,3 +113,28 @@ def test_hpd_level_is_uniform_for_errors_from_the_mixture(rng: np.random.Generat
     assert ev.coverage(ev.d2_marginalised(e, p))[0] < 0.62
     with pytest.raises(ValueError, match="params"):
         ev.hpd_level(e, p[:5])
+
+
+def test_coverage_standard_error_against_closed_forms() -> None:
+    """Independent draws: n_eff ~ N and both standard errors ~ sqrt(p (1 - p) / N). Each value
+    repeated 50 times in a row (blocks of identical fixes): n_eff ~ N / 50 (the autocorrelation
+    falls linearly to 0 over 50 lags: 1 + 2 * sum_{k<50} (1 - k/50) = 50), the standard error
+    ~ sqrt(50) times larger, and the bootstrap agrees once its blocks are several times the
+    dependence length (200 fixes; 50-fix blocks straddle two runs and read ~18 % low)."""
+    from kse.metrics import coverage_standard_error
+
+    rng = np.random.default_rng(4)
+    x = rng.random(20_000) < 0.683
+    r = coverage_standard_error(x, block=1)
+    se = np.sqrt(0.683 * 0.317 / 20_000)
+    assert r["coverage"] == pytest.approx(x.mean())
+    assert r["n_eff"] == pytest.approx(20_000, rel=0.05)
+    assert r["se_acf"] == pytest.approx(se, rel=0.05)
+    assert r["se_block"] == pytest.approx(se, rel=0.1)
+    y = np.repeat(rng.random(400) < 0.683, 50)
+    r = coverage_standard_error(y, block=200)
+    assert r["n_eff"] == pytest.approx(400, rel=0.1)
+    assert r["se_acf"] == pytest.approx(np.sqrt(50) * se, rel=0.1)
+    assert r["se_block"] == pytest.approx(np.sqrt(50) * se, rel=0.15)
+    with pytest.raises(ValueError, match="inside"):
+        coverage_standard_error([0.5, 1.0])

@@ -62,7 +62,42 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     rec = table[summary["recommended_row"] - 1]
     assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
     models = {r["model"] for r in summary["calibration"]}
-    assert len(models) == 5 and len(summary["calibration"]) == 15
+    assert len(models) == 6 and len(summary["calibration"]) == 18
+    assert "GM 2-D HPD level (K=3, not recalibrated)" in models
+
+
+def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
+    quick_run: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """Each KSE-Net export carries a recalibration fitted on every fix of the val drives (none
+    of the evaluation drives'), load_model applies it, and the best validation epoch is the one
+    exported."""
+    from kse.calibration import Recalibration
+    from kse.dataset import Dataset
+    from kse.dkpm import dkpm_for_traversal
+    from kse.predictor import export_checkpoint, load_model
+
+    out, _ = quick_run
+    tmp = tmp_path
+    state = json.loads((out / "state.json").read_text())
+    ds = Dataset.open(out / "dataset")
+    n_val = sum(int(np.all(np.isfinite(tr.error_car()), axis=1).sum()) for tr in ds.queries("val"))
+    assert n_val >= 100
+    with np.load(out / "predictions.npz") as z:
+        for k in (1, 3):
+            info = state["done"][f"train_k{k}"]
+            rc = Recalibration.from_dict(info["recalibration"])
+            assert sum(rc.n_fit) == n_val
+            pred = load_model(out / "models" / f"k{k}" / "kse_net.pt")
+            assert pred.recalibration == rc
+            key = f"eval_sunny/k{k}"
+            assert not np.allclose(z[key], z[key + "/raw"])
+            # the raw predictions are those of the best validation epoch's weights
+            best = load_model(export_checkpoint(out / "models" / f"k{k}" / "best.pt", tmp / "b.pt"))
+            sizes = [ds.load(name).frame_sizes() for name in ds.references()]
+            rows, mask, _ = dkpm_for_traversal(ds.load("eval_sunny"), pred.len, sizes)
+            np.testing.assert_allclose(best.predict(rows, mask), z[key + "/raw"], rtol=1e-6)
+            np.testing.assert_allclose(pred.predict(rows, mask), z[key], rtol=1e-6)
 
 
 def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]) -> None:

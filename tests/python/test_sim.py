@@ -33,6 +33,7 @@ def tiny_raw(**over: Any) -> dict[str, Any]:
             "reference_conditions": ["sunny", "night"],
             "train_conditions": ["sunny"],
             "eval_conditions": ["night"],
+            "val_conditions": [],
             "query_spacing_m": {"urban": 2.0, "residential": 2.0, "highway": 4.0},
         },
     }
@@ -240,3 +241,25 @@ def test_cli_simulate_and_histograms(tmp_path: Path) -> None:
     assert set(ds.manifest["meta"]["summary"]) == {"train_sunny", "eval_night"}
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert main(["simulate", str(cfg_path), "--out", str(tmp_path / "x"), "--profile", "nope"]) == 2
+
+
+def test_val_drives_come_last_and_leave_the_other_plans_unchanged() -> None:
+    """The held-out val drives (split "val") are planned after every other drive, so a world
+    with them plans the other drives exactly as a world without them (same samples, times,
+    poses); the val drives are new, independent drives of their condition."""
+
+    def world(val: list[str]) -> Any:
+        raw = tiny_raw()
+        raw["profiles"]["tiny"]["traversals"]["val_conditions"] = val
+        return build_world(SimConfig.from_dict(raw, profile="tiny", seed=2))
+
+    with_val, without = world(["sunny", "night"]), world([])
+    names = [p.name for p in with_val.traversals]
+    assert names[-2:] == ["val_sunny", "val_night"]
+    assert [p.split for p in with_val.traversals[-2:]] == ["val", "val"]
+    assert [p.name for p in without.traversals] == names[:-2]
+    for a, b in zip(without.traversals, with_val.traversals, strict=False):
+        for key in ("s", "t", "xy", "heading", "lateral", "speed"):
+            np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
+    v, e = with_val.traversal("val_night"), with_val.traversal("eval_night")
+    assert not np.array_equal(v.t, e.t[: len(v.t)])

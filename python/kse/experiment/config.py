@@ -35,6 +35,9 @@ class ExperimentConfig:
     val_fraction: float = 0.15  # of the training queries, for best-epoch and constant cov
     levels: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.025])
     nkpm_bins: int = 10
+    # fit kse.calibration on the held-out "val" drives and apply it to KSE-Net's output (no
+    # "val" drives in the dataset: no recalibration)
+    recalibrate: bool = True
     track: dict[str, Any] = field(default_factory=dict)  # kse.TrackConfig overrides
     plot_every: int = 10  # ellipse every n-th step in trajectory plots
 

@@ -23,10 +23,16 @@ __all__ = ["plot_fig3"]
 
 
 def plot_fig3(
-    eval_q: list[_Query], mixtures: Any, cov_const: np.ndarray, cfg: ExperimentConfig, out: Path
+    eval_q: list[_Query],
+    mixtures: Any,
+    cov_const: np.ndarray,
+    cfg: ExperimentConfig,
+    out: Path,
+    raw: Any = None,
 ) -> list[dict[str, Any]]:
     """Fig. 3: one row of calibration histograms per uncertainty model (the constant
-    covariance, the n_kpm baseline, and the largest KSE-Net mixture three ways); writes
+    covariance, the n_kpm baseline, and the largest KSE-Net mixture three ways, plus its exact
+    level before the recalibration when ``raw(q)`` gives that output); writes
     fig3_calibration.png and fig3_coverage.csv and returns the coverage rows."""
     kfig = max(cfg.components)
     panels: list[ev.CalibrationPanel] = []
@@ -57,6 +63,14 @@ def plot_fig3(
         panels.append(
             ev.CalibrationPanel(f"GM 2-D HPD level (K={kfig})", q.tr.condition, ev.d2_hpd(e, gm))
         )
+        if raw is not None and not np.array_equal(raw(q)[ok], gm):
+            panels.append(
+                ev.CalibrationPanel(
+                    f"GM 2-D HPD level (K={kfig}, not recalibrated)",
+                    q.tr.condition,
+                    ev.d2_hpd(e, raw(q)[ok]),
+                )
+            )
     ev.plot_calibration(panels, out / "fig3_calibration.png")
     calib_rows = [
         {

@@ -74,15 +74,16 @@ def run_experiment(
     ds = Dataset.open(ds_dir)
     train_q = _prepare(ds, "train", cfg.len)
     eval_q = _prepare(ds, "eval", cfg.len)
+    val_q = _prepare(ds, "val", cfg.len, required=False)  # held-out drives (recalibration)
     conditions = [q.tr.condition for q in eval_q]
     data = _fit_data(train_q, cfg)
 
-    # 2.-4. the uncertainty models: KSE-Net per K (trained, then predicted in one step), the
-    # constant covariance and the n_kpm baseline
+    # 2.-4. the uncertainty models: KSE-Net per K (trained, recalibrated on the held-out drives,
+    # then predicted in one step), the constant covariance and the n_kpm baseline
     nets = [KseNetModel(k, cfg, out, state, progress) for k in cfg.components]
     for net in nets:
-        net.fit(data)
-    predict_all(nets, eval_q + train_q, state, out)  # training traversals: error correlation
+        net.fit(data, val_q)
+    predict_all(nets, eval_q + train_q + val_q, state, out)
     const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
     every: list[UncertaintyModel] = [*nets, const, nkpm]
     models = {m.key: m for m in every}
@@ -92,11 +93,13 @@ def run_experiment(
     def mixtures(q: _Query, method: str) -> np.ndarray:
         return models[method].params(q)
 
-    # 4b. time correlation of the fix errors, per uncertainty model, from training data only
-    corr = _error_correlations(train_q, mixtures, cfg, out)
+    # 4b. time correlation of the fix errors, per uncertainty model, on the held-out drives (the
+    # training drives without them): never on the evaluation drives
+    corr = _error_correlations(val_q or train_q, mixtures, cfg, out)
     # 5. Fig. 3
     assert const.cov is not None
-    calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out)
+    raw = max(nets, key=lambda n: n.k).raw_params
+    calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out, raw)
     # 6. Table I
     table = _table1(eval_q, mixtures, corr, cfg, state, out, progress)
     md = format_table(table, conditions, eval_q, const.cov)

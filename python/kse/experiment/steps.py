@@ -103,13 +103,13 @@ class _Query:
     n_kpm: np.ndarray  # (N,)
 
 
-def _prepare(ds: Dataset, split: str, length: int) -> list[_Query]:
+def _prepare(ds: Dataset, split: str, length: int, required: bool = True) -> list[_Query]:
     ref_sizes = [ds.load(name).frame_sizes() for name in ds.references()]
     out = []
     for tr in ds.queries(split=split):
         rows, mask, n_kpm = dkpm_for_traversal(tr, length, ref_sizes or None)
         out.append(_Query(tr, rows, mask, tr.error_car(), np.asarray(n_kpm)))
-    if not out:
+    if not out and required:
         raise ValueError(f"{ds.root}: the dataset has no {split!r} query traversals")
     return out
 
@@ -216,9 +216,11 @@ class NkpmBaseline:
 
 
 class KseNetModel:
-    """KSE-Net with K components: ``fit`` trains it (the best validation epoch; checkpointed in
-    the state as ``train_k<K>``) and exports it to TorchScript; ``params`` reads the predictions
-    of the ``predict`` step (``predict_all``)."""
+    """KSE-Net with K components: ``fit`` trains it, keeps the epoch with the lowest validation
+    NLL (checkpointed in the state as ``train_k<K>``), fits the post-hoc recalibration on the
+    held-out ``val`` drives (``calib``; none: no recalibration) and exports both to TorchScript;
+    ``params`` reads the (recalibrated) predictions of the ``predict`` step (``predict_all``),
+    ``raw_params`` the network's own output."""
 
     def __init__(
         self, k: int, cfg: ExperimentConfig, out: Path, state: _State, progress: bool
@@ -229,7 +231,26 @@ class KseNetModel:
         self.path = self.dir / "kse_net.pt"
         self.predictions: dict[str, np.ndarray] = {}
 
-    def fit(self, data: FitData) -> None:
+    def _recalibration(self, model: Any, calib: list[_Query]) -> Any:
+        """kse.calibration fitted on the model's raw output for the fixes of the held-out
+        drives; None without them (or with too few fixes)."""
+        from kse.calibration import MIN_FIXES, fit_model_recalibration
+
+        parts = [(q, np.flatnonzero(np.all(np.isfinite(q.err), axis=1))) for q in calib]
+        n = sum(len(i) for _, i in parts)
+        if not self.cfg.recalibrate or n < MIN_FIXES:
+            if self.cfg.recalibrate:
+                _log(f"K={self.k}: {n} held-out val fixes (< {MIN_FIXES}): not recalibrated")
+            return None
+        dkpm = np.concatenate([q.dkpm[i] for q, i in parts])
+        mask = np.concatenate([q.mask[i] for q, i in parts])
+        err = np.concatenate([q.err[i] for q, i in parts])
+        rc = fit_model_recalibration(model, dkpm, mask, err, seed=self.cfg.seed)
+        _log(f"K={self.k}: recalibrated on {n} held-out val fixes: {rc}")
+        return rc
+
+    def fit(self, data: FitData, calib: list[_Query] | None = None) -> None:
+        from kse.checkpoint import load_checkpoint
         from kse.model import ModelConfig
         from kse.predictor import export_model
         from kse.train import TrainConfig, train
@@ -257,13 +278,37 @@ class KseNetModel:
         )
         resume = (self.dir / "checkpoint.pt").is_file()
         res = train(tcfg, data.data_tr, val=data.data_va, out_dir=self.dir, resume=resume)
-        export_model(res.model, self.path, extra={"experiment": cfg.name, "K": k})
+        model = res.model
+        if (self.dir / "best.pt").is_file():  # the best validation epoch, not the last one
+            model.load_state_dict(load_checkpoint(self.dir / "best.pt")["model"])
+            model.eval()
+        recal = self._recalibration(model, calib or [])
+        export_model(
+            model,
+            self.path,
+            extra={"experiment": cfg.name, "K": k, "best_epoch": res.best_epoch},
+            recalibration=recal,
+        )
         self.state.mark(
-            step, time.time() - t0, {"best_epoch": res.best_epoch, "best_val_nll": res.best_val}
+            step,
+            time.time() - t0,
+            {
+                "best_epoch": res.best_epoch,
+                "epochs": cfg.epochs,
+                "best_val_nll": res.best_val,
+                "recalibration": None if recal is None else recal.to_dict(),
+            },
         )
 
     def params(self, q: _Query) -> np.ndarray:
         return self.predictions[f"{q.tr.name}/{self.key}"].astype(np.float64)
+
+    def raw_params(self, q: _Query) -> np.ndarray:
+        """The network's output before the recalibration (= params without one)."""
+        key = f"{q.tr.name}/{self.key}/raw"
+        return (self.predictions[key] if key in self.predictions else self.params(q)).astype(
+            np.float64
+        )
 
 
 def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, out: Path) -> None:
@@ -278,6 +323,9 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
             pred = load_model(net.path)
             for q in queries:
                 arrays[f"{q.tr.name}/{net.key}"] = pred.predict(q.dkpm, q.mask)
+                if pred.recalibration is not None:
+                    raw = pred.predict(q.dkpm, q.mask, calibrated=False)
+                    arrays[f"{q.tr.name}/{net.key}/raw"] = raw
         _save_npz(pred_path, **arrays)
         state.mark("predict", time.time() - t0)
     with np.load(pred_path) as z:

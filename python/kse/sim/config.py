@@ -185,6 +185,9 @@ class TraversalsConfig:
     reference_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     train_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     eval_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
+    # held-out query drives (split "val"): the experiment fits its post-hoc recalibration of the
+    # uncertainty models on them, never on the evaluation drives (docs/simulator.md)
+    val_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     reference_spacing_m: float = 1.0
     query_spacing_m: dict[str, float] = field(
         default_factory=lambda: {"urban": 1.0, "residential": 1.0, "highway": 3.0}
@@ -328,7 +331,9 @@ class SimConfig:
         if not 0 < c.min_depth_m < c.max_depth_m:
             raise ValueError("camera depths must satisfy 0 < min_depth_m < max_depth_m")
         tv = self.traversals
-        for cond in tv.reference_conditions + tv.train_conditions + tv.eval_conditions:
+        for cond in (
+            tv.reference_conditions + tv.train_conditions + tv.eval_conditions + tv.val_conditions
+        ):
             self.condition(cond)
         if not tv.reference_conditions:
             raise ValueError("traversals.reference_conditions must not be empty")

@@ -32,7 +32,7 @@ class TraversalPlan:
     name: str
     role: str  # "reference" | "query"
     condition: str
-    split: str  # "db" | "train" | "eval"
+    split: str  # "db" | "train" | "eval" | "val"
     index: int  # position in World.traversals (objects with obj_traversal == index belong to it)
     s: np.ndarray  # (N,) arc length along the route
     lateral: np.ndarray  # (N,) lateral offset, positive to the right of the route heading
@@ -600,6 +600,8 @@ def _plan_traversals(
     specs = [(f"ref_{c}", "reference", c, "db") for c in tv.reference_conditions]
     specs += [(f"train_{c}", "query", c, "train") for c in tv.train_conditions]
     specs += [(f"eval_{c}", "query", c, "eval") for c in tv.eval_conditions]
+    # last, so that adding or removing them leaves the other drives' plans as they are
+    specs += [(f"val_{c}", "query", c, "val") for c in tv.val_conditions]
     names = [s[0] for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f"traversals: duplicate traversal names {names}")
