@@ -18,6 +18,7 @@ from kse.frontend.hloc import (
     read_global_descriptors,
     read_matches,
     read_pairs,
+    read_pairs_with_scores,
     write_features,
     write_global_descriptors,
     write_matches,
@@ -197,3 +198,23 @@ def test_hloc_outputs_to_query_traversal(tmp_path: Path, rng: np.random.Generato
     # a query without pairs has no fix
     res2 = results_from_hloc(["q/0.png"], refs, [], tmp_path / "f.h5", tmp_path / "m.h5")
     assert np.isnan(res2.fix_xy).all() and res2.ref.tolist() == [-1]
+
+
+def test_pairs_with_a_score_or_distance_column(tmp_path: Path) -> None:
+    """hloc pairs-*.txt variants and VPR evaluation outputs carry a third column (a retrieval
+    score or descriptor distance): read_pairs ignores it, read_pairs_with_scores returns it."""
+    (tmp_path / "p.txt").write_text(
+        "q/1.jpg db/5.jpg 0.8125\nq/1.jpg db/6.jpg 1.5e-1\n# c\nq/2.jpg db/7.jpg\n"
+    )
+    want = [("q/1.jpg", "db/5.jpg"), ("q/1.jpg", "db/6.jpg"), ("q/2.jpg", "db/7.jpg")]
+    assert read_pairs(tmp_path / "p.txt") == want
+    pairs, scores = read_pairs_with_scores(tmp_path / "p.txt")
+    assert pairs == want
+    np.testing.assert_array_equal(scores[:2], [0.8125, 0.15])
+    assert np.isnan(scores[2])
+    (tmp_path / "bad3.txt").write_text("q/1.jpg db/5.jpg\nq/1.jpg db/6.jpg far\n")
+    with pytest.raises(ValueError, match=r"bad3.txt:2: the third column .* 'far'"):
+        read_pairs(tmp_path / "bad3.txt")
+    (tmp_path / "bad4.txt").write_text("q/1.jpg db/5.jpg 0.5 7\n")
+    with pytest.raises(ValueError, match=r"bad4.txt:1: expected"):
+        read_pairs(tmp_path / "bad4.txt")

@@ -12,7 +12,8 @@ Layout (hloc's, as documented in docs/frontend.md):
 - ``matches.h5``: a group per pair named ``name0.replace('/', '-') + '/' + name1.replace('/',
   '-')`` (older files: ``_`` as the separator) with ``matches0`` (N0,) int (index into image 1's
   keypoints, or -1) and ``matching_scores0`` (N0,); a pair may be stored in either order.
-- pairs ``.txt``: one ``name0 name1`` pair per line.
+- pairs ``.txt``: one ``name0 name1`` pair per line, optionally with a third column (a score
+  or distance: accepted, and returned by ``read_pairs_with_scores``).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ __all__ = [
     "read_matches",
     "write_matches",
     "read_pairs",
+    "read_pairs_with_scores",
     "write_pairs",
 ]
 
@@ -238,21 +240,46 @@ def write_matches(
             )
 
 
-def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
-    """Pairs from an hloc pairs file (blank lines and ``#`` comments skipped)."""
+def read_pairs_with_scores(
+    path: str | os.PathLike[str],
+) -> tuple[list[tuple[str, str]], np.ndarray]:
+    """Pairs and their third column from a pairs file: ``name0 name1`` or ``name0 name1 value``
+    per line (a retrieval score or descriptor distance, as some hloc ``pairs-*.txt`` variants
+    and VPR evaluation outputs write), blank lines and ``#`` comments skipped. The values are
+    (P,) float64, NaN on lines without one; a third field that is not a number, or more than
+    three fields, is a ValueError naming the line."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"pairs file not found: {p}")
-    out = []
+    out: list[tuple[str, str]] = []
+    values: list[float] = []
     for ln, line in enumerate(p.read_text().splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):
             continue
         parts = s.split()
-        if len(parts) != 2:
-            raise ValueError(f"{p}:{ln}: expected 'name0 name1', got {line!r}")
+        if len(parts) not in (2, 3):
+            raise ValueError(
+                f"{p}:{ln}: expected 'name0 name1' or 'name0 name1 score', got {line!r}"
+            )
+        v = float("nan")
+        if len(parts) == 3:
+            try:
+                v = float(parts[2])
+            except ValueError:
+                raise ValueError(
+                    f"{p}:{ln}: the third column (score or distance) must be a number, got "
+                    f"{parts[2]!r}"
+                ) from None
         out.append((parts[0], parts[1]))
-    return out
+        values.append(v)
+    return out, np.asarray(values, np.float64)
+
+
+def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
+    """Pairs from an hloc pairs file (blank lines and ``#`` comments skipped); a third column
+    (score or distance) is accepted and ignored (:func:`read_pairs_with_scores` returns it)."""
+    return read_pairs_with_scores(path)[0]
 
 
 def write_pairs(path: str | os.PathLike[str], pairs: Iterable[tuple[str, str]]) -> None:
