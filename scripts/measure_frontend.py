@@ -181,6 +181,34 @@ def _prior_rows(world: Any, frames: dict[str, np.ndarray], idx: Any, runs: Any, 
     return "\n".join(lines)
 
 
+def _recall_rows(world: Any, frames: dict[str, np.ndarray], idx: Any, runs: Any) -> str:
+    """Recall@1/5/10 at 25 m and 10 m of the queries inside the index, true positions of query
+    and references (kse.frontend.recall; the outside queries have no positive at all and would
+    only lower every figure by their share), in retrieval order and re-ranked by inliers."""
+    from kse.frontend.recall import recall_at_n, rerank_by_inliers
+
+    ref_true = world.traversal("ref_sunny").xy[frames["ref_sunny"]][idx.refs.frame]
+    lines = [
+        "| condition | order | R@1 25 m | R@5 25 m | R@10 25 m | R@1 10 m | R@5 10 m | R@10 10 m |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for c in CONDITIONS:
+        name = f"eval_{c}"
+        q = world.traversal(name)
+        sel = frames[name]
+        inside = (q.s[sel] > INDEXED[0]) & (q.s[sel] < INDEXED[1])
+        res = runs["verified"][name]
+        cands = {
+            "retrieval": res.cand_ref,
+            "verified": rerank_by_inliers(res.cand_ref, res.cand_inliers),
+        }
+        for order, cand in cands.items():
+            r = recall_at_n(cand[inside], ref_true, q.xy[sel][inside], ns=(1, 5, 10))["recall"]
+            vals = [r[t][n] for t in ("25", "10") for n in ("1", "5", "10")]
+            lines.append(f"| {c} | {order} | " + " | ".join(f"{v:.2f}" for v in vals) + " |")
+    return "\n".join(lines)
+
+
 def main() -> int:
     from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
 
@@ -196,6 +224,8 @@ def main() -> int:
     print(_table(world, frames, idx, runs, thr) + "\n")
     print("### min count sweep (all three conditions)\n")
     print(_sweep(world, frames, idx, runs) + "\n")
+    print("### Recall@N (queries inside the index, top-10)\n")
+    print(_recall_rows(world, frames, idx, runs) + "\n")
     print(f"### location prior (verified, min_inliers {thr})\n")
     print(_prior_rows(world, frames, idx, runs, thr))
     return 0

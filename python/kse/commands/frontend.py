@@ -68,6 +68,30 @@ def _add_jobs(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def _add_layout(p: argparse.ArgumentParser) -> None:
+    from kse.frontend.layouts import LAYOUTS
+
+    g = p.add_argument_group("dataset layouts (docs/frontend.md, Dataset layouts)")
+    g.add_argument(
+        "--layout", choices=LAYOUTS, default="auto",
+        help="what --manifest is: a kse csv, a VPR benchmark folder (vpr), Mapillary SLS (sls), "
+        "a NetVLAD dbStruct .mat (dbstruct), a folder of photos with EXIF GPS (exif); "
+        "auto: detected (a .csv file is a kse manifest)",
+    )  # fmt: skip
+    g.add_argument("--utm-zone", default=None, help="e.g. 17T (Pittsburgh), 54S (Tokyo)")
+    g.add_argument("--vpr-split", default=None, help="images/<split> of a VPR folder (test)")
+
+
+def _read_input(args: argparse.Namespace, frame: Any) -> Any:
+    """The --manifest of any layout as a kse Manifest."""
+    from kse.frontend.layouts import read_layout
+
+    return read_layout(
+        args.manifest, args.layout, args.images, frame=frame, utm_zone=args.utm_zone,
+        split=args.vpr_split,
+    )  # fmt: skip
+
+
 def _add_verify(p: argparse.ArgumentParser) -> None:
     from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
     from kse.frontend.verify import METHODS, VerifyConfig
@@ -110,7 +134,9 @@ def register_index(subparsers: Any) -> None:
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--manifest", required=True, help="CSV of the reference images")
+    p.add_argument(
+        "--manifest", required=True, help="CSV of the reference images (or a dataset: --layout)"
+    )
     p.add_argument("--images", default=None, help="image root (default: the CSV's folder)")
     p.add_argument("--out", required=True, help="index folder to write")
     p.add_argument("--origin", default=None, help="LAT,LON[,H] of the local frame")
@@ -120,6 +146,7 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--pca", type=int, default=256, help="VLAD PCA dimension (0: none)")
     p.add_argument("--global-descriptors", default=None, help="hloc global-descriptor h5")
     p.add_argument("--seed", type=int, default=0)
+    _add_layout(p)
     _add_jobs(p)
     _add_common(p)
     p.set_defaults(func=_run_index)
@@ -127,10 +154,9 @@ def register_index(subparsers: Any) -> None:
 
 def _run_index(args: argparse.Namespace) -> int:
     from kse.frontend.index import build_index
-    from kse.frontend.manifest import read_manifest
     from kse.frontend.retrieval import VladConfig
 
-    m = read_manifest(args.manifest, args.images, frame=_origin(args.origin))
+    m = _read_input(args, _origin(args.origin))
     vc = VladConfig(n_clusters=args.clusters, pca_dim=args.pca or None, seed=args.seed)
     idx = build_index(
         m,
@@ -160,7 +186,9 @@ def register_match(subparsers: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--index", default=None, help="index folder from kse index")
-    p.add_argument("--manifest", required=True, help="CSV of the query images")
+    p.add_argument(
+        "--manifest", required=True, help="CSV of the query images (or a dataset: --layout)"
+    )
     p.add_argument("--images", default=None, help="image root (default: the CSV's folder)")
     p.add_argument("--out", required=True, help="dataset folder to write (or extend)")
     p.add_argument("--split", default="eval", choices=["train", "val", "eval"])
@@ -176,6 +204,7 @@ def register_match(subparsers: Any) -> None:
     g.add_argument("--hloc-matches", default=None, help="matches.h5")
     g.add_argument("--hloc-pairs", default=None, help="pairs .txt (query reference)")
     g.add_argument("--references", default=None, help="CSV of the reference images")
+    _add_layout(p)
     _add_verify(p)
     _add_jobs(p)
     _add_common(p)
@@ -184,7 +213,6 @@ def register_match(subparsers: Any) -> None:
 
 def _run_match(args: argparse.Namespace) -> int:
     from kse.frontend.localize import check_same_frame, query_traversals
-    from kse.frontend.manifest import read_manifest
     from kse.frontend.pipeline import to_traversal, write_dataset
 
     if args.hloc_features or args.hloc_matches or args.hloc_pairs:
@@ -197,7 +225,7 @@ def _run_match(args: argparse.Namespace) -> int:
     from kse.frontend.pipeline import localize_images
 
     idx = ReferenceIndex.load(args.index, backend=args.backend)
-    m = read_manifest(args.manifest, args.images, frame=idx.frame)
+    m = _read_input(args, idx.frame)
     check_same_frame(idx.frame, m)
     labels = _labels(args)
     matcher = MnnRatioMatcher(ratio=args.ratio)
@@ -206,6 +234,7 @@ def _run_match(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
     trs = []
+    summary: dict[str, Any] = {}
     for q in query_traversals(m):
         g = None
         if args.global_descriptors:
@@ -236,6 +265,9 @@ def _run_match(args: argparse.Namespace) -> int:
             f"{float(np.median(tr.n_kpm)) if len(tr) else 0:.0f}, median |fix - GPS| "
             f"{_median_fix_error(tr)}, no fix {int(np.sum(res.ref < 0))}"
         )
+        summary[q.name] = _match_summary(idx, q, res, tr)
+        print(f"kse match: {q.name}: {summary[q.name].pop('recall_line')}")
+    _write_match_summary(out, summary)
     write_dataset(out, idx.refs, trs, meta={"index": str(Path(args.index).resolve())})
     if (out / ".partial").is_dir() and not any((out / ".partial").iterdir()):
         (out / ".partial").rmdir()
@@ -244,6 +276,39 @@ def _run_match(args: argparse.Namespace) -> int:
         print(f"kse match: hloc files in {args.export_hloc}")
     print(f"kse match: dataset {out}")
     return 0
+
+
+def _match_summary(idx: Any, q: Any, res: Any, tr: Any) -> dict[str, Any]:
+    """A query traversal's fix error, no-fix rate and Recall@N (retrieval order, and after the
+    re-ranking by verified inliers) against the manifest GPS."""
+    from kse.frontend.recall import format_recall, recall_at_n, rerank_by_inliers
+
+    d = np.hypot(*(tr.fix_xy - tr.gt_xy).T)
+    ok = np.isfinite(d)
+    retrieval = recall_at_n(res.cand_ref, idx.refs.xy, q.xy)
+    verified = recall_at_n(rerank_by_inliers(res.cand_ref, res.cand_inliers), idx.refs.xy, q.xy)
+    return {
+        "n_queries": len(tr),
+        "no_fix": int(np.sum(res.ref < 0)),
+        "no_fix_rate": float(np.mean(res.ref < 0)) if len(tr) else None,
+        "median_fix_error_m": float(np.median(d[ok])) if ok.any() else None,
+        "recall_retrieval": retrieval,
+        "recall_verified": verified,
+        "recall_line": f"retrieval {format_recall(retrieval)}; verified {format_recall(verified)}",
+    }
+
+
+def _write_match_summary(out: Path, summary: dict[str, Any]) -> None:
+    """DATASET/match_summary.json: one entry per query traversal, kept across runs that add
+    traversals to the same dataset."""
+    from kse._io import write_json_atomic
+
+    path = out / "match_summary.json"
+    old: dict[str, Any] = {}
+    if path.is_file():
+        with contextlib.suppress(ValueError, OSError):
+            old = json.loads(path.read_text()).get("traversals", {})
+    write_json_atomic(path, {"traversals": {**old, **summary}})
 
 
 def _median_fix_error(tr: Any) -> str:
@@ -302,7 +367,7 @@ def _run_match_hloc(args: argparse.Namespace) -> int:
     if missing:
         raise ValueError(f"from hloc outputs, also give {', '.join(missing)}")
     refs_m = read_manifest(args.references, args.images)
-    qm = read_manifest(args.manifest, args.images, frame=refs_m.frame)
+    qm = _read_input(args, refs_m.frame)
     check_same_frame(refs_m.frame, qm)
     ref_travs = refs_m.select("reference")
     table = _table_from_hloc(ref_travs, args.hloc_ref_features or args.hloc_features)
@@ -354,7 +419,9 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--model", required=True, help="TorchScript KSE-Net (kse export)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--images", default=None, help="query image folder (or the manifest's root)")
-    p.add_argument("--manifest", default=None, help="CSV of the queries (time stamps, GPS)")
+    p.add_argument(
+        "--manifest", default=None, help="CSV of the queries (time stamps, GPS; or --layout)"
+    )
     p.add_argument("--fps", type=float, default=10.0, help="frame rate without a manifest")
     p.add_argument("--top-n", type=int, default=10)
     p.add_argument("--ratio", type=float, default=0.8)
@@ -374,6 +441,7 @@ def register_localize(subparsers: Any) -> None:
         "--heading-sigma", type=float, default=None,
         help="spread (rad) of the manifest heading the filter starts from (default 0.1)",
     )  # fmt: skip
+    _add_layout(p)
     _add_verify(p)
     _add_jobs(p)
     add_error_args(p)
@@ -392,7 +460,7 @@ def _run_localize(args: argparse.Namespace) -> int:
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    q = read_query_images(idx, args.images, args.manifest, args.fps)
+    q = _localize_queries(args, idx, read_query_images)
     cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
     note = apply_error_args(cfg, args, args.model)
     extra: dict[str, Any] = {}
@@ -411,3 +479,26 @@ def _run_localize(args: argparse.Namespace) -> int:
     summary = write_outputs(loc, out, args.filter, args.gating, every=args.every)
     print(f"kse localize: {json.dumps(summary)} -> {out}")
     return 0
+
+
+def _localize_queries(args: argparse.Namespace, idx: Any, read_csv_queries: Any) -> Any:
+    """kse localize's one query traversal: a kse manifest or a plain folder as before
+    (``read_csv_queries``), or any other layout (``--layout``; ``exif`` also from --images)."""
+    from kse.frontend.layouts import detect_layout
+    from kse.frontend.localize import QueryImages, check_same_frame, query_traversals
+
+    src = args.manifest
+    if src is None and args.layout == "exif":
+        src, args.images = args.images, None
+    kind = args.layout if args.layout != "auto" or src is None else detect_layout(src)
+    if src is None or kind == "csv":
+        return read_csv_queries(idx, args.images, args.manifest, args.fps)
+    args.manifest, args.layout = src, kind
+    m = _read_input(args, idx.frame)
+    check_same_frame(idx.frame, m)
+    qs = query_traversals(m)
+    if len(qs) != 1:
+        raise ValueError(f"{src}: kse localize runs one traversal, found {[q.name for q in qs]}")
+    q = qs[0]
+    heading = q.heading if q.heading_source == "manifest" else None
+    return QueryImages(list(q.paths), m.root, q.t, q.xy, heading)
