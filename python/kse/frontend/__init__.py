@@ -14,6 +14,9 @@ matches in the kse dataset format. See docs/frontend.md.
 - :mod:`~kse.frontend.prior`: the location prior of ``kse localize --prior``
 - :mod:`~kse.frontend.parallel`: frames in a thread pool (``--jobs``)
 - :mod:`~kse.frontend.hloc`: hloc's features / matches / pairs files
+- :mod:`~kse.frontend.layouts` / :mod:`~kse.frontend.exif`: dataset layouts (VPR benchmark
+  folders, Mapillary SLS, NetVLAD dbStruct .mat, photos with EXIF GPS) as a Manifest
+- :mod:`~kse.frontend.recall`: Recall@N of the retrieval, as VPR benchmarks count it
 """
 
 from __future__ import annotations
