@@ -27,6 +27,7 @@ from kse.frontend import (
     read_image,
     read_manifest,
 )
+from kse.frontend.matching import CallableMatcher, Matches, match_all
 from kse.frontend.retrieval import faiss_available, fit_pca
 
 # -- geodesy -----------------------------------------------------------------------------------
@@ -173,6 +174,77 @@ def test_mnn_ratio_edge_cases(rng: np.random.Generator) -> None:
         mt.match(_feat(rng.normal(size=(5, 8))), _feat(rng.normal(size=(5, 4))))
     with pytest.raises(ValueError, match="ratio must lie"):
         MnnRatioMatcher(ratio=1.5)
+
+
+def _same_matches(got: list[Matches], want: list[Matches]) -> None:
+    assert len(got) == len(want)
+    for a, b in zip(got, want, strict=True):
+        for k in ("idx_q", "idx_r", "scores"):
+            x, y = getattr(a, k), getattr(b, k)
+            assert x.dtype == y.dtype and np.array_equal(x, y), k
+
+
+def _near_copies(rng: np.random.Generator, q: np.ndarray) -> np.ndarray:
+    """References holding exact and near copies of query rows (squared distances ~0 whose
+    float32 rounding goes negative before the clamp), repeats (ties), and unrelated rows."""
+    n, d = q.shape
+    copies = q[rng.permutation(n)[: n // 2]]
+    near = q[rng.permutation(n)[: n // 4]] + rng.normal(0, 1e-4, (n // 4, d)).astype(np.float32)
+    other = rng.random((n // 4, d), dtype=np.float32)
+    return np.concatenate([copies, near, copies[:5], other])
+
+
+@pytest.mark.parametrize("ratio", [0.8, 1.0])
+@pytest.mark.parametrize("mutual", [True, False])
+def test_match_many_equals_the_per_pair_matcher(
+    rng: np.random.Generator, ratio: float, mutual: bool
+) -> None:
+    """match_many (row / column minima on a shared distance buffer) against match (partition
+    and column argmin), bit for bit: float descriptors, small integers (many exact ties for the
+    nearest and for the column minima), near copies (negative raw squared distances), sizes
+    that change between references, and the empty / one-descriptor cases."""
+    mt = MnnRatioMatcher(ratio=ratio, mutual=mutual)
+    for _ in range(6):
+        q = rng.random((int(rng.integers(50, 300)), 24), dtype=np.float32)
+        refs = [rng.random((int(rng.integers(2, 300)), 24), dtype=np.float32) for _ in range(3)]
+        refs += [_near_copies(rng, q), np.zeros((0, 24)), q[:1]]
+        qi = rng.integers(0, 3, (200, 6)).astype(np.float32)
+        refs_i = [rng.integers(0, 3, (int(rng.integers(2, 200)), 6)).astype(np.float32)]
+        refs_i.append(np.concatenate([qi[:30], qi[:30]]))  # every nearest tied
+        for qd, rds in ((q, refs), (qi, refs_i)):
+            fr = [_feat(r) for r in rds]
+            want = [mt.match(_feat(qd), f) for f in fr]
+            _same_matches(mt.match_many(_feat(qd), fr), want)
+            _same_matches(match_all(mt, _feat(qd), fr), want)
+    na = (q * q).sum(1)
+    r = _near_copies(rng, q)
+    assert np.any(na[:, None] + (r * r).sum(1)[None, :] - 2.0 * (q @ r.T) < 0)  # exercised
+
+
+def test_match_many_falls_back_and_checks(rng: np.random.Generator) -> None:
+    mt = MnnRatioMatcher()
+    q = rng.random((40, 8), dtype=np.float32)
+    assert mt.match_many(_feat(q), []) == []
+    assert len(mt.match_many(_feat(np.zeros((0, 8))), [_feat(q)])[0]) == 0
+    big = q.copy()
+    big[3] = 1e30  # distances overflow float32: the per-pair path decides
+    refs = [_feat(q), _feat(big), _feat(np.where(q > 0.5, np.nan, q))]
+    with np.errstate(over="ignore", invalid="ignore"):
+        _same_matches(mt.match_many(_feat(q), refs), [mt.match(_feat(q), f) for f in refs])
+    with pytest.raises(ValueError, match="descriptor sizes differ"):
+        mt.match_many(_feat(q), [_feat(q), _feat(q[:, :4])])
+
+
+def test_match_all_without_match_many(rng: np.random.Generator) -> None:
+    q, r = rng.random((30, 8)), rng.random((20, 8))
+    calls = []
+
+    def fn(a: Features, b: Features) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(len(b))
+        return np.full(len(a), -1), np.zeros(len(a))
+
+    out = match_all(CallableMatcher(fn), _feat(q), [_feat(r), _feat(q)])
+    assert calls == [20, 30] and [len(m) for m in out] == [0, 0]
 
 
 # -- VLAD and the index ------------------------------------------------------------------------

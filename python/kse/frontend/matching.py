@@ -10,6 +10,7 @@ for a match with d1 = 0 that no other descriptor comes close to. Higher is more 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
@@ -17,7 +18,7 @@ import numpy as np
 
 from kse.frontend.features import Features
 
-__all__ = ["Matches", "Matcher", "MnnRatioMatcher", "CallableMatcher"]
+__all__ = ["Matches", "Matcher", "MnnRatioMatcher", "CallableMatcher", "match_all"]
 
 
 @dataclass
@@ -38,7 +39,9 @@ class Matches:
 
 @runtime_checkable
 class Matcher(Protocol):
-    """What the front end needs from a matcher (SuperGlue, LightGlue, ... plug in here)."""
+    """What the front end needs from a matcher (SuperGlue, LightGlue, ... plug in here). A
+    matcher may also define ``match_many(query, references) -> list[Matches]``, equal to one
+    ``match`` per reference; the front end uses it where present (``match_all``)."""
 
     name: str
 
@@ -49,9 +52,65 @@ class Matcher(Protocol):
         ...
 
 
+def match_all(matcher: Matcher, query: Features, references: Sequence[Features]) -> list[Matches]:
+    """The matches of the query with each reference, in order: the matcher's ``match_many``
+    where it has one (it must equal the per-pair calls), else one ``match`` per reference."""
+    many = getattr(matcher, "match_many", None)
+    if many is not None:
+        return list(many(query, references))
+    return [matcher.match(query, r) for r in references]
+
+
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     d = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
     return np.maximum(d, 0.0)
+
+
+def _sq_dists_into(
+    a: np.ndarray, na: np.ndarray, b: np.ndarray, gram: np.ndarray, out: np.ndarray
+) -> np.ndarray:
+    """``_sq_dists(a, b)`` before its clamp at 0, with the squared norms ``na`` of a given,
+    written into the buffers gram and out (C-contiguous, shape (len(a), len(b))): the same
+    float32 operations on the same operands in the same order (one BLAS product a @ b.T,
+    na + nb, minus twice the product), so the same values bit for bit. The clamp is left to
+    the few values selected (it is monotone: it commutes with minima)."""
+    np.matmul(a, b.T, out=gram)
+    np.add(na[:, None], (b * b).sum(1)[None, :], out=out)
+    np.multiply(gram, 2.0, out=gram)
+    return np.subtract(out, gram, out=out)
+
+
+def _fast_select_ok(d: np.ndarray) -> bool:
+    """Whether no squared distance of these descriptors can be NaN or overflow float32 (finite
+    and |x| small enough: every term of _sq_dists stays below 4 D max|x|^2 < 1e38), the case
+    where _select_fast is exact."""
+    if d.size == 0:
+        return True
+    m = float(np.max(np.abs(d)))
+    return bool(np.isfinite(m)) and 4.0 * d.shape[1] * m * m < 1e38
+
+
+def _mutual(
+    d2: np.ndarray, nn: np.ndarray, best: np.ndarray, other: np.ndarray, keep: np.ndarray
+) -> np.ndarray:
+    """keep & (argmin(max(d2, 0), axis=0)[nn] == rows) without the column argmin. ``best`` =
+    max(d2[i, nn[i]], 0) and ``other`` = the clamped column minima over the rows whose nearest
+    is another column. The first row holding column c's minimum is then the first of the rows
+    with nn = c and the least ``best`` when that least ``best`` is below other[c], and one of
+    the other rows when it is above; on equality (a tie across the two sets, rare) the
+    column's argmin decides."""
+    n = len(d2)
+    order = np.lexsort((np.arange(n), best, nn))  # by column, then distance, then row
+    head = np.ones(n, bool)
+    head[1:] = nn[order[1:]] != nn[order[:-1]]
+    first = np.full(d2.shape[1], -1, np.int64)  # the first row holding each column's minimum
+    first[nn[order[head]]] = order[head]
+    cols = nn[order[head]]
+    gap = other[cols] - best[order[head]]
+    first[cols[gap < 0]] = -1
+    for c in cols[gap == 0]:
+        first[c] = int(np.argmin(np.maximum(d2[:, c], 0.0)))
+    return keep & (first[nn] == np.arange(n))
 
 
 class MnnRatioMatcher:
@@ -97,6 +156,57 @@ class MnnRatioMatcher:
         iq = rows[keep]
         score = np.clip(1.0 - q[keep] / self.ratio, 0.0, 1.0).astype(np.float32)
         return Matches(iq.astype(np.int64), nn[keep].astype(np.int64), score)
+
+    def match_many(self, query: Features, references: Sequence[Features]) -> list[Matches]:
+        """``[self.match(query, r) for r in references]`` (the same idx_q, idx_r and scores),
+        faster: the query's squared norms once, the distance block in buffers reused across
+        references, and the two best distances and the mutual check from row and column minima
+        instead of a partition and a column argmin (see _select_fast). Descriptors that could
+        make a distance NaN or overflow go through ``match``."""
+        dq = query.descriptors
+        na = (dq * dq).sum(1)
+        fast_q = _fast_select_ok(dq)
+        width = max((len(r.descriptors) for r in references), default=0)
+        gram = np.empty(len(dq) * width, np.float32)
+        buf = np.empty(len(dq) * width, np.float32)
+        out = []
+        for ref in references:
+            dr = ref.descriptors
+            plain = dq.shape[1] != dr.shape[1] or len(dq) == 0 or len(dr) < 2  # error / empty
+            if plain or not (fast_q and _fast_select_ok(dr)):
+                out.append(self.match(query, ref))
+                continue
+            shape = (len(dq), len(dr))
+            d2 = _sq_dists_into(
+                dq, na, dr, gram[: dq.shape[0] * shape[1]].reshape(shape),
+                buf[: dq.shape[0] * shape[1]].reshape(shape),
+            )  # fmt: skip
+            out.append(self._select_fast(d2))
+        return out
+
+    def _select_fast(self, d2: np.ndarray) -> Matches:
+        """``match``'s selection on a finite distance block d2 not yet clamped at 0 (changed in
+        place and restored). The nearest is the row argmin and the second distance the row
+        minimum with that entry masked, both clamped: the same two smallest values as
+        argpartition's on the clamped block; the nearest's index may differ only on a tie for
+        the minimum, where d1 = d2nd and the ratio 1 fails the test (ratio <= 1), so the kept
+        matches are the same."""
+        rows = np.arange(len(d2))
+        nn = np.argmin(d2, axis=1)
+        a = d2[rows, nn]
+        d2[rows, nn] = np.inf
+        b = np.maximum(d2.min(axis=1), 0.0)
+        other = np.maximum(d2.min(axis=0), 0.0) if self.mutual else b
+        d2[rows, nn] = a
+        a = np.maximum(a, 0.0)
+        d1, d2nd = np.sqrt(a), np.sqrt(b)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            q = np.where(d2nd > 0, d1 / d2nd, 1.0)
+        keep = q < self.ratio
+        if self.mutual:
+            keep = _mutual(d2, nn, a, other, keep)
+        score = np.clip(1.0 - q[keep] / self.ratio, 0.0, 1.0).astype(np.float32)
+        return Matches(rows[keep].astype(np.int64), nn[keep].astype(np.int64), score)
 
 
 class CallableMatcher:
