@@ -20,8 +20,9 @@ import json
 import os
 import shutil
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,9 @@ __all__ = ["ReferenceIndex", "ReferenceTable", "build_index", "extract_image"]
 
 INDEX_FORMAT = "kse-index"
 INDEX_VERSION = 2  # 2: aeqd frame (geodesy.PROJECTION), per-image image_size in refs.npz
+# Reference features kept in memory (least recently used dropped first): consecutive frames of
+# a drive retrieve mostly the same references, so most are read from features.h5 once.
+DEFAULT_CACHE_MB = 256.0
 
 
 def extract_image(
@@ -130,9 +134,16 @@ class ReferenceTable:
 
 class ReferenceIndex:
     """A loaded reference index (see the module docstring). ``retrieve`` gives the top-n
-    references of query global descriptors; ``features(i)`` the local features of reference i."""
+    references of query global descriptors; ``features(i)`` the local features of reference i,
+    from a cache of up to ``cache_mb`` MiB (0: none) whose arrays are read-only."""
 
-    def __init__(self, root: Path, meta: dict[str, Any], backend: str = "auto") -> None:
+    def __init__(
+        self,
+        root: Path,
+        meta: dict[str, Any],
+        backend: str = "auto",
+        cache_mb: float = DEFAULT_CACHE_MB,
+    ) -> None:
         self.root = Path(root)
         self.meta = meta
         z = np.load(self.root / "refs.npz", allow_pickle=False)
@@ -155,9 +166,15 @@ class ReferenceIndex:
             )
         self._h5: h5py.File | None = None
         self._h5_lock = threading.Lock()  # features() is called from the front end's threads
+        if not cache_mb >= 0:
+            raise ValueError(f"cache_mb must be >= 0, got {cache_mb}")
+        self._cache: OrderedDict[int, Features] = OrderedDict()
+        self._cache_max, self._cache_size = int(cache_mb * 2**20), 0
 
     @classmethod
-    def load(cls, root: str | os.PathLike[str], backend: str = "auto") -> ReferenceIndex:
+    def load(
+        cls, root: str | os.PathLike[str], backend: str = "auto", cache_mb: float = DEFAULT_CACHE_MB
+    ) -> ReferenceIndex:
         root = Path(root)
         mf = root / "index.json"
         if not mf.is_file():
@@ -167,7 +184,7 @@ class ReferenceIndex:
             raise ValueError(f"{mf}: not a {INDEX_FORMAT} file")
         if int(meta.get("version", 0)) > INDEX_VERSION:
             raise ValueError(f"{mf}: index version {meta['version']} is newer than {INDEX_VERSION}")
-        return cls(root, meta, backend)
+        return cls(root, meta, backend, cache_mb)
 
     def __len__(self) -> int:
         return len(self.refs.paths)
@@ -181,18 +198,45 @@ class ReferenceIndex:
         return Path(self.meta["image_root"])
 
     def features(self, i: int) -> Features:
+        """The local features of reference i (a new Features object on read-only arrays that
+        may be shared with other calls)."""
         from kse.frontend.hloc import _features_of
 
+        i = int(i)
         with self._h5_lock:
+            hit = self._cache.get(i)
+            if hit is not None:
+                self._cache.move_to_end(i)
+                return replace(hit)
             if self._h5 is None:
                 self._h5 = h5py.File(self.root / "features.h5", "r")
-        name = self.refs.paths[int(i)]
-        return _features_of(self._h5[name], name, str(self.root / "features.h5"))
+            h5 = self._h5
+        name = self.refs.paths[i]
+        feat = _features_of(h5[name], name, str(self.root / "features.h5"))
+        for a in (feat.keypoints, feat.scores, feat.descriptors, feat.classes):
+            if a is not None:
+                a.flags.writeable = False
+        self._remember(i, feat)
+        return replace(feat)
+
+    def _remember(self, i: int, feat: Features) -> None:
+        size = _nbytes(feat)
+        with self._h5_lock:
+            if i in self._cache or size > self._cache_max:
+                return
+            while self._cache_size + size > self._cache_max:
+                _, old = self._cache.popitem(last=False)
+                self._cache_size -= _nbytes(old)
+            self._cache[i] = feat
+            self._cache_size += size
 
     def close(self) -> None:
-        if self._h5 is not None:
-            self._h5.close()
-            self._h5 = None
+        with self._h5_lock:
+            self._cache.clear()
+            self._cache_size = 0
+            if self._h5 is not None:
+                self._h5.close()
+                self._h5 = None
 
     def global_descriptor(self, feat: Features) -> np.ndarray:
         if self.vlad is None:
@@ -204,6 +248,11 @@ class ReferenceIndex:
 
     def retrieve(self, q: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         return self.global_index.search(q, n)
+
+
+def _nbytes(feat: Features) -> int:
+    arrays = (feat.keypoints, feat.scores, feat.descriptors, feat.classes)
+    return sum(a.nbytes for a in arrays if a is not None)
 
 
 def _chunks(n: int, size: int) -> list[tuple[int, int]]:
