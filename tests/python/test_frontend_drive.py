@@ -33,6 +33,8 @@ from kse.frontend import (
     write_dataset,
     write_manifest,
 )
+from kse.frontend.matching import MnnRatioMatcher
+from kse.frontend.pipeline import _PER_MATCH, _PER_QUERY
 from kse.sim import SimConfig, build_world
 from kse.sim.render import render_traversals
 
@@ -745,3 +747,70 @@ def test_cli_localize_starts_from_the_manifest_heading(
             theta[name] = float(next(csv.DictReader(fh))["theta"])
     assert abs(np.angle(np.exp(1j * (theta["manifest"] - truth)))) < 0.05
     assert theta["folder"] == 0.0 and abs(truth) > 0.5
+
+
+class _PerPairMatcher(MnnRatioMatcher):
+    """The matcher without match_many: the front end falls back to one match per pair."""
+
+    match_many = None  # type: ignore[assignment]
+
+
+def test_batched_matcher_equals_per_pair_on_the_drive(drive: dict[str, Any]) -> None:
+    """match_many against match on rendered query / reference pairs (the top candidates of
+    sunny and night queries, and references against themselves: exact copies, zero distances),
+    then the whole front end with the per-pair matcher and without the feature cache: the same
+    results field by field."""
+    m, idx = drive["m"], drive["idx"]
+    mt = MnnRatioMatcher()
+    ext = SiftExtractor(max_keypoints=600)
+    n_pairs = 0
+    for q in m.select("query")[:2]:
+        for i in (0, len(q) // 2):
+            fq = ext.extract(cv2.imread(str(m.resolve(q.paths[i]))))
+            cand, _ = idx.retrieve(idx.global_descriptor(fq)[None], TOP_N)
+            refs = [idx.features(int(j)) for j in cand[0]] + [fq]
+            got = mt.match_many(fq, refs)
+            for a, b in zip(got, [mt.match(fq, r) for r in refs], strict=True):
+                for k in ("idx_q", "idx_r", "scores"):
+                    np.testing.assert_array_equal(getattr(a, k), getattr(b, k), err_msg=k)
+                n_pairs += 1
+            assert len(got[-1]) == len(fq)  # itself: every keypoint its own match
+    assert n_pairs >= 4 * (TOP_N + 1)
+    labels = PngLabels(drive["out"] / "labels")
+    q = [t for t in m.select("query") if t.name == "eval_sunny"][0]
+    plain = ReferenceIndex.load(drive["out"] / "index", cache_mb=0)
+    res = localize_images(
+        plain, q.paths, m.root, labels=labels, top_n=TOP_N, progress=False,
+        matcher=_PerPairMatcher(), jobs=1,
+    )  # fmt: skip
+    want = drive["res"]["eval_sunny"]
+    for key in (*_PER_QUERY, "offsets", *_PER_MATCH):
+        np.testing.assert_array_equal(getattr(res, key), getattr(want, key), err_msg=key)
+
+
+def test_reference_feature_cache(drive: dict[str, Any]) -> None:
+    """The cached features equal features.h5's, are read-only, and the cache keeps within its
+    size (least recently used out first)."""
+    from kse.frontend.hloc import read_features
+    from kse.frontend.index import _nbytes
+
+    root = drive["out"] / "index"
+    plain = ReferenceIndex.load(root, cache_mb=0)
+    three = sum(_nbytes(plain.features(i)) for i in (3, 4, 5))
+    idx = ReferenceIndex.load(root, cache_mb=(three + 0.5) / 2**20)
+    disk = read_features(root / "features.h5", idx.refs.paths[:6])
+    for _ in range(2):
+        for i in range(6):
+            f, g = idx.features(i), disk[idx.refs.paths[i]]
+            for k in ("keypoints", "scores", "descriptors", "classes"):
+                np.testing.assert_array_equal(getattr(f, k), getattr(g, k), err_msg=k)
+            with pytest.raises(ValueError, match="read-only"):
+                f.descriptors[0, 0] = 1.0
+            assert idx._cache_size <= idx._cache_max
+    assert list(idx._cache) == [3, 4, 5]
+    idx.features(3)
+    assert list(idx._cache) == [4, 5, 3]
+    with pytest.raises(ValueError, match="cache_mb"):
+        ReferenceIndex.load(root, cache_mb=-1)
+    idx.close()
+    assert not idx._cache and idx.features(0).image_size == disk[idx.refs.paths[0]].image_size

@@ -32,7 +32,7 @@ from kse.dataset import Dataset, Traversal
 from kse.frontend.features import Extractor, Features, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
-from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher
+from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher, match_all
 from kse.frontend.parallel import ThreadExtractors, check_jobs, default_jobs, ordered_map
 from kse.frontend.semantics import LabelSource, NoLabels
 from kse.frontend.verify import VerifyConfig, verify_matches
@@ -310,9 +310,14 @@ def match_pair(
     features and the number of raw matches."""
     fr = index.features(int(j))
     m = matcher.match(fq, fr)
+    return _verified(fq, fr, m, verify), fr, len(m)
+
+
+def _verified(fq: Features, fr: Features, m: Matches, verify: VerifyConfig) -> Matches:
+    """The matches m of the pair that pass geometric verification."""
     v = verify_matches(fq.keypoints[m.idx_q], fr.keypoints[m.idx_r], verify)
     keep = v.inliers
-    return Matches(m.idx_q[keep], m.idx_r[keep], m.scores[keep]), fr, len(m)
+    return Matches(m.idx_q[keep], m.idx_r[keep], m.scores[keep])
 
 
 def _one_query(
@@ -322,10 +327,12 @@ def _one_query(
     fq, _ = extract_image(job.root / rel, rel, job.extractors.get(), job.labels)
     g = job.index.global_descriptor(fq) if gdesc is None else gdesc
     cand, sims = job.index.retrieve(np.asarray(g, np.float32)[None], job.top_n)
-    scored = [match_pair(job.index, fq, int(j), job.matcher, job.verify) for j in cand[0]]
-    counts = np.array([len(m) for m, _, _ in scored], np.int64)
+    refs = [job.index.features(int(j)) for j in cand[0]]
+    raw = match_all(job.matcher, fq, refs)  # all candidates at once where the matcher can
+    scored = [_verified(fq, fr, m, job.verify) for fr, m in zip(refs, raw, strict=True)]
+    counts = np.array([len(m) for m in scored], np.int64)
     k = int(np.argmax(counts))  # the first of the most: ties go to the better retrieval rank
-    m, fr, n_raw = scored[k]
+    m, n_raw = scored[k], len(raw[k])
     j = int(cand[0][k])
     ok = bool(counts[k] >= job.min_inliers)
     row = pair_result(job.index, fq, j, m, float(sims[0][k]), n_raw, ok)
