@@ -499,3 +499,16 @@ def test_xfeat_from_the_installed_package_matches_rendered_neighbours() -> None:
     pb = fb.keypoints[m.idx_r].astype(np.float64)
     _, inl = cv2.findFundamentalMat(pa, pb, cv2.FM_RANSAC, 2.0, 0.999)
     assert inl is not None and inl.mean() > 0.6
+
+
+def test_blas_threads_limits_and_restores() -> None:
+    from kse.frontend.parallel import _numpy_openblas, blas_threads
+
+    ob = _numpy_openblas()
+    if ob is None:
+        pytest.skip("numpy's BLAS thread count is not reachable here")
+    get, _ = ob
+    before = get()
+    with blas_threads(1):
+        assert get() == 1
+    assert get() == before
