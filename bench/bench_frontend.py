@@ -6,6 +6,7 @@ installed)."""
 
 from __future__ import annotations
 
+import os
 import time
 
 import cv2
@@ -44,52 +45,64 @@ def _bf_ratio(q: np.ndarray, r: np.ndarray, ratio: float) -> int:
 
 
 def _features_section(quick: bool) -> str:
+    """SIFT and the matchers on one core (OpenCV and numpy's BLAS at one thread): per pair on
+    consecutive images, and each image against 10 others at once (match_many) beside the
+    same pairs one by one."""
     from kse.frontend import MnnRatioMatcher, SiftExtractor
+    from kse.frontend.parallel import blas_threads
 
     n = 4 if quick else 12
     imgs = _images(n)
     ext = SiftExtractor(max_keypoints=2000)
     mt = MnnRatioMatcher(ratio=0.8)
-    t0 = time.perf_counter()
-    feats = [ext.extract(im) for im in imgs]
-    t_ext = (time.perf_counter() - t0) / n
-    pairs = [(feats[i], feats[i + 1]) for i in range(n - 1)]
-    reps = 1 if quick else 3
-    t_kse = _best(lambda: [mt.match(a, b) for a, b in pairs], reps) / len(pairs)
-    t_cv = _best(
-        lambda: [_bf_ratio(a.descriptors, b.descriptors, 0.8) for a, b in pairs], reps
-    ) / len(pairs)
+    prev = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    with blas_threads(1):
+        t0 = time.perf_counter()
+        feats = [ext.extract(im) for im in imgs]
+        t_ext = (time.perf_counter() - t0) / n
+        pairs = [(feats[i], feats[i + 1]) for i in range(n - 1)]
+        reps = 1 if quick else 3
+        t_kse = _best(lambda: [mt.match(a, b) for a, b in pairs], reps) / len(pairs)
+        t_cv = _best(
+            lambda: [_bf_ratio(a.descriptors, b.descriptors, 0.8) for a, b in pairs], reps
+        ) / len(pairs)
+        tops = [(f, [g for g in feats if g is not f][:10]) for f in feats]
+        n_top = sum(len(r) for _, r in tops)
+        t_one = _best(lambda: [[mt.match(f, g) for g in r] for f, r in tops], reps) / n_top
+        t_many = _best(lambda: [mt.match_many(f, r) for f, r in tops], reps) / n_top
+    cv2.setNumThreads(prev)
+    for f, r in tops:  # the same matches
+        for a, b in zip(mt.match_many(f, r), [mt.match(f, g) for g in r], strict=True):
+            assert np.array_equal(a.idx_r, b.idx_r) and np.array_equal(a.scores, b.scores)
     n_kse = np.mean([len(mt.match(a, b)) for a, b in pairs])
     n_cv = np.mean([_bf_ratio(a.descriptors, b.descriptors, 0.8) for a, b in pairs])
     kp = np.mean([len(f) for f in feats])
     rows = [
-        "| step (960x600, SIFT 2000 kp) | kse | peer: cv2.BFMatcher knnMatch + ratio + MNN |",
+        "| step (960x600, SIFT 2000 kp), one core | kse | peer: cv2.BFMatcher knnMatch + "
+        "ratio + MNN |",
         "|---|---:|---:|",
         f"| SIFT extraction (ms/image, {kp:.0f} kp avg) | {1e3 * t_ext:.1f} | (same) |",
-        f"| MNN + ratio matching (ms/pair) | {1e3 * t_kse:.1f} | {1e3 * t_cv:.1f} |",
+        f"| MNN + ratio matching, match per pair (ms/pair) | {1e3 * t_kse:.1f} | "
+        f"{1e3 * t_cv:.1f} |",
+        f"| each image against 10 others: match one by one (ms/pair) | {1e3 * t_one:.1f} | |",
+        f"| each image against 10 others: match_many (ms/pair) | {1e3 * t_many:.1f} | |",
         f"| matches per consecutive pair | {n_kse:.0f} | {n_cv:.0f} |",
-        f"| images/s, extract + 1 match | {1 / (t_ext + t_kse):.2f} | {1 / (t_ext + t_cv):.2f} |",
-        f"| images/s, extract + top-10 matches | {1 / (t_ext + 10 * t_kse):.2f} | "
+        f"| images/s, extract + top-10 matches (match_many) | {1 / (t_ext + 10 * t_many):.2f} | "
         f"{1 / (t_ext + 10 * t_cv):.2f} |",
     ]
     return "\n".join(rows)
 
 
-def _pipeline_section(quick: bool) -> str:
-    """kse match's per-image path (SIFT 2000, VLAD, top-10 MNN matching, USAC verification of
-    every pair) at 960x600: one thread (OpenCV's threads off: one core), the thread pool over
-    all usable cores, and the peer (cv2.BFMatcher knnMatch + ratio + MNN, then the same
-    verification), serial."""
-    import tempfile
+def _drive(tmp: str, n_q: int):  # type: ignore[no-untyped-def]
+    """The bench drive at 960x600 (references every 2nd frame around the queries) and its index
+    (SIFT 2000, VLAD)."""
     from pathlib import Path
 
     from kse.frontend import PngLabels, SiftExtractor, VladConfig, build_index, read_manifest
-    from kse.frontend.pipeline import default_jobs, localize_images
-    from kse.frontend.verify import VerifyConfig, verify_matches
     from kse.sim import SimConfig, build_world
     from kse.sim.render import render_traversals
 
-    n_q = 6 if quick else 16
     world = build_world(SimConfig.load(profile="quick"))
     ref = world.traversal("ref_sunny")
     q = world.traversal("eval_sunny")
@@ -97,51 +110,191 @@ def _pipeline_section(quick: bool) -> str:
         "ref_sunny": np.flatnonzero((ref.s > 60) & (ref.s < 60 + 2 * n_q + 20))[::2],
         "eval_sunny": np.flatnonzero((q.s > 66) & (q.s < 66 + 2 * n_q))[:n_q],
     }
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp)
-        mf = render_traversals(world, out, list(frames), frames, (960, 600), progress=False)
-        m = read_manifest(mf)
-        labels = PngLabels(out / "labels")
-        vlad = VladConfig(n_clusters=16, pca_dim=32, max_train_descriptors=20_000)
-        idx = build_index(m, out / "index", SiftExtractor(2000), labels, vlad, progress=False)
+    out = Path(tmp)
+    mf = render_traversals(world, out, list(frames), frames, (960, 600), progress=False)
+    m = read_manifest(mf)
+    labels = PngLabels(out / "labels")
+    vlad = VladConfig(n_clusters=16, pca_dim=32, max_train_descriptors=20_000)
+    build_index(m, out / "index", SiftExtractor(2000), labels, vlad, progress=False).close()
+    return m, labels, out / "index"
+
+
+def _pipeline_section(quick: bool) -> str:
+    """kse match's per-image path (SIFT 2000, VLAD, top-10 MNN matching, USAC verification of
+    every pair) at 960x600: the path before this change (one match per pair, features read
+    from h5 per use) on one core and with the pool (its BLAS then at the default threads); the
+    current path on one core and with the pool over all usable cores; the peer (cv2.BFMatcher
+    knnMatch + ratio + MNN, then the same verification) on one core. One core: OpenCV and
+    numpy's BLAS at one thread. Results checked equal; then the one-core stage profile."""
+    import tempfile
+    import warnings
+
+    from kse.frontend import ReferenceIndex
+    from kse.frontend.pipeline import default_jobs
+
+    n_q = 6 if quick else 16
+    jobs = default_jobs()
+    runs = (
+        ("old1", "before (one match per pair, h5 per use), 1 job, one core", 1, True),
+        ("oldn", f"before, {jobs} jobs (pool; BLAS at its default threads)", jobs, True),
+        ("new1", "kse, 1 job, one core", 1, False),
+        ("newn", f"kse, {jobs} jobs (thread pool over frames)", jobs, False),
+    )
+    with tempfile.TemporaryDirectory() as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the VLAD PCA cap on this short index
+        m, labels, root = _drive(tmp, n_q)
         qs = m.select("query")[0]
-        jobs = default_jobs()
-        kw = {"labels": labels, "top_n": 10, "progress": False}
-        times, results = {}, {}
-        for name, j in (("1", 1), ("n", jobs)):
-            prev = cv2.getNumThreads()
-            if j == 1:
-                cv2.setNumThreads(1)  # the one-core path
-            t0 = time.perf_counter()
-            results[name] = localize_images(idx, qs.paths, m.root, jobs=j, **kw)  # type: ignore[arg-type]
-            times[name] = (time.perf_counter() - t0) / len(qs)
-            cv2.setNumThreads(prev)
-        assert np.array_equal(results["1"].kp_q, results["n"].kp_q)
-        ext, vc = SiftExtractor(2000), VerifyConfig()
+        times: dict[str, float] = {}
+        load = [os.getloadavg()[0]]
+        for _ in range(1 if quick else 3):  # rounds, the paths interleaved: best of each
+            for key, _, j, old in runs:
+                t, res = _timed_run(root, m, labels, qs.paths, key, j, old)
+                times[key] = min(times.get(key, np.inf), t)
+                if key == "old1":
+                    want = res
+                for f in ("kp_q", "kp_r", "scores", "cand_inliers", "ref"):
+                    assert np.array_equal(getattr(res, f), getattr(want, f))
+            times["peer"] = min(times.get("peer", np.inf), _peer(root, m, qs.paths))
+        load.append(os.getloadavg()[0])
+        prof = _stage_profile(ReferenceIndex.load(root), m, labels, qs.paths)
+    rows = [
+        f"| kse match path (960x600, SIFT 2000, top-10, verified), {len(qs)} queries | "
+        "ms/image | images/s |",
+        "|---|---:|---:|",
+        *(f"| {name} | {1e3 * times[k]:.0f} | {1 / times[k]:.2f} |" for k, name, _, _ in runs),
+        f"| peer: cv2.BFMatcher knnMatch + ratio + MNN, same verification, one core | "
+        f"{1e3 * times['peer']:.0f} | {1 / times['peer']:.2f} |",
+        "| target (issue 10): >= 12 images/s on 2 cores | | 12 |",
+        "",
+        f"(best of the rounds; 1-minute load average {load[0]:.2f} before, {load[1]:.2f} after)",
+        "",
+        prof,
+    ]
+    return "\n".join(rows)
+
+
+def _timed_run(root, m, labels, paths, key, j, old):  # type: ignore[no-untyped-def]
+    """One localize_images run over the queries: (seconds per image, results)."""
+    from contextlib import nullcontext
+
+    from kse.frontend import ReferenceIndex
+    from kse.frontend.parallel import blas_threads
+    from kse.frontend.pipeline import localize_images
+
+    idx = ReferenceIndex.load(root, cache_mb=0 if old else 256)
+    kw = {"labels": labels, "top_n": 10, "progress": False, "jobs": j}
+    if old:
+        kw["matcher"] = _per_pair()
+    prev = cv2.getNumThreads()
+    if j == 1:
         cv2.setNumThreads(1)
+    with blas_threads(1) if j == 1 else nullcontext():
         t0 = time.perf_counter()
-        for p in qs.paths:
+        if key == "oldn":
+            res = _old_pool(idx, paths, m.root, kw)
+        else:
+            res = localize_images(idx, paths, m.root, **kw)  # type: ignore[arg-type]
+        t = (time.perf_counter() - t0) / len(paths)
+    cv2.setNumThreads(prev)
+    idx.close()
+    return t, res
+
+
+def _per_pair():  # type: ignore[no-untyped-def]
+    """The matcher as before match_many: one ``match`` per candidate."""
+    from kse.frontend import MnnRatioMatcher
+
+    class PerPair(MnnRatioMatcher):
+        match_many = None
+
+    return PerPair()
+
+
+def _old_pool(idx, paths, root, kw):  # type: ignore[no-untyped-def]
+    """The pool as it ran before this change: numpy's BLAS left at its default threads."""
+    from contextlib import nullcontext
+
+    from kse.frontend import parallel, pipeline
+
+    saved = parallel.blas_threads
+    parallel.blas_threads = lambda n: nullcontext()  # type: ignore[assignment]
+    try:
+        return pipeline.localize_images(idx, paths, root, **kw)
+    finally:
+        parallel.blas_threads = saved
+
+
+def _peer(root, m, paths) -> float:  # type: ignore[no-untyped-def]
+    from kse.frontend import ReferenceIndex, SiftExtractor
+    from kse.frontend.parallel import blas_threads
+    from kse.frontend.verify import VerifyConfig, verify_matches
+
+    idx = ReferenceIndex.load(root)
+    ext, vc = SiftExtractor(2000), VerifyConfig()
+    prev = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    with blas_threads(1):
+        t0 = time.perf_counter()
+        for p in paths:
             fq = ext.extract(cv2.imread(str(m.resolve(p))))
             cand, _ = idx.retrieve(idx.global_descriptor(fq)[None], 10)
             for r in cand[0]:
                 fr = idx.features(int(r))
                 kq, kr = _bf_pairs(fq.descriptors, fr.descriptors, 0.8)
                 verify_matches(fq.keypoints[kq], fr.keypoints[kr], vc)
-        t_peer = (time.perf_counter() - t0) / len(qs)
-        cv2.setNumThreads(prev)
-        idx.close()
-    rows = [
-        f"| kse match path (960x600, SIFT 2000, top-10, verified), {len(qs)} queries | "
-        "ms/image | images/s |",
-        "|---|---:|---:|",
-        f"| kse, 1 job, OpenCV 1 thread (one core) | {1e3 * times['1']:.0f} | "
-        f"{1 / times['1']:.2f} |",
-        f"| kse, {jobs} jobs (thread pool over frames) | {1e3 * times['n']:.0f} | "
-        f"{1 / times['n']:.2f} |",
-        f"| peer: cv2.BFMatcher knnMatch + ratio + MNN, same verification, one core | "
-        f"{1e3 * t_peer:.0f} | {1 / t_peer:.2f} |",
-        "| target (issue 10): >= 12 images/s on 2 cores | | 12 |",
-    ]
+        t = (time.perf_counter() - t0) / len(paths)
+    cv2.setNumThreads(prev)
+    idx.close()
+    return t
+
+
+def _stage_profile(idx, m, labels, paths) -> str:  # type: ignore[no-untyped-def]
+    """Where one core's time goes per image on the current path (the stages of
+    pipeline._one_query timed one by one; the rest: D_kpm classes, the result row)."""
+    from kse.frontend import MnnRatioMatcher, SiftExtractor, read_image
+    from kse.frontend.parallel import blas_threads
+    from kse.frontend.semantics import keypoint_classes
+    from kse.frontend.verify import VerifyConfig, verify_matches
+
+    ext, mt, vc = SiftExtractor(2000), MnnRatioMatcher(), VerifyConfig()
+    t = dict.fromkeys(("read", "sift", "retrieve", "ref", "match", "verify", "rest"), 0.0)
+    prev = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    with blas_threads(1):
+        for p in paths:  # a fresh index, as in the runs above: the cache fills as it goes
+            c = [time.perf_counter()]
+            img = read_image(m.resolve(p))
+            lab = labels.labels(img, p)
+            c.append(time.perf_counter())
+            fq = ext.extract(img)
+            c.append(time.perf_counter())
+            cand, _ = idx.retrieve(idx.global_descriptor(fq)[None], 10)
+            c.append(time.perf_counter())
+            refs = [idx.features(int(j)) for j in cand[0]]
+            c.append(time.perf_counter())
+            raw = mt.match_many(fq, refs)
+            c.append(time.perf_counter())
+            for fr, mm in zip(refs, raw, strict=True):
+                verify_matches(fq.keypoints[mm.idx_q], fr.keypoints[mm.idx_r], vc)
+            c.append(time.perf_counter())
+            keypoint_classes(lab, fq.keypoints, fq.image_size)
+            c.append(time.perf_counter())
+            for k, a, b in zip(t, c[:-1], c[1:], strict=True):
+                t[k] += b - a
+    cv2.setNumThreads(prev)
+    idx.close()
+    for k in t:
+        t[k] /= len(paths)
+    names = {
+        "read": "image + label PNG reads", "sift": "SIFT (OpenCV detectAndCompute)",
+        "retrieve": "VLAD + retrieval", "ref": "reference features (cache)",
+        "match": "matching (match_many, 10 candidates)",
+        "verify": "verification (USAC F + H, 10 pairs)",
+        "rest": "D_kpm classes",
+    }  # fmt: skip
+    rows = ["| stage, one core (current path) | ms/image |", "|---|---:|"]
+    rows += [f"| {names[k]} | {1e3 * v:.1f} |" for k, v in t.items()]
+    rows.append(f"| sum | {1e3 * sum(t.values()):.0f} |")
     return "\n".join(rows)
 
 
