@@ -71,6 +71,9 @@ def _features_section(quick: bool) -> str:
         n_top = sum(len(r) for _, r in tops)
         t_one = _best(lambda: [[mt.match(f, g) for g in r] for f, r in tops], reps) / n_top
         t_many = _best(lambda: [mt.match_many(f, r) for f, r in tops], reps) / n_top
+        q2k, r2k = _full_2000()
+        t2k_one = _best(lambda: [mt.match(q2k, r) for r in r2k], reps)
+        t2k_many = _best(lambda: mt.match_many(q2k, r2k), reps)
     cv2.setNumThreads(prev)
     for f, r in tops:  # the same matches
         for a, b in zip(mt.match_many(f, r), [mt.match(f, g) for g in r], strict=True):
@@ -87,11 +90,34 @@ def _features_section(quick: bool) -> str:
         f"{1e3 * t_cv:.1f} |",
         f"| each image against 10 others: match one by one (ms/pair) | {1e3 * t_one:.1f} | |",
         f"| each image against 10 others: match_many (ms/pair) | {1e3 * t_many:.1f} | |",
+        f"| 2000 x 2000 synthetic RootSIFT-like, 10 candidates, match one by one (ms/query) | "
+        f"{1e3 * t2k_one:.0f} | |",
+        f"| the same with match_many (ms/query) | {1e3 * t2k_many:.0f} | |",
         f"| matches per consecutive pair | {n_kse:.0f} | {n_cv:.0f} |",
         f"| images/s, extract + top-10 matches (match_many) | {1 / (t_ext + 10 * t_many):.2f} | "
         f"{1 / (t_ext + 10 * t_cv):.2f} |",
     ]
     return "\n".join(rows)
+
+
+def _full_2000():  # type: ignore[no-untyped-def]
+    """A query and 10 references of 2000 RootSIFT-like descriptors (what a textured photo
+    gives SIFT 2000; the renders give fewer), the references as read from features.h5 (float16
+    values, (D, N) transposed)."""
+    from kse.frontend import Features
+
+    rng = np.random.default_rng(0)
+
+    def desc(n: int) -> np.ndarray:
+        d = rng.random((n, 128), dtype=np.float32) ** 4
+        return np.sqrt(d / d.sum(1, keepdims=True))
+
+    def feat(d: np.ndarray) -> Features:
+        return Features(np.zeros((len(d), 2)), np.ones(len(d)), d, (960, 600))
+
+    stored = [np.ascontiguousarray(desc(2000).astype(np.float16).T) for _ in range(10)]
+    refs = [s.astype(np.float32).T for s in stored]
+    return feat(desc(2000)), [feat(r) for r in refs]
 
 
 def _drive(tmp: str, n_q: int):  # type: ignore[no-untyped-def]
