@@ -71,6 +71,9 @@ class Traversal:
     # Optional, query traversals from kse match (absent in older files and the simulator's):
     n_inliers: np.ndarray | None = None  # (N,) int64 verified inliers of the best candidate
     inlier_ratio: np.ndarray | None = None  # (N,) float32 their share of its raw matches
+    # Optional, query traversals: positions (the references' labels, metres) of the global
+    # retrieval's top-n candidates in ranked order, NaN where fewer (Recall@N; the simulator's)
+    cand_xy: np.ndarray | None = None  # (N, n, 2) float64
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -146,6 +149,10 @@ class Traversal:
         for name in ("n_inliers", "inlier_ratio"):
             if getattr(self, name) is not None:
                 _shape(name, getattr(self, name), (n,))
+        if self.cand_xy is not None:
+            c = np.asarray(self.cand_xy)
+            if c.ndim != 3 or c.shape[0] != n or c.shape[2] != 2 or c.shape[1] < 1:
+                raise ValueError(f"cand_xy must have shape ({n}, n >= 1, 2), got {c.shape}")
         _shape("fix_xy", self.fix_xy, (n, 2))
         _shape("ref_traversal", self.ref_traversal, (n,))
         _shape("ref_index", self.ref_index, (n,))
@@ -186,6 +193,7 @@ _ARRAYS = {
     "image_sizes": np.int32,
     "n_inliers": np.int64,
     "inlier_ratio": np.float32,
+    "cand_xy": np.float64,
 }
 
 

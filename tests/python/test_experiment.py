@@ -61,6 +61,12 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     assert all(0 <= c["share"] < 1 for c in corr.values())
     rec = table[summary["recommended_row"] - 1]
     assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
+    # Recall@N of the simulated retrieval per evaluation drive (its candidates are stored)
+    assert set(summary["recall"]) == {"sunny", "night", "snowy"}
+    for rec in summary["recall"].values():
+        r25, r10 = rec["recall"]["25"], rec["recall"]["10"]
+        assert 0 <= r10["1"] <= r25["1"] <= r25["5"] <= r25["10"] <= 1
+    assert "Recall@N" in (out / "report.md").read_text()
     models = {r["model"] for r in summary["calibration"]}
     assert len(models) == 6 and len(summary["calibration"]) == 18
     assert "GM 2-D HPD level (K=3, not recalibrated)" in models

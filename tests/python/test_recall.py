@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from kse.frontend.recall import format_recall, recall_at_n, rerank_by_inliers
+from kse.frontend.recall import format_recall, recall_at_n, recall_at_n_xy, rerank_by_inliers
 
 
 def _brute(cand: np.ndarray, ref: np.ndarray, q: np.ndarray, n: int, thr: float) -> float:
@@ -63,3 +63,16 @@ def test_rerank_by_inliers_keeps_retrieval_order_on_ties() -> None:
     inl = np.array([[10, 30, 10, -1], [-1, -1, 12, -1]])
     out = rerank_by_inliers(cand, inl)
     np.testing.assert_array_equal(out, [[2, 4, 7, -1], [5, 1, 3, 6]])
+
+
+def test_recall_from_candidate_positions_equals_recall_from_rows() -> None:
+    """recall_at_n_xy (candidates given by position, as the simulator's datasets store them)
+    gives what recall_at_n gives for the same candidates given as reference rows."""
+    rng = np.random.default_rng(7)
+    ref = rng.uniform(0, 300, (400, 2))
+    q = ref[rng.integers(0, 400, 60)] + rng.normal(0, 12, (60, 2))
+    rows = rng.integers(-1, 400, (60, 10))
+    xy = np.where(rows[..., None] >= 0, ref[np.maximum(rows, 0)], np.nan)
+    assert recall_at_n_xy(xy, ref, q) == recall_at_n(rows, ref, q)
+    with pytest.raises(ValueError, match="cand_xy"):
+        recall_at_n_xy(xy[..., 0], ref, q)

@@ -186,7 +186,12 @@ def _report(
     consistency: list[str],
     state: _State,
     ds: Dataset,
+    recall: dict[str, Any] | None = None,
 ) -> str:
+    from kse.frontend.recall import format_recall
+
+    rec = "".join(f"- {cond}: {format_recall(r)}\n" for cond, r in (recall or {}).items())
+    rec = rec or "- (the dataset keeps no retrieval candidates)\n"
     cal = "| model | condition | 68.3 % | 95.4 % | 99.7 % |\n|---|---|---|---|---|\n" + "".join(
         f"| {r['model']} | {r['condition']} | {r['cov_68.3']} | {r['cov_95.4']} | "
         f"{r['cov_99.7']} |\n"
@@ -208,6 +213,12 @@ Dataset: `{ds.root}`. Step timings: {timings}.
 Observed coverage of the 68.3 / 95.4 / 99.7 % regions (ideal: 68.3 / 95.4 / 99.7):
 
 {cal}
+## Retrieval: Recall@N
+
+Of the global retrieval's ranked candidates (before keypoint matching picks the fix), against
+every reference's label, as VPR benchmarks report it (kse.frontend.recall):
+
+{rec}
 ## Trajectories
 
 {"".join(f"![{t}]({t})" + chr(10) for t in traj)}

@@ -54,6 +54,22 @@ def _table1(
     return table
 
 
+def _recall(ds: Dataset, eval_q: list[_Query]) -> dict[str, Any]:
+    """Recall@N of the global retrieval at 25 / 10 m per evaluation drive (kse.frontend.recall),
+    against every reference's label; {} when the dataset keeps no candidates."""
+    from kse.frontend.recall import recall_at_n_xy
+
+    refs = [ds.load(name) for name in ds.references()]
+    if not refs or any(r.gps_xy is None for r in refs):
+        return {}
+    ref_xy = np.concatenate([r.gps_xy for r in refs if r.gps_xy is not None])
+    return {
+        q.tr.condition: recall_at_n_xy(q.tr.cand_xy, ref_xy, q.tr.gt_xy)
+        for q in eval_q
+        if q.tr.cand_xy is not None
+    }
+
+
 def run_experiment(
     cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True
 ) -> dict[str, Any]:
@@ -112,6 +128,7 @@ def run_experiment(
     consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out)
     summary = {
         "config": asdict(cfg),
+        "recall": _recall(ds, eval_q),
         "conditions": conditions,
         "table1": table,
         "calibration": calib_rows,
@@ -127,5 +144,6 @@ def run_experiment(
         "dataset": str(ds_dir),
     }
     write_json_atomic(out / "summary.json", summary)
-    write_text_atomic(out / "report.md", _report(cfg, md, calib_rows, traj, consistency, state, ds))
+    report = _report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"])
+    write_text_atomic(out / "report.md", report)
     return summary

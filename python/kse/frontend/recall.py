@@ -24,6 +24,7 @@ __all__ = [
     "RECALL_THRESHOLDS_M",
     "format_recall",
     "recall_at_n",
+    "recall_at_n_xy",
     "rerank_by_inliers",
 ]
 
@@ -93,6 +94,29 @@ def recall_at_n(
             str(n): (float(np.mean(first < n)) if n <= n_c and n_q else None) for n in ns
         }
     return {"n_queries": n_q, "n_candidates": n_c, "recall": recall, "no_positive": no_positive}
+
+
+def recall_at_n_xy(
+    cand_xy: Any,
+    ref_xy: Any,
+    query_xy: Any,
+    ns: tuple[int, ...] = RECALL_NS,
+    thresholds_m: tuple[float, ...] = RECALL_THRESHOLDS_M,
+) -> dict[str, Any]:
+    """recall_at_n for candidates given by their positions ``cand_xy`` (Q, n, 2), NaN rows where
+    there is none (the kse dataset's ``cand_xy``; each a position of ``ref_xy``): a candidate is
+    a positive when it lies within the threshold, and the positives of every query come from the
+    same KD-tree over the references, so ``no_positive`` is unchanged."""
+    c = np.asarray(cand_xy, np.float64)
+    ref = np.asarray(ref_xy, np.float64)
+    if c.ndim != 3 or c.shape[2] != 2:
+        raise ValueError(f"cand_xy must have shape (Q, n, 2), got {c.shape}")
+    flat = c.reshape(-1, 2)
+    valid = np.all(np.isfinite(flat), axis=1)
+    rows = np.full(len(flat), -1, np.int64)
+    rows[valid] = len(ref) + np.arange(int(valid.sum()))
+    ext = np.concatenate([ref.reshape(-1, 2), flat[valid]])
+    return recall_at_n(rows.reshape(c.shape[:2]), ext, query_xy, ns, thresholds_m)
 
 
 def format_recall(rec: dict[str, Any]) -> str:

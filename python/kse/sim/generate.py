@@ -103,6 +103,7 @@ def simulate(
                 scores=r.scores.astype(np.float32),
                 class_q=r.class_q.astype(np.uint8),
                 class_r=r.class_r.astype(np.uint8),
+                cand_xy=db.gps_xy[r.cand_row],
                 attrs={"simulated": True},
             )
         )

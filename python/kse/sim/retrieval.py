@@ -200,6 +200,7 @@ class Retrieval:
 
     ref_row: np.ndarray  # (N,) row in RefDatabase
     n_candidates_matches: np.ndarray  # (N, n) matches of each top-n candidate
+    cand_row: np.ndarray  # (N, n) RefDatabase rows of the top-n candidates, by global similarity
     offsets: np.ndarray  # (N+1,)
     kp_q: np.ndarray
     kp_r: np.ndarray
@@ -328,6 +329,7 @@ def retrieve(
     top = min(rc.top_n, len(db.desc))
     ref_row = np.zeros(n, np.int64)
     ncm = np.zeros((n, top), np.int64)
+    cand_row = np.zeros((n, top), np.int64)
     out: dict[str, list[np.ndarray]] = {
         k: [] for k in ("kp_q", "kp_r", "scores", "class_q", "class_r", "landmark_q", "landmark_r")
     }
@@ -345,6 +347,7 @@ def retrieve(
         m = match_pairs(q_obs, qf, db.obs, rf, cross, cfg, cc.outlier_rate, cc.score_noise, rng)
         cnt = m["count"].reshape(b - a, top)
         ncm[a:b] = cnt
+        cand_row[a:b] = cand
         # most matches; ties -> higher global similarity (candidates sorted by it)
         best = np.argmax(cnt, axis=1)
         ref_row[a:b] = cand[np.arange(b - a), best]
@@ -362,6 +365,7 @@ def retrieve(
     return Retrieval(
         ref_row=ref_row,
         n_candidates_matches=ncm,
+        cand_row=cand_row,
         offsets=offsets,
         kp_q=cat["kp_q"].reshape(-1, 2),
         kp_r=cat["kp_r"].reshape(-1, 2),
