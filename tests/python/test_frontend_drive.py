@@ -227,6 +227,33 @@ def _tiny_kse_net(path: Path) -> Path:
     return export_model(KseNet(cfg), path)
 
 
+def _check_interchange(loc: Path, bag: Path) -> None:
+    """track.tum and the ROS 2 bag (read with rosbags' Reader) against track.csv / fixes.csv."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    from kse.outputs import read_tum
+
+    tr = np.genfromtxt(loc / "track.csv", delimiter=",", names=True)
+    fx = np.genfromtxt(loc / "fixes.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    tum = read_tum(loc / "track.tum")
+    assert len(tum) <= len(tr) and len(tum) >= 1
+    np.testing.assert_allclose(tum[:, 1:3], np.c_[tr["x"], tr["y"]][-len(tum) :], rtol=1e-15)
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    with Reader(bag) as r:
+        msgs = [(c.topic, ts.deserialize_cdr(raw, c.msgtype)) for c, _, raw in r.messages()]
+    navs = [m for topic, m in msgs if topic == "/kse/fix"]
+    assert len(navs) == len(fx)
+    got = np.array([[m.latitude, m.longitude] for m in navs])
+    np.testing.assert_allclose(got, np.c_[fx["lat"], fx["lon"]], rtol=0, atol=1e-12)
+    rej = tr["rejected"] > 0
+    ok = np.isfinite(got).all(axis=1) & ~rej
+    assert [m.status.status for m in navs] == [0 if v else -1 for v in ok]
+    poses = [m.pose.pose.position for topic, m in msgs if topic == "/kse/pose"]
+    assert len(poses) == len(tum)
+    np.testing.assert_allclose([[p.x, p.y] for p in poses], tum[:, 1:3], rtol=1e-15)
+
+
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_cli_localize_writes_track(drive: dict[str, Any], tmp_path: Path) -> None:
     out = drive["out"]
@@ -237,10 +264,12 @@ def test_cli_localize_writes_track(drive: dict[str, Any], tmp_path: Path) -> Non
     rc = kse_main(
         ["localize", "--index", str(out / "index"), "--manifest", str(qcsv), "--images",
          str(out), "--model", str(model), "--out", str(tmp_path / "loc"), "--labels",
-         str(out / "labels"), "--top-n", str(TOP_N), "--no-progress"]
+         str(out / "labels"), "--top-n", str(TOP_N), "--no-progress", "--rosbag",
+         str(tmp_path / "bag")]
     )  # fmt: skip
     assert rc == 0
     loc = tmp_path / "loc"
+    _check_interchange(loc, tmp_path / "bag")
     with (loc / "track.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     assert len(rows) == len(q)

@@ -365,6 +365,7 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="gm")
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
     p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
+    p.add_argument("--rosbag", default=None, help="also write a ROS 2 bag folder (kse[ros])")
     p.add_argument("--restart", action="store_true", help="ignore partial results")
     p.add_argument(
         "--prior", action="store_true",
@@ -408,6 +409,8 @@ def _run_localize(args: argparse.Namespace) -> int:
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")
     print(f"kse localize: {note}")
-    summary = write_outputs(loc, out, args.filter, args.gating, every=args.every)
+    summary = write_outputs(
+        loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
+    )
     print(f"kse localize: {json.dumps(summary)} -> {out}")
     return 0

@@ -1,6 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 """`kse track`: run the SPF or GSF over a CSV of fixes and car-frame mixtures (the same format as
-the C++ program apps/kse_track), write the track CSV and optionally a PNG plot."""
+the C++ program apps/kse_track), write the track CSV, the same track as TUM beside it (OUT with
+the suffix .tum), and optionally a PNG plot and a ROS 2 bag (--rosbag; NavSatFix fixes only with
+--origin LAT,LON[,H], the geodetic origin of the CSV's x east / y north metres)."""
 
 from __future__ import annotations
 
@@ -115,6 +117,7 @@ def _run(args: argparse.Namespace) -> int:
     if res.n_restarts:
         msg += f", {res.n_restarts} lost-track restarts"
     print(msg)
+    _write_interchange(args, d, res)
     if args.plot:
         from kse.plotting import plot_track
 
@@ -129,6 +132,48 @@ def _run(args: argparse.Namespace) -> int:
             every=args.every,
         )
     return 0
+
+
+def _parse_origin(text: str | None) -> Any:
+    """--origin LAT,LON[,H] as a kse.frontend.geodesy.LocalFrame (None: not given)."""
+    from kse.frontend.geodesy import LocalFrame
+
+    if text is None:
+        return None
+    try:
+        parts = [float(v) for v in text.split(",")]
+        if len(parts) not in (2, 3):
+            raise ValueError
+    except ValueError:
+        raise ValueError(f"--origin must be LAT,LON[,H] in degrees, got {text!r}") from None
+    try:
+        return LocalFrame(*parts)
+    except ValueError as exc:
+        raise ValueError(f"--origin {text!r}: {exc}") from None
+
+
+def _write_interchange(args: argparse.Namespace, d: dict[str, Any], res: Any) -> None:
+    """OUT.tum beside the track CSV; the ROS 2 bag with --rosbag (fixes need --origin)."""
+    from kse.outputs import fix_covariances_enu, write_tum
+
+    states, ok = np.asarray(res.states), np.asarray(res.initialized, bool)
+    tum = write_tum(Path(args.output).with_suffix(".tum"), d["t"], states, ok)
+    print(f"kse track: TUM trajectory {tum}")
+    if args.rosbag is None:
+        if args.origin is not None:
+            raise ValueError("--origin is used only with --rosbag (for its NavSatFix fixes)")
+        return
+    from kse.rosbag import write_rosbag
+
+    frame = _parse_origin(args.origin)
+    ll = fc = None
+    if frame is not None:
+        ll = frame.to_latlon(d["fixes"])
+        fc = fix_covariances_enu(d["mixtures"], states[:, 2])
+    else:
+        print("kse track: no --origin: the bag has the filtered pose only (no /kse/fix)")
+    write_rosbag(args.rosbag, d["t"], states, res.covs, ok, res.rejected, ll, fc)
+    print(f"kse track: ROS 2 bag {args.rosbag}")
 
 
 def register_track(subparsers: Any) -> None:
@@ -153,4 +198,8 @@ def register_track(subparsers: Any) -> None:
     add_error_args(p)
     p.add_argument("--plot", default=None, help="write a PNG of the track with ellipses")
     p.add_argument("--every", type=int, default=10, help="an ellipse every N steps")
+    p.add_argument("--rosbag", default=None, help="also write a ROS 2 bag folder (kse[ros])")
+    p.add_argument(
+        "--origin", default=None, help="LAT,LON[,H] of the CSV's x/y frame (the bag's NavSatFix)"
+    )
     p.set_defaults(func=_run)

@@ -4,8 +4,9 @@ and the filtered track (docs/frontend.md).
 
 ``localize(index, model, paths, root, t)`` returns a :class:`Localization` (the query results,
 D_kpm match counts, the (N, K, 4) mixtures and kse.run_track's result); ``write_outputs`` writes
-what the CLI writes (fixes.csv, mixtures.csv, track.csv, track.geojson, track.png,
-summary.json). ``query_images`` turns a manifest or an image folder into (paths, root, t, gps).
+what the CLI writes (fixes.csv, mixtures.csv, track.csv, track.tum, track.geojson, track.png,
+summary.json; a ROS 2 bag on request). ``query_images`` turns a manifest or an image folder
+into (paths, root, t, gps).
 """
 
 from __future__ import annotations
@@ -325,42 +326,46 @@ def _write_tables(loc: Localization, out: Path) -> tuple[np.ndarray | None, np.n
 
 
 def _geojson(loc: Localization, ll: np.ndarray, tl: np.ndarray, filt: str) -> dict[str, Any]:
-    track, covs, t = loc.track, loc.covs, loc.t
+    from kse.outputs import fix_covariances_enu, track_geojson
+
+    track = loc.track
+    return track_geojson(
+        loc.t, tl, loc.covs, np.asarray(track.initialized, bool), ll,
+        fix_covariances_enu(loc.mixtures, loc.states[:, 2]), np.asarray(track.rejected, bool),
+        properties={"filter": filt}, fix_properties={"n_kpm": np.asarray(loc.results.n_kpm)},
+    )  # fmt: skip
+
+
+def _write_interchange(
+    loc: Localization, out: Path, ll: np.ndarray | None, rosbag: str | os.PathLike[str] | None
+) -> None:
+    """track.tum beside the CSVs and, when asked, the ROS 2 bag (kse.rosbag)."""
+    from kse.outputs import fix_covariances_enu, write_tum
+
+    track = loc.track
     ok = np.asarray(track.initialized, bool)
-    feats: list[dict[str, Any]] = [
-        {
-            "type": "Feature",
-            "geometry": {
-                "type": "LineString",
-                "coordinates": [[float(b), float(a)] for a, b in tl[ok]],
-            },
-            "properties": {"name": "filtered track", "filter": filt},
-        }
-    ]
-    for i in range(len(t)):
-        if not np.all(np.isfinite(ll[i])):
-            continue
-        feats.append(
-            {
-                "type": "Feature",
-                "geometry": {"type": "Point", "coordinates": [float(ll[i, 1]), float(ll[i, 0])]},
-                "properties": {
-                    "t": float(t[i]),
-                    "kind": "fix",
-                    "n_kpm": int(loc.results.n_kpm[i]),
-                    "rejected": bool(track.rejected[i]),
-                    "track_sigma_m": float(np.sqrt(max(covs[i, 0, 0] + covs[i, 1, 1], 0))),
-                },
-            }
-        )
-    return {"type": "FeatureCollection", "features": feats}
+    write_tum(out / "track.tum", loc.t, loc.states, ok)
+    if rosbag is None:
+        return
+    from kse.rosbag import write_rosbag
+
+    if ll is None:
+        print("kse localize: no geodetic origin (x/y manifest): the bag has no /kse/fix topic")
+    fc = fix_covariances_enu(loc.mixtures, loc.states[:, 2]) if ll is not None else None
+    write_rosbag(rosbag, loc.t, loc.states, loc.covs, ok, track.rejected, ll, fc)
 
 
 def write_outputs(
-    loc: Localization, out: str | os.PathLike[str], filt: str, gating: str, every: int = 5
+    loc: Localization,
+    out: str | os.PathLike[str],
+    filt: str,
+    gating: str,
+    every: int = 5,
+    rosbag: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Write the CLI's files into out (see the module doc); returns summary.json's content.
-    ``filt`` / ``gating`` label the outputs (the names the track configuration was made with)."""
+    ``filt`` / ``gating`` label the outputs (the names the track configuration was made with).
+    ``rosbag``: a folder for the ROS 2 bag (kse.rosbag; needs the optional package rosbags)."""
     from kse.plotting import plot_track
 
     out = Path(out)
@@ -370,6 +375,7 @@ def write_outputs(
         write_json_atomic(out / "track.geojson", _geojson(loc, ll, tl, filt))
     else:
         print("kse localize: no geodetic origin (x/y manifest): track.geojson not written")
+    _write_interchange(loc, out, ll, rosbag)
     track = loc.track
     plot_track(
         out / "track.png",
