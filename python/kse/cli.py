@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "experiment": ("kse.commands.experiment", "run an experiment from a config file"),
     "simulate": ("kse.commands.simulate", "generate a simulated dataset"),
     "train": ("kse.commands.train", "train KSE-Net on a dataset"),
-    "export": ("kse.commands.train", "export a checkpoint to TorchScript"),
+    "export": ("kse.commands.train", "export a checkpoint to TorchScript or ONNX"),
     "track": ("kse.commands.track", "run a filter over fixes and mixtures (CSV)"),
     "index": ("kse.commands.frontend", "build the reference index from an image folder"),
     "match": ("kse.commands.frontend", "localise query images: fixes + D_kpm dataset"),

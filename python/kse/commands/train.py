@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""`kse train DATASET --out DIR` and `kse export CHECKPOINT --out model.pt`."""
+"""`kse train DATASET --out DIR` and `kse export CHECKPOINT --out model.pt [--format onnx]`."""
 
 from __future__ import annotations
 
@@ -37,9 +37,15 @@ def register_train(subparsers: Any) -> None:
 
 
 def register_export(subparsers: Any) -> None:
-    p = subparsers.add_parser("export", help="export a checkpoint to TorchScript")
+    p = subparsers.add_parser("export", help="export a checkpoint to TorchScript or ONNX")
     p.add_argument("checkpoint", help="best.pt or checkpoint.pt written by kse train")
-    p.add_argument("--out", required=True, help="TorchScript file to write, e.g. model.pt")
+    p.add_argument("--out", required=True, help="file to write, e.g. model.pt or model.onnx")
+    p.add_argument(
+        "--format",
+        choices=["torchscript", "onnx"],
+        default="torchscript",
+        help="torchscript (kse localize, C++) or onnx (onnxruntime; needs kse[onnx])",
+    )
     p.add_argument(
         "--calibrate-on",
         default=None,
@@ -121,6 +127,11 @@ def _export(args: argparse.Namespace) -> int:
             f"scale {[round(v, 3) for v in recal.scale]}, floor "
             f"{[round(v, 3) for v in recal.floor]} m, fixes per regime {recal.n_fit}"
         )
-    path = export_checkpoint(args.checkpoint, args.out, recalibration=recal)
+    if args.format == "onnx":
+        from kse.onnx_export import export_onnx_checkpoint
+
+        path = export_onnx_checkpoint(args.checkpoint, args.out, recalibration=recal)
+    else:
+        path = export_checkpoint(args.checkpoint, args.out, recalibration=recal)
     print(f"wrote {path}")
     return 0
