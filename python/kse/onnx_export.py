@@ -73,8 +73,9 @@ def export_onnx(
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the legacy exporter's deprecation notice
-        torch.onnx.export(
-            _Unchunked(model), (dkpm, mask), buf, input_names=["dkpm", "mask"],
+        torch.onnx.export(  # the legacy exporter writes to a file object too
+            _Unchunked(model), (dkpm, mask), buf,  # type: ignore[arg-type]
+            input_names=["dkpm", "mask"],
             output_names=["mixture"], opset_version=OPSET, dynamo=False,
             dynamic_axes={"dkpm": {0: "batch"}, "mask": {0: "batch"}, "mixture": {0: "batch"}},
         )  # fmt: skip
