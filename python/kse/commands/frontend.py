@@ -120,12 +120,18 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--pca", type=int, default=256, help="VLAD PCA dimension (0: none)")
     p.add_argument("--global-descriptors", default=None, help="hloc global-descriptor h5")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--backend", default="exact", choices=["exact", "faiss-ivf"],
+        help="faiss-ivf: also build an IVF index for large maps (needs faiss-cpu)",
+    )  # fmt: skip
+    p.add_argument("--nprobe", type=int, default=32, help="IVF cells a query visits")
     _add_jobs(p)
     _add_common(p)
     p.set_defaults(func=_run_index)
 
 
 def _run_index(args: argparse.Namespace) -> int:
+    from kse.frontend.ann import IvfConfig
     from kse.frontend.index import build_index
     from kse.frontend.manifest import read_manifest
     from kse.frontend.retrieval import VladConfig
@@ -141,6 +147,7 @@ def _run_index(args: argparse.Namespace) -> int:
         global_descriptors=args.global_descriptors,
         progress=not args.no_progress,
         jobs=args.jobs,
+        ivf=IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None,
     )
     print(
         f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
@@ -167,7 +174,7 @@ def register_match(subparsers: Any) -> None:
     p.add_argument("--top-n", type=int, default=10, help="retrieval candidates per query")
     p.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
     p.add_argument("--global-descriptors", default=None, help="hloc global h5 of the queries")
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss"])
+    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
     p.add_argument("--restart", action="store_true", help="ignore partial results")
     p.add_argument("--export-hloc", default=None, help="also write hloc files to this folder")
     g = p.add_argument_group("from hloc outputs (instead of --index)")
@@ -358,7 +365,7 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--fps", type=float, default=10.0, help="frame rate without a manifest")
     p.add_argument("--top-n", type=int, default=10)
     p.add_argument("--ratio", type=float, default=0.8)
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss"])
+    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
     from kse import _core
 
     p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="gsf")

@@ -6,6 +6,7 @@ queries. A folder::
     refs.npz       per reference image: traversal id, frame index, time, GPS x/y, heading,
                    path, image size (W, H)
     global.npy     (N, D) float32 global descriptors (VLAD or the user's), L2-normalised
+    global.ivf.faiss  optional (kse index --backend faiss-ivf): their IVF index (kse.frontend.ann)
     vlad.npz       the VLAD codebook and PCA (absent with user-supplied global descriptors)
     features.h5    local features of every reference image, in hloc's layout (+ semantic_class)
 
@@ -30,6 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from kse._io import atomic_write, write_json_atomic
+from kse.frontend.ann import ANN_FILE, IvfConfig, IvfIndex, build_ivf, open_global_index
 from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
@@ -147,7 +149,7 @@ class ReferenceIndex:
             z["image_size"] if "image_size" in z else None,
         )
         self.frame = LocalFrame.from_json(meta.get("frame"), f"{self.root / 'index.json'}: frame")
-        self.global_index = GlobalIndex(np.load(self.root / "global.npy"), backend=backend)
+        self.global_index: GlobalIndex | IvfIndex = open_global_index(self.root, meta, backend)
         self.vlad: Vlad | None = None
         if meta["global"]["kind"] == "vlad":
             self.vlad = Vlad.from_arrays(
@@ -321,13 +323,15 @@ def build_index(
     progress: bool = True,
     on_chunk: Callable[[int], None] | None = None,
     jobs: int | None = None,
+    ivf: IvfConfig | None = None,
 ) -> ReferenceIndex:
     """Build the index of the manifest's reference traversals into ``out_dir`` (resumable).
 
     ``global_descriptors``: an hloc global-descriptor h5 keyed by the manifest paths; without
     it, VLAD is learnt on the references (``vlad_config``). ``on_chunk`` is called after each
     extracted chunk (used by tests to interrupt a build). ``jobs``: images extracted at once
-    (default: the usable cores; the index does not depend on it)."""
+    (default: the usable cores; the index does not depend on it). ``ivf``: also build the
+    faiss IVF index of the global descriptors (kse.frontend.ann; needs faiss-cpu)."""
     labels = labels or NoLabels()
     vlad_config = vlad_config or VladConfig()
     out = Path(out_dir)
@@ -374,6 +378,10 @@ def build_index(
     _merge_chunks(out / "features.h5", partial, chunks, paths)
     with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
+    if ivf is not None:
+        meta_global["ann"] = build_ivf(np.asarray(g, np.float32), out / ANN_FILE, ivf)
+    elif (out / ANN_FILE).exists():
+        (out / ANN_FILE).unlink()  # from an earlier build: not this index's
     if vlad is not None:
         with atomic_write(out / "vlad.npz", "wb") as fh:
             np.savez(fh, **vlad.to_arrays())  # type: ignore[arg-type]
