@@ -2,7 +2,8 @@
 """`make bench`: runs every bench/bench_<topic>.py, each comparing kse against its named peer in
 the same run, prints the tables and writes them to build/bench-results.md.
 
-Each module defines ``run(quick: bool) -> str`` returning a Markdown section (heading + table).
+Each module defines ``run(quick: bool) -> str`` returning a Markdown section (heading + table);
+a module with ``OPTIONAL = True`` (slow: largemap) runs only when named in --only.
 Usage: python bench/run.py [--quick] [--only gmm,filters]
 """
 
@@ -40,6 +41,9 @@ def main() -> int:
         sys.modules[path.stem] = mod
         try:
             spec.loader.exec_module(mod)
+            if getattr(mod, "OPTIONAL", False) and topic not in only:
+                print(f"[bench] {topic}: optional, skipped (--only {topic} runs it)")
+                continue
             text = mod.run(quick=args.quick)
         except Exception as exc:  # a failing benchmark must not hide the others
             failed += 1
