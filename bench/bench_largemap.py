@@ -49,7 +49,7 @@ def _per_query(search, q: np.ndarray) -> tuple[np.ndarray, float]:  # type: igno
     t0 = time.perf_counter()
     for r in q:
         out.append(search(r[None])[0])
-    return np.concatenate(out), 1e3 * (time.perf_counter() - t0) / len(q)
+    return np.stack(out), 1e3 * (time.perf_counter() - t0) / len(q)
 
 
 def _recall(got: np.ndarray, want: np.ndarray) -> float:

@@ -349,6 +349,19 @@ class _ConstSeg(torch.nn.Module):
         return logits
 
 
+def _check_ivf(root: Path) -> None:
+    """kse index --backend faiss-ivf: the IVF index loads (memory-mapped) and, on a map this
+    small (one cell), retrieves exactly what the numpy backend does."""
+    from kse.frontend.ann import IvfIndex
+
+    ivf = ReferenceIndex.load(root, backend="faiss-ivf")
+    exact = ReferenceIndex.load(root, backend="numpy")
+    assert isinstance(ivf.global_index, IvfIndex) and (root / "global.ivf.faiss").is_file()
+    assert isinstance(ReferenceIndex.load(root).global_index, IvfIndex)  # auto
+    g = exact.global_index.db
+    np.testing.assert_array_equal(ivf.retrieve(g, 3)[0], exact.retrieve(g, 3)[0])
+
+
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_cli_index_match_with_torchscript_segmenter(drive: dict[str, Any], tmp_path: Path) -> None:
     out, m = drive["out"], drive["m"]
@@ -361,7 +374,8 @@ def test_cli_index_match_with_torchscript_segmenter(drive: dict[str, Any], tmp_p
     common = ["--images", str(out), "--segmenter", str(seg), "--no-progress"]
     assert kse_main(["index", "--manifest", str(tmp_path / "refs.csv"), "--out",
                      str(tmp_path / "idx"), "--clusters", "8", "--pca", "16",
-                     "--max-keypoints", "300", *common]) == 0  # fmt: skip
+                     "--max-keypoints", "300", "--backend", "faiss-ivf", *common]) == 0  # fmt: skip
+    _check_ivf(tmp_path / "idx")
     args = ["match", "--index", str(tmp_path / "idx"), "--manifest", str(tmp_path / "q.csv"),
             "--out", str(tmp_path / "ds"), "--top-n", "3", "--split", "train",
             "--export-hloc", str(tmp_path / "hl"), *common]  # fmt: skip

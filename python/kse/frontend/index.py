@@ -312,6 +312,15 @@ def _merge_chunks(
                     src.copy(src[paths[i]], grp, name=os.path.basename(paths[i]))
 
 
+def _write_ann(out: Path, g: np.ndarray, ivf: IvfConfig | None) -> dict[str, Any]:
+    """The IVF index of the global descriptors when asked ({"ann": settings}), else {}."""
+    if ivf is None:
+        if (out / ANN_FILE).exists():
+            (out / ANN_FILE).unlink()  # from an earlier build: not this index's
+        return {}
+    return {"ann": build_ivf(np.asarray(g, np.float32), out / ANN_FILE, ivf)}
+
+
 def build_index(
     manifest: Manifest,
     out_dir: str | os.PathLike[str],
@@ -378,10 +387,7 @@ def build_index(
     _merge_chunks(out / "features.h5", partial, chunks, paths)
     with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
-    if ivf is not None:
-        meta_global["ann"] = build_ivf(np.asarray(g, np.float32), out / ANN_FILE, ivf)
-    elif (out / ANN_FILE).exists():
-        (out / ANN_FILE).unlink()  # from an earlier build: not this index's
+    meta_global.update(_write_ann(out, g, ivf))
     if vlad is not None:
         with atomic_write(out / "vlad.npz", "wb") as fh:
             np.savez(fh, **vlad.to_arrays())  # type: ignore[arg-type]
