@@ -276,6 +276,12 @@ def test_cli_track_writes_tum_and_rosbag(tmp_path: Path, rng: np.random.Generato
     cmd[cmd.index(str(bag))] = str(tmp_path / "notabag")
     out = subprocess.run(cmd, capture_output=True, text=True)
     assert out.returncode == 2 and "is not a ROS 2 bag" in out.stderr
+    from kse.cli import main
+
+    assert main(["track", str(tmp_path / "in.csv"), str(tmp_path / "o.tum")]) == 2  # not the CSV
+    assert (
+        main(["track", str(tmp_path / "in.csv"), str(tmp_path / "p.csv"), "--origin", "1,2"]) == 2
+    )
 
 
 def _check_fixes(fixes: list[tuple[int, Any]], d: dict[str, Any], frame: Any, ref: Any) -> None:

@@ -86,6 +86,10 @@ def _run(args: argparse.Namespace) -> int:
     import kse
     from kse._io import atomic_write
 
+    if Path(args.output).suffix == ".tum":
+        raise ValueError(
+            f"output: the track CSV must not end in .tum (the TUM file's), got {args.output}"
+        )
     d = read_track_csv(args.input)
     cfg = kse.TrackConfig(
         filter=args.filter,
@@ -157,7 +161,7 @@ def _write_interchange(args: argparse.Namespace, d: dict[str, Any], res: Any) ->
     from kse.outputs import fix_covariances_enu, write_tum
 
     states, ok = np.asarray(res.states), np.asarray(res.initialized, bool)
-    tum = write_tum(Path(args.output).with_suffix(".tum"), d["t"], states, ok)
+    tum = write_tum(Path(args.output).with_suffix(".tum"), d["t"], states, ok)  # checked in _run
     print(f"kse track: TUM trajectory {tum}")
     if args.rosbag is None:
         if args.origin is not None:
