@@ -147,12 +147,18 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--global-descriptors", default=None, help="hloc global-descriptor h5")
     p.add_argument("--seed", type=int, default=0)
     _add_layout(p)
+    p.add_argument(
+        "--backend", default="exact", choices=["exact", "faiss-ivf"],
+        help="faiss-ivf: also build an IVF index for large maps (needs faiss-cpu)",
+    )  # fmt: skip
+    p.add_argument("--nprobe", type=int, default=32, help="IVF cells a query visits")
     _add_jobs(p)
     _add_common(p)
     p.set_defaults(func=_run_index)
 
 
 def _run_index(args: argparse.Namespace) -> int:
+    from kse.frontend.ann import IvfConfig
     from kse.frontend.index import build_index
     from kse.frontend.retrieval import VladConfig
 
@@ -167,6 +173,7 @@ def _run_index(args: argparse.Namespace) -> int:
         global_descriptors=args.global_descriptors,
         progress=not args.no_progress,
         jobs=args.jobs,
+        ivf=IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None,
     )
     print(
         f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
@@ -195,7 +202,7 @@ def register_match(subparsers: Any) -> None:
     p.add_argument("--top-n", type=int, default=10, help="retrieval candidates per query")
     p.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
     p.add_argument("--global-descriptors", default=None, help="hloc global h5 of the queries")
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss"])
+    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
     p.add_argument("--restart", action="store_true", help="ignore partial results")
     p.add_argument("--export-hloc", default=None, help="also write hloc files to this folder")
     g = p.add_argument_group("from hloc outputs (instead of --index)")
@@ -425,13 +432,14 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--fps", type=float, default=10.0, help="frame rate without a manifest")
     p.add_argument("--top-n", type=int, default=10)
     p.add_argument("--ratio", type=float, default=0.8)
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss"])
+    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
     from kse import _core
 
     p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="gsf")
     p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="gm")
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
     p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
+    p.add_argument("--rosbag", default=None, help="also write a ROS 2 bag folder (kse[ros])")
     p.add_argument("--restart", action="store_true", help="ignore partial results")
     p.add_argument(
         "--prior", action="store_true",
@@ -476,7 +484,9 @@ def _run_localize(args: argparse.Namespace) -> int:
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")
     print(f"kse localize: {note}")
-    summary = write_outputs(loc, out, args.filter, args.gating, every=args.every)
+    summary = write_outputs(
+        loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
+    )
     print(f"kse localize: {json.dumps(summary)} -> {out}")
     return 0
 
