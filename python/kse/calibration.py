@@ -409,13 +409,16 @@ def fit_recalibration(
 
 def raw_params(model: Any, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """(N, K, 4) float64 output of a KSE-Net (eager or scripted) with the weights renormalised
-    in float64, as Predictor.predict(calibrated=False) gives it."""
+    in float64, as Predictor.predict(calibrated=False) gives it; run on the model's device."""
     import torch
 
+    from kse.device import module_device
+
     x, m = _check_inputs(dkpm, mask, None)
+    dev = module_device(model)
     with torch.no_grad():
-        out = model(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(m))
-    res: np.ndarray = out.numpy().astype(np.float64)
+        out = model(torch.from_numpy(np.ascontiguousarray(x)).to(dev), torch.from_numpy(m).to(dev))
+    res: np.ndarray = out.cpu().numpy().astype(np.float64)
     res[..., 0] /= res[..., 0].sum(axis=-1, keepdims=True)
     return res
 

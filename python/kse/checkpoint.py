@@ -5,11 +5,12 @@
 The training state is a dict with ``format`` = ``"kse-checkpoint"``, ``version``,
 ``kse_version``, ``config`` (TrainConfig.to_dict()), ``model`` / ``optimizer`` state dicts,
 ``epoch`` (epochs finished), ``history``, ``best_val``, ``best_epoch`` and ``rng`` (torch, numpy
-and Python RNG states). Version 2 files (written since) are a ``torch.save`` wrapper
-``{"format", "version": 2, "sha256", "payload"}`` whose ``payload`` is the ``torch.save`` bytes
-of that state (a uint8 tensor, so that they are stored raw) and ``sha256`` their SHA-256,
-checked on load; version 1 files (the state itself,
-no checksum) still load, with a warning (docs/kse-net.md). This module depends on kse.model and
+and Python RNG states; ``cuda`` too when trained on a CUDA device), every tensor on the CPU.
+Version 2 files (written since) are a ``torch.save`` wrapper ``{"format", "version": 2,
+"sha256", "payload"}`` whose ``payload`` is the ``torch.save`` bytes of that state (a uint8
+tensor, so that they are stored raw) and ``sha256`` their SHA-256,
+checked on load; version 1 files (the state itself, no checksum) still load, with a warning
+(docs/kse-net.md). This module depends on kse.model and
 kse._io only, so that train and predictor can both import it at top level.
 """
 
@@ -40,11 +41,24 @@ __all__ = [
 ]
 
 
+def _to_cpu(obj: Any) -> Any:
+    """``obj`` with every tensor in its dicts, lists and tuples on the CPU (tensors already
+    there are kept as they are, so a CPU run's bytes do not change)."""
+    if isinstance(obj, torch.Tensor):
+        return obj.cpu()
+    if isinstance(obj, dict):
+        return {k: _to_cpu(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return type(obj)(_to_cpu(v) for v in obj)
+    return obj
+
+
 def save_checkpoint(path: str | os.PathLike[str], state: dict[str, Any]) -> None:
     """Write ``state`` as a version-2 checkpoint (payload + SHA-256), atomically (a crash
-    mid-write leaves the old file)."""
+    mid-write leaves the old file). Tensors are saved on the CPU, whatever device they are on,
+    so that a checkpoint loads (and a run resumes) on any machine."""
     buf = io.BytesIO()
-    torch.save(state, buf)
+    torch.save(_to_cpu(state), buf)
     payload = buf.getvalue()
     wrapper = {
         "format": CHECKPOINT_FORMAT,

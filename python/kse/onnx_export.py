@@ -60,12 +60,14 @@ def export_onnx(
     extra: dict[str, Any] | None = None,
     recalibration: Any = None,
 ) -> Path:
-    """Export ``model`` (eval mode, CPU) to ONNX with the kse metadata; written atomically after
-    onnx.checker accepts it."""
+    """Export ``model`` (eval mode, a CPU copy when it is on another device) to ONNX with the
+    kse metadata; written atomically after onnx.checker accepts it."""
     from kse.predictor import _metadata
 
     onnx = _onnx()
-    model = model.eval().cpu()
+    from kse.device import cpu_copy
+
+    model = cpu_copy(model.eval())
     meta = _metadata(model, {"exported_as": "onnx", **(extra or {})}, recalibration)
     b = 2
     dkpm = torch.zeros(b, model.len, 7)

@@ -13,6 +13,10 @@ names without the archive folder, sorted, each as ``name NUL size(8 bytes LE) by
 in the zip) followed by ``kse_meta.json NUL`` and the metadata without that key as compact
 sorted-key JSON. ``load_model`` checks it before torch reads the file, then validates every
 metadata field and the module's output shape; version-1 files (no digest) load with a warning.
+
+Devices (kse.device): ``load_model(path, device="cuda")`` or ``Predictor.to(device)`` runs the
+module there (inputs moved to it, outputs back as float64 numpy); exports always script a CPU
+copy of the model, so the file loads anywhere (libtorch in C++ included).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ from kse._core import __version__
 from kse._io import atomic_write, check_sha256
 from kse.calibration import Recalibration
 from kse.checkpoint import load_checkpoint, model_from_checkpoint
+from kse.device import cpu_copy, resolve_device
 from kse.dkpm import build_dkpm
 from kse.model import KseNet, flush_denormals
 from kse.semantics import CLASS_TABLE_VERSION
@@ -81,14 +86,15 @@ def export_model(
     extra: dict[str, Any] | None = None,
     recalibration: Recalibration | None = None,
 ) -> Path:
-    """Script the model (eval mode, CPU) and write it with its metadata, atomically; a
-    ``recalibration`` (kse.calibration) is stored in the metadata and applied by the Predictor."""
+    """Script the model (eval mode, a CPU copy when it is on another device) and write it with
+    its metadata, atomically; a ``recalibration`` (kse.calibration) is stored in the metadata and
+    applied by the Predictor."""
     path = Path(path)
     if recalibration is not None and not isinstance(recalibration, Recalibration):
         raise ValueError(
             f"recalibration must be a kse.calibration.Recalibration, got {type(recalibration)}"
         )
-    model = model.eval()
+    model = cpu_copy(model.eval())
     # TorchScript is deprecated upstream in favour of torch.export, but it is what libtorch
     # loads from C++ without Python; silence the notice.
     with warnings.catch_warnings():
@@ -180,8 +186,11 @@ def export_checkpoint(
 class Predictor:
     """A loaded KSE-Net: D_kpm arrays -> mixture arrays (float64, car frame)."""
 
-    def __init__(self, module: torch.jit.ScriptModule, metadata: dict[str, Any]) -> None:
-        self.module = module
+    def __init__(
+        self, module: torch.jit.ScriptModule, metadata: dict[str, Any], device: str = "cpu"
+    ) -> None:
+        self.device = resolve_device(device, "device")
+        self.module = module.to(self.device)
         self.metadata = metadata
         self.k: int = int(metadata["k"])
         self.len: int = int(metadata["len"])
@@ -194,8 +203,15 @@ class Predictor:
         return (
             f"Predictor(k={self.k}, len={self.len}, "
             f"kse_version={self.metadata.get('kse_version')!r}, "
-            f"recalibrated={self.recalibration is not None})"
+            f"recalibrated={self.recalibration is not None}, device={str(self.device)!r})"
         )
+
+    def to(self, device: str) -> Predictor:
+        """Run on ``device`` (kse.device) from now on; returns self. ValueError naming
+        ``device`` when it is unknown or not available."""
+        self.device = resolve_device(device, "device")
+        self.module = self.module.to(self.device)
+        return self
 
     def predict(self, dkpm: np.ndarray, mask: np.ndarray, calibrated: bool = True) -> np.ndarray:
         """dkpm (B, Len, 7) or (Len, 7), mask (B, Len) or (Len,) -> (B, K, 4) or (K, 4).
@@ -213,8 +229,9 @@ class Predictor:
         if not np.all(np.isfinite(x)):
             raise ValueError("dkpm must be finite")
         with flush_denormals(), torch.no_grad():
-            out = self.module(torch.from_numpy(np.ascontiguousarray(x)), torch.from_numpy(m))
-        res = out.numpy().astype(np.float64)
+            xt = torch.from_numpy(np.ascontiguousarray(x)).to(self.device)
+            out = self.module(xt, torch.from_numpy(m).to(self.device))
+        res = out.cpu().numpy().astype(np.float64)
         # float32 softmax weights sum to 1 within ~1e-7; renormalise in float64 so that the
         # mixture API's 1e-9 rule holds for what the predictor hands out.
         res[..., 0] /= res[..., 0].sum(axis=-1, keepdims=True)
@@ -240,9 +257,11 @@ class Predictor:
         return self.predict(rows, mask, calibrated=calibrated)
 
 
-def load_model(path: str | os.PathLike[str]) -> Predictor:
-    """Load a file written by `kse export`; ValueError naming the file (and the field) for a
-    wrong, corrupt or modified file (see the module doc)."""
+def load_model(path: str | os.PathLike[str], device: str = "cpu") -> Predictor:
+    """Load a file written by `kse export` to predict on ``device`` (kse.device); ValueError
+    naming the file (and the field) for a wrong, corrupt or modified file (see the module doc),
+    or naming ``device`` when that is unknown or not available."""
+    resolve_device(device, "device")
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"model file not found: {path}")
@@ -278,7 +297,7 @@ def load_model(path: str | os.PathLike[str]) -> Predictor:
     module.eval()
     _check_metadata(path, meta, module)
     try:
-        return Predictor(module, meta)
+        return Predictor(module, meta, device=device)
     except ValueError as exc:
         raise ValueError(f"{path}: recalibration: {exc}") from exc
 

@@ -15,6 +15,11 @@ RESUME_IGNORED (progress bar, thread count) must equal the checkpoint's; without
 yet, resume starts fresh (a note on stderr). Under ``torchrun --nproc_per_node=N`` the same
 code runs data-parallel (DDP, gloo on CPU): each global batch of ``batch_size`` rows is split
 across the ranks and the gradients are averaged, so N processes follow one process's path.
+
+``TrainConfig.device`` (kse.device: "cpu", "cuda", "cuda:N", "auto") holds the model and the rows
+on that device; the weights are initialised and the batches drawn on the CPU, so every device
+starts from the same weights and order, and checkpoints hold CPU tensors: a run resumes on
+another device (device is in RESUME_IGNORED). Under torchrun, "cuda" means cuda:$LOCAL_RANK.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from kse.checkpoint import (
     save_checkpoint,
 )
 from kse.dataset import Dataset
+from kse.device import module_device, resolve_device
 from kse.dkpm import dkpm_for_traversal
 from kse.model import KseNet, ModelConfig, flush_denormals, l2_penalty, mixture_log_prob
 
@@ -61,7 +67,8 @@ __all__ = [
 
 
 # TrainConfig keys that cannot change the trained model: a resumed run may change them.
-RESUME_IGNORED = ("progress", "num_threads")
+# The device is one of them: results agree within float tolerance, not bit for bit, across devices.
+RESUME_IGNORED = ("progress", "num_threads", "device")
 
 
 @dataclass
@@ -78,6 +85,7 @@ class TrainConfig:
     progress: bool = True  # tqdm bar (rank 0)
     num_threads: int = 0  # > 0: torch.set_num_threads(num_threads) for the run (0: leave as is)
     grad_clip: float = 0.0  # > 0: clip the global gradient norm to this (0: off, as the paper)
+    device: str = "cpu"  # torch device of the run: cpu, cuda, cuda:N or auto (kse.device)
 
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
@@ -88,6 +96,7 @@ class TrainConfig:
             raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if not self.grad_clip >= 0:
             raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip}")
+        resolve_device(self.device, "device")
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -158,31 +167,40 @@ def load_training_data(
 
 
 def evaluate_nll(model: torch.nn.Module, data: TrainData, batch: int = 4096) -> float:
-    """Mean mixture NLL of data under the model (no regulariser)."""
+    """Mean mixture NLL of data under the model (no regulariser), on the model's device."""
     if len(data) == 0:
         return float("nan")
     total = 0.0
+    dev = module_device(model)
     with torch.no_grad():
         for a in range(0, len(data), batch):
-            x = torch.from_numpy(data.dkpm[a : a + batch])
-            m = torch.from_numpy(data.mask[a : a + batch])
-            e = torch.from_numpy(data.err[a : a + batch])
+            x = torch.from_numpy(data.dkpm[a : a + batch]).to(dev)
+            m = torch.from_numpy(data.mask[a : a + batch]).to(dev)
+            e = torch.from_numpy(data.err[a : a + batch]).to(dev)
             total += float(-mixture_log_prob(model(x, m), e).sum())
     return total / len(data)
 
 
-def _rng_state() -> dict[str, Any]:
-    return {
+def _rng_state(device: torch.device | None = None) -> dict[str, Any]:
+    """The RNG states to checkpoint; that of the CUDA device too when training on one."""
+    s = {
         "torch": torch.get_rng_state(),
         "numpy": np.random.get_state(),
         "python": random.getstate(),
     }
+    if device is not None and device.type == "cuda":
+        s["cuda"] = torch.cuda.get_rng_state(device)
+    return s
 
 
-def _set_rng_state(s: dict[str, Any]) -> None:
+def _set_rng_state(s: dict[str, Any], device: torch.device | None = None) -> None:
+    """Restore _rng_state's states; a CUDA state only when on CUDA and the checkpoint has one
+    (one written on the CPU resumes on CUDA with the CUDA RNG as torch.manual_seed left it)."""
     torch.set_rng_state(s["torch"])
     np.random.set_state(s["numpy"])
     random.setstate(s["python"])
+    if device is not None and device.type == "cuda" and "cuda" in s:
+        torch.cuda.set_rng_state(s["cuda"], device)
 
 
 def _plot(history: dict[str, list[float]], path: Path) -> None:
@@ -236,7 +254,7 @@ def _train_epoch(
         idx = order[a : a + bs]
         if idx.numel() < world:
             break  # a tail batch too small to give every rank a row
-        mine = idx[rank::world]
+        mine = idx[rank::world].to(dkpm.device)
         logp = mixture_log_prob(net(dkpm[mine], mask[mine]), err[mine])
         reg = l2_penalty(model)
         # Sum over this rank's rows scaled by world / |batch|: DDP's gradient average over the
@@ -313,10 +331,11 @@ def _train(
 
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
+    device = _run_device(config, world)
     torch.manual_seed(config.seed)
     np.random.seed(config.seed % 2**32)
     random.seed(config.seed)
-    model = KseNet(config.model)
+    model = KseNet(config.model).to(device)  # initialised on the CPU, then moved
     optim = torch.optim.Adam(model.parameters(), lr=config.lr)
     history: dict[str, list[float]] = {"train": [], "val": []}
     best_val, best_epoch, start = math.inf, -1, 0
@@ -326,12 +345,13 @@ def _train(
         optim.load_state_dict(ck["optimizer"])
         history = ck["history"]
         best_val, best_epoch, start = ck["best_val"], ck["best_epoch"], ck["epoch"]
-        _set_rng_state(ck["rng"])
+        _set_rng_state(ck["rng"], device)
     net: torch.nn.Module = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model)
+        ids = [device.index] if device.type == "cuda" else None
+        net = torch.nn.parallel.DistributedDataParallel(model, device_ids=ids)
 
-    tensors = tuple(torch.from_numpy(a) for a in (data.dkpm, data.mask, data.err))
+    tensors = tuple(torch.from_numpy(a).to(device) for a in (data.dkpm, data.mask, data.err))
     end = config.epochs if stop_after is None else min(config.epochs, start + stop_after)
     bar = tqdm(
         range(start, end),
@@ -361,7 +381,7 @@ def _train(
             "history": history,
             "best_val": best_val,
             "best_epoch": best_epoch,
-            "rng": _rng_state(),
+            "rng": _rng_state(device),
         }
         if out is not None and rank == 0:
             if improved:
@@ -378,6 +398,16 @@ def _train(
         dist.barrier()
     model.eval()
     return TrainResult(model, history, best_epoch, best_val, out)
+
+
+def _run_device(config: TrainConfig, world: int) -> torch.device:
+    """config.device as a torch.device; plain "cuda" under torchrun is this rank's GPU."""
+    device = resolve_device(config.device, "device")
+    if device.type == "cuda" and world > 1 and device.index is None:
+        device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    if device.type == "cuda" and device.index is None:
+        device = torch.device("cuda", torch.cuda.current_device())
+    return device
 
 
 def config_from_json(text: str) -> TrainConfig:

@@ -33,6 +33,11 @@ def register_train(subparsers: Any) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument(
+        "--device",
+        default="cpu",
+        help="torch device: cpu (default), cuda, cuda:N or auto (cuda if available, else cpu)",
+    )
     p.set_defaults(func=_train)
 
 
@@ -95,6 +100,7 @@ def _train(args: argparse.Namespace) -> int:
         seed=args.seed,
         progress=not args.no_progress,
         num_threads=args.threads,
+        device=args.device,
     )
     ds = Dataset.open(args.dataset)
     train_splits = [s for s in args.train_splits.split(",") if s]
