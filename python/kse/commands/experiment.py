@@ -20,6 +20,11 @@ def _common(p: argparse.ArgumentParser) -> None:
         help="override one config key, e.g. --set epochs=5 (repeatable)",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument(
+        "--device",
+        default=None,
+        help="torch device of KSE-Net: cpu, cuda, cuda:N or auto (default: the config's, cpu)",
+    )
 
 
 def register_demo(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
@@ -68,6 +73,8 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
             over[key] = value
     if args.seed is not None:
         over["seed"] = args.seed
+    if args.device is not None:
+        over["device"] = args.device
     if getattr(args, "dataset", None):
         over["dataset"] = args.dataset
     return over

@@ -40,6 +40,9 @@ class ExperimentConfig:
     recalibrate: bool = True
     track: dict[str, Any] = field(default_factory=dict)  # kse.TrackConfig overrides
     plot_every: int = 10  # ellipse every n-th step in trajectory plots
+    # torch device of KSE-Net's training and prediction (kse.device: cpu, cuda, cuda:N, auto);
+    # a resumed run may change it (steps.RESUME_IGNORED): devices agree within float tolerance
+    device: str = "cpu"
 
     @classmethod
     def load(
@@ -76,3 +79,6 @@ class ExperimentConfig:
             raise ValueError("epochs, len and batch_size must be >= 1")
         if not 0 < self.val_fraction < 0.5:
             raise ValueError(f"val_fraction must lie in (0, 0.5), got {self.val_fraction}")
+        from kse.device import resolve_device
+
+        resolve_device(self.device, "device")

@@ -34,7 +34,7 @@ __all__ = [
 
 # ExperimentConfig keys that change no result (the run's name, how often plots draw an
 # ellipse): a resumed run may change them.
-RESUME_IGNORED = ("name", "plot_every")
+RESUME_IGNORED = ("name", "plot_every", "device")
 
 
 class _State:
@@ -275,10 +275,11 @@ class KseNetModel:
             epochs=cfg.epochs,
             seed=cfg.seed + k,
             progress=self.progress,
+            device=cfg.device,
         )
         resume = (self.dir / "checkpoint.pt").is_file()
         res = train(tcfg, data.data_tr, val=data.data_va, out_dir=self.dir, resume=resume)
-        model = res.model
+        model = res.model.cpu()  # recalibration and export on the CPU, as in a CPU run
         if (self.dir / "best.pt").is_file():  # the best validation epoch, not the last one
             model.load_state_dict(load_checkpoint(self.dir / "best.pt")["model"])
             model.eval()
@@ -320,7 +321,7 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
         t0 = time.time()
         arrays: dict[str, np.ndarray] = {}
         for net in nets:
-            pred = load_model(net.path)
+            pred = load_model(net.path, device=net.cfg.device)
             for q in queries:
                 arrays[f"{q.tr.name}/{net.key}"] = pred.predict(q.dkpm, q.mask)
                 if pred.recalibration is not None:
