@@ -131,7 +131,9 @@ def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
 
     cfg = ExperimentConfig.load(profile="quick")
     _State(tmp_path, cfg).mark("dataset", 1.0)
-    renamed = ExperimentConfig.load(profile="quick", overrides={"name": "x", "plot_every": 3})
+    renamed = ExperimentConfig.load(
+        profile="quick", overrides={"name": "x", "plot_every": 3, "device": "auto"}
+    )  # "auto": valid with or without CUDA; the device changes results within float tolerance
     assert _State(tmp_path, renamed).done("dataset")  # resumed, finished step kept
     other = ExperimentConfig.load(profile="quick", overrides={"seed": 7, "levels": [0.0]})
     with pytest.raises(ValueError, match=r"setting 'levels' differs: stored \[.*\], now \[0.0\]; "
