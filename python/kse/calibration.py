@@ -386,7 +386,11 @@ def fit_recalibration(
     # (floor_per_regime; fitted on whole held-out drives, docs/kse-net.md) or one floor for all
     # fixes, fitted with one global scale, with a scale per regime under it.
     typical = _typical_sigma(p)
-    tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes), lv, fl, typical)
+    # (the global fit is only needed with one regime or one floor for all: it is most of the
+    # cost of a fit, a full grid of floors over every fitting fix)
+    tau, c = 0.0, 1.0
+    if k == 1 or not floor_per_regime:
+        tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes), lv, fl, typical)
     scales, taus, counts = [c], [tau], [p.shape[0]]
     if k > 1:
         scales, taus, counts = [], [], []
