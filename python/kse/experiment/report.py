@@ -63,12 +63,13 @@ def plot_fig3(
         panels.append(
             ev.CalibrationPanel(f"GM 2-D HPD level (K={kfig})", q.tr.condition, ev.d2_hpd(e, gm))
         )
-        if raw is not None and not np.array_equal(raw(q)[ok], gm):
+        gm_raw = raw(q)[ok] if raw is not None else gm
+        if not np.array_equal(gm_raw, gm):
             panels.append(
                 ev.CalibrationPanel(
                     f"GM 2-D HPD level (K={kfig}, not recalibrated)",
                     q.tr.condition,
-                    ev.d2_hpd(e, raw(q)[ok]),
+                    ev.d2_hpd(e, gm_raw),
                 )
             )
     ev.plot_calibration(panels, out / "fig3_calibration.png")

@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from kse._io import write_json_atomic, write_text_atomic
-from kse.dataset import Dataset
+from kse.dataset import Dataset, Traversal
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.report import _plot_consistency, _plot_trajectories, _report, plot_fig3
 from kse.experiment.steps import (
@@ -54,12 +54,11 @@ def _table1(
     return table
 
 
-def _recall(ds: Dataset, eval_q: list[_Query]) -> dict[str, Any]:
+def _recall(refs: list[Traversal], eval_q: list[_Query]) -> dict[str, Any]:
     """Recall@N of the global retrieval at 25 / 10 m per evaluation drive (kse.frontend.recall),
     against every reference's label; {} when the dataset keeps no candidates."""
     from kse.frontend.recall import recall_at_n_xy
 
-    refs = [ds.load(name) for name in ds.references()]
     if not refs or any(r.gps_xy is None for r in refs):
         return {}
     ref_xy = np.concatenate([r.gps_xy for r in refs if r.gps_xy is not None])
@@ -88,9 +87,10 @@ def run_experiment(
     ds_dir = Path(cfg.dataset) if cfg.dataset else out / "dataset"
     _simulate(cfg, state, ds_dir, out, progress)
     ds = Dataset.open(ds_dir)
-    train_q = _prepare(ds, "train", cfg.len)
-    eval_q = _prepare(ds, "eval", cfg.len)
-    val_q = _prepare(ds, "val", cfg.len, required=False)  # held-out drives (recalibration)
+    refs = [ds.load(name) for name in ds.references()]
+    train_q = _prepare(ds, "train", cfg.len, refs)
+    eval_q = _prepare(ds, "eval", cfg.len, refs)
+    val_q = _prepare(ds, "val", cfg.len, refs, required=False)  # held-out drives (recalibration)
     conditions = [q.tr.condition for q in eval_q]
     data = _fit_data(train_q, cfg)
 
@@ -128,7 +128,7 @@ def run_experiment(
     consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out)
     summary = {
         "config": asdict(cfg),
-        "recall": _recall(ds, eval_q),
+        "recall": _recall(refs, eval_q),
         "conditions": conditions,
         "table1": table,
         "calibration": calib_rows,

@@ -103,8 +103,12 @@ class _Query:
     n_kpm: np.ndarray  # (N,)
 
 
-def _prepare(ds: Dataset, split: str, length: int, required: bool = True) -> list[_Query]:
-    ref_sizes = [ds.load(name).frame_sizes() for name in ds.references()]
+def _prepare(
+    ds: Dataset, split: str, length: int, refs: list[Traversal], required: bool = True
+) -> list[_Query]:
+    """The query traversals of one split with their D_kpm; refs: the dataset's references (read
+    once by the caller, in Dataset.references() order)."""
+    ref_sizes = [r.frame_sizes() for r in refs]
     out = []
     for tr in ds.queries(split=split):
         rows, mask, n_kpm = dkpm_for_traversal(tr, length, ref_sizes or None)

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from kse._io import atomic_write
-from kse.frontend.retrieval import GlobalIndex, faiss_available, l2_normalize
+from kse.frontend.retrieval import GlobalIndex, check_queries, faiss_available
 
 __all__ = ["ANN_FILE", "BACKENDS", "IvfConfig", "IvfIndex", "build_ivf", "open_global_index"]
 
@@ -132,16 +132,7 @@ class IvfIndex:
 
     def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-n by cosine (approximate: IVF candidates re-ranked exactly), best first."""
-        q = np.asarray(queries, np.float32)
-        q = q[None] if q.ndim == 1 else q
-        if q.ndim != 2 or q.shape[1] != self.dim:
-            raise ValueError(f"queries must have shape (M, {self.dim}), got {q.shape}")
-        if n < 1:
-            raise ValueError(f"n must be >= 1, got {n}")
-        if not np.all(np.isfinite(q)):
-            raise ValueError("queries must be finite")
-        n = min(int(n), len(self))
-        q = np.ascontiguousarray(l2_normalize(q))
+        q, n = check_queries(queries, n, self.dim, len(self))
         _, cand = self.index.search(q, min(len(self), self.rerank * n))
         out_i = np.empty((len(q), n), np.int64)
         out_s = np.empty((len(q), n), np.float32)

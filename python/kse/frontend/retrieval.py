@@ -24,6 +24,7 @@ __all__ = [
     "Vlad",
     "VladPcaWarning",
     "GlobalIndex",
+    "check_queries",
     "l2_normalize",
     "faiss_available",
 ]
@@ -31,6 +32,21 @@ __all__ = [
 
 class VladPcaWarning(UserWarning):
     """The VLAD PCA got fewer dimensions than asked (or none): too few reference images."""
+
+
+def check_queries(queries: Any, n: int, dim: int, size: int) -> tuple[np.ndarray, int]:
+    """The (M, dim) queries of a search (one (dim,) query too), checked and L2-normalised as
+    contiguous float32, and n (>= 1) capped at the database size; for every index backend."""
+    q = np.asarray(queries, np.float32)
+    if q.ndim == 1:
+        q = q[None]
+    if q.ndim != 2 or q.shape[1] != dim:
+        raise ValueError(f"queries must have shape (M, {dim}), got {q.shape}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError("queries must be finite")
+    return np.ascontiguousarray(l2_normalize(q)), min(int(n), size)
 
 
 def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
@@ -280,17 +296,7 @@ class GlobalIndex:
     def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-n by cosine for (M, D) queries: (indices (M, n) int64, similarities (M, n)),
         best first; n is capped at the database size. Ties go to the lower index."""
-        q = np.asarray(queries, np.float32)
-        if q.ndim == 1:
-            q = q[None]
-        if q.ndim != 2 or q.shape[1] != self.dim:
-            raise ValueError(f"queries must have shape (M, {self.dim}), got {q.shape}")
-        if n < 1:
-            raise ValueError(f"n must be >= 1, got {n}")
-        if not np.all(np.isfinite(q)):
-            raise ValueError("queries must be finite")
-        n = min(int(n), len(self))
-        q = np.ascontiguousarray(l2_normalize(q))
+        q, n = check_queries(queries, n, self.dim, len(self))
         if self._faiss is not None:
             sims, idx = self._faiss.search(q, n)
             return idx.astype(np.int64), sims.astype(np.float32)
