@@ -120,6 +120,56 @@ def test_quick_has_the_vapor_row(quick_run: tuple[Path, dict]) -> None:
     assert names == sorted([*ds.references(), *(q.name for q in ds.queries("eval"))])
 
 
+def test_vapor_renders_do_not_depend_on_the_number_of_processes(
+    quick_run: tuple[Path, dict], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The render step in 1 and in 2 worker processes, in chunks that cut the traversals, writes
+    the quick run's files again; a frame equals kse.sim.render_traversals' image of it (the
+    independent path, PNG lossless); a drive the World does not build is refused by name."""
+    import cv2
+
+    from kse.dataset import Dataset
+    from kse.experiment import vapor as ev
+    from kse.experiment.config import ExperimentConfig
+    from kse.experiment.steps import _State
+    from kse.sim.render import render_traversals
+
+    out, summary = quick_run
+    ds = Dataset.open(out / "dataset")
+    cfg = ExperimentConfig(**summary["config"])
+    trs = [ds.load(ds.references()[0]), next(iter(ds.queries("eval")))]
+    monkeypatch.setattr(ev, "RENDER_CHUNK", 37)
+    got = {}
+    for jobs in (1, 2):
+        d = tmp_path / f"j{jobs}"
+        d.mkdir()
+        model = ev.VaporModel(cfg, d, _State(d, cfg), progress=False)
+        model.jobs = jobs
+        got[jobs] = model._renders(ds, trs)
+    for tr in trs:
+        with np.load(out / "vapor" / "renders" / f"{tr.name}.npz") as z:
+            np.testing.assert_array_equal(got[1][tr.name], z["images"])
+            np.testing.assert_array_equal(got[2][tr.name], z["images"])
+            frames = z["frames"]
+    world = ev.simulated_world(ds)
+    q = trs[1]
+    pick = np.array([0, len(frames) // 2, len(frames) - 1])
+    render_traversals(world, tmp_path / "ref", names=[q.name], frames={q.name: pick},
+                      image_size=(64, 40), progress=False)  # fmt: skip
+    for i in pick:
+        img = cv2.imread(str(tmp_path / "ref" / "images" / q.name / f"{i:06d}.png"))
+        np.testing.assert_array_equal(got[2][q.name][i], img)
+    moved = ds.load(q.name)
+    moved.gt_xy = moved.gt_xy + 3.0
+    d = tmp_path / "moved"
+    d.mkdir()
+    model = ev.VaporModel(cfg, d, _State(d, cfg), progress=False)
+    model.jobs = 1
+    with pytest.raises(ValueError, match=f"{q.name}: the dataset's drive is not the one"):
+        model._renders(ds, [moved])
+    assert not (d / "vapor" / "renders" / f"{q.name}.npz").exists()
+
+
 def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
     quick_run: tuple[Path, dict], tmp_path: Path
 ) -> None:

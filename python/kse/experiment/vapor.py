@@ -16,6 +16,7 @@ filters, ``params(q)`` the mixture rows about it (car frame of VAPOR's own headi
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -33,26 +34,53 @@ __all__ = ["VaporModel", "simulated_world"]
 SEED_OFFSET = 7_000
 
 
-def simulated_world(ds: Dataset) -> Any:
-    """The kse.sim World a simulated dataset was generated from (rebuilt from the config in its
-    manifest), or None for a dataset that kse.sim did not write."""
+def _sim_config(ds: Dataset) -> dict[str, Any] | None:
+    """The kse.sim config in a simulated dataset's manifest, or None for a dataset that kse.sim
+    did not write."""
     meta = ds.manifest.get("meta", {})
     if meta.get("generator") != "kse.sim" or "config" not in meta:
         return None
+    return dict(meta["config"])
+
+
+def simulated_world(ds: Dataset) -> Any:
+    """The kse.sim World a simulated dataset was generated from (rebuilt from the config in its
+    manifest), or None for a dataset that kse.sim did not write."""
+    config = _sim_config(ds)
+    if config is None:
+        return None
     from kse.sim import SimConfig, build_world
 
-    return build_world(SimConfig.from_dict(meta["config"]))
+    return build_world(SimConfig.from_dict(config))
 
 
-def _render(world: Any, tr: Traversal, frames: np.ndarray, size: list[int], bar: Any) -> Any:
-    """(n, H, W, 3) uint8 renders of a traversal's frames, as kse.sim.render_traversals seeds
-    them (same noise per frame)."""
+# frames per render task: small enough for a steady progress bar and an even split over the
+# worker processes, large enough that a task's pickling is noise next to its rendering
+RENDER_CHUNK = 1000
+
+_WORKER_WORLD: Any = None  # the World of a render worker process (built once per process)
+
+
+def _init_render_worker(config: dict[str, Any]) -> None:
+    global _WORKER_WORLD
+    from kse.sim import SimConfig, build_world
+
+    _WORKER_WORLD = build_world(SimConfig.from_dict(config))
+
+
+def _render_frames(
+    world: Any, name: str, frames: np.ndarray, size: list[int], n: int, gt_xy: np.ndarray
+) -> np.ndarray:
+    """(len(frames), H, W, 3) uint8 renders of a traversal's frames, as
+    kse.sim.render_traversals seeds them (same noise per frame), so a frame's image does not
+    depend on who renders it. ``n`` and ``gt_xy`` (the frames' positions) are the dataset's: a
+    drive that the World does not build is refused."""
     from kse.sim.render import Renderer
 
-    plan = world.traversal(tr.name)
-    if len(plan.t) != len(tr) or not np.allclose(plan.xy, tr.gt_xy):
+    plan = world.traversal(name)
+    if len(plan.t) != n or not np.allclose(plan.xy[frames], gt_xy):
         raise ValueError(
-            f"{tr.name}: the dataset's drive is not the one its simulator config builds "
+            f"{name}: the dataset's drive is not the one its simulator config builds "
             "(re-simulate, or set vapor=false)"
         )
     renderer = Renderer(world, image_size=(size[0], size[1]))
@@ -62,8 +90,11 @@ def _render(world: Any, tr: Traversal, frames: np.ndarray, size: list[int], bar:
         out[j], _ = renderer.render(
             plan.xy[i], plan.heading[i], plan.condition, plan.index, seed=plan.index * 100003 + i
         )
-        bar.update(1)
     return out
+
+
+def _render_task(task: tuple[str, np.ndarray, list[int], int, np.ndarray]) -> np.ndarray:
+    return _render_frames(_WORKER_WORLD, *task)
 
 
 class VaporModel:
@@ -80,6 +111,8 @@ class VaporModel:
         self.dir = out / "vapor"
         self.seed = cfg.seed + SEED_OFFSET
         self.pred: dict[str, np.ndarray] = {}
+        # render worker processes (the renders are the same for any number; see _render_missing)
+        self.jobs = max(1, os.cpu_count() or 1)
 
     def _frames(self, tr: Traversal) -> np.ndarray:
         step = self.vcfg.ref_stride if tr.role == "reference" else 1
@@ -87,7 +120,7 @@ class VaporModel:
 
     def _renders(self, ds: Dataset, trs: list[Traversal]) -> dict[str, np.ndarray]:
         """Step vapor_render: the cached renders of every traversal (rendering the missing ones
-        from the World that ds was simulated from)."""
+        from the World that ds was simulated from, in ``jobs`` worker processes)."""
         from tqdm import tqdm
 
         rdir = self.dir / "renders"
@@ -95,19 +128,8 @@ class VaporModel:
         done = self.state.done("vapor_render")
         t0 = time.time()
         todo = [tr for tr in trs if not (rdir / f"{tr.name}.npz").is_file()]
-        world = simulated_world(ds) if todo else None
-        if todo and world is None:
-            raise ValueError(f"{ds.root}: VAPOR renders its images, and kse.sim did not write it")
-        n = sum(len(self._frames(tr)) for tr in todo)
         if todo:
-            _log(f"VAPOR: rendering {n} frames at {self.vcfg.image_size[0]}x"
-                 f"{self.vcfg.image_size[1]} ({len(todo)} traversals)")  # fmt: skip
-        bar = tqdm(total=n, desc="VAPOR: render", unit="img", disable=not self.progress)
-        for tr in todo:
-            frames = self._frames(tr)
-            imgs = _render(world, tr, frames, self.vcfg.image_size, bar)
-            _save_npz(rdir / f"{tr.name}.npz", images=imgs, frames=frames)
-        bar.close()
+            self._render_missing(ds, todo, rdir, tqdm)
         out = {}
         for tr in trs:
             with np.load(rdir / f"{tr.name}.npz") as z:
@@ -118,6 +140,57 @@ class VaporModel:
             sizes = {tr.name: len(out[tr.name]) for tr in trs}
             self.state.mark("vapor_render", time.time() - t0, {"frames": sizes})
         return out
+
+    def _render_missing(self, ds: Dataset, todo: list[Traversal], rdir: Path, tqdm: Any) -> None:
+        """Renders the traversals in ``todo`` in chunks of RENDER_CHUNK frames, each written to
+        its npz (atomically) once all its chunks are in: an interrupted render resumes at the
+        first traversal it had not finished. The chunks are rendered in order and the images do
+        not depend on the process that renders them, so any ``jobs`` gives the same files."""
+        config = _sim_config(ds)
+        if config is None:
+            raise ValueError(f"{ds.root}: VAPOR renders its images, and kse.sim did not write it")
+        size = self.vcfg.image_size
+        tasks, owner = [], []
+        for tr in todo:
+            frames = self._frames(tr)
+            for c0 in range(0, len(frames), RENDER_CHUNK):
+                f = frames[c0 : c0 + RENDER_CHUNK]
+                tasks.append((tr.name, f, size, len(tr), tr.gt_xy[f]))
+                owner.append(tr)
+        n = sum(len(t[1]) for t in tasks)
+        jobs = max(1, min(self.jobs, len(tasks)))
+        _log(
+            f"VAPOR: rendering {n} frames at {size[0]}x{size[1]} ({len(todo)} traversals, "
+            f"{jobs} process{'es' if jobs > 1 else ''})"
+        )
+        bar = tqdm(total=n, desc="VAPOR: render", unit="img", disable=not self.progress)
+        pool = None
+        if jobs > 1:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn, not fork: the parent has torch's and OpenCV's thread pools running
+            pool = ProcessPoolExecutor(
+                jobs, multiprocessing.get_context("spawn"), _init_render_worker, (config,)
+            )
+            results = pool.map(_render_task, tasks)
+        else:
+            world = simulated_world(ds)
+            results = (_render_frames(world, *t) for t in tasks)
+        try:
+            parts: list[np.ndarray] = []
+            for k, imgs in enumerate(results):
+                parts.append(imgs)
+                bar.update(len(imgs))
+                tr = owner[k]
+                if k + 1 == len(tasks) or owner[k + 1] is not tr:
+                    imgs_tr = np.concatenate(parts)
+                    _save_npz(rdir / f"{tr.name}.npz", images=imgs_tr, frames=self._frames(tr))
+                    parts = []
+        finally:
+            bar.close()
+            if pool is not None:
+                pool.shutdown(cancel_futures=True)
 
     def _train(self, refs: list[Traversal], renders: dict[str, np.ndarray]) -> Any:
         """Step vapor_train: on the references' images, GPS labels and headings only."""
