@@ -180,7 +180,7 @@ py::ssize_t mixture_components(const Array& mix, py::ssize_t n) {
 
 PyTrackResult run_track_py(const py::object& t_obj, const py::object& fixes_obj,
                            const py::object& mix_obj, const TrackConfig& config,
-                           const py::object& gt_obj) {
+                           const py::object& gt_obj, const py::object& sigma_obj) {
   const Array t = as_array(t_obj, "t");
   KSE_CHECK(t.ndim() == 1, "t: must have shape (N,), got " << shape_str(t));
   const py::ssize_t n = t.shape(0);
@@ -198,14 +198,23 @@ PyTrackResult run_track_py(const py::object& t_obj, const py::object& fixes_obj,
               "ground_truth: must have shape (N, 2) = (" << n << ", 2), got " << shape_str(gt));
     gt_rows = n;
   }
+  Array sig;
+  py::ssize_t sig_rows = 0;
+  if (!sigma_obj.is_none()) {
+    sig = as_array(sigma_obj, "error_sigma");
+    KSE_CHECK(sig.ndim() == 1 && sig.shape(0) == n,
+              "error_sigma: must have shape (N,) = (" << n << ",), got " << shape_str(sig));
+    sig_rows = n;
+  }
   const Eigen::Map<const Eigen::VectorXd> tm(t.data(), n);
   const Eigen::Map<const RowsX2> fm(fixes.data(), n, 2);
   const Eigen::Map<const RowsX4> mm(mix.data(), n * k, 4);
   const Eigen::Map<const RowsX2> gm(gt_rows ? gt.data() : nullptr, gt_rows, 2);
+  const Eigen::Map<const Eigen::VectorXd> sm(sig_rows ? sig.data() : nullptr, sig_rows);
   TrackResult r;
   {
     py::gil_scoped_release release;
-    r = run_track(tm, fm, mm, config, gm);
+    r = run_track(tm, fm, mm, config, gm, sm);
   }
   return to_python(r);
 }
@@ -258,7 +267,10 @@ void bind_track(py::module_& m) {
   bind_track_result(m);
   m.def("run_track", &run_track_py, py::arg("t"), py::arg("fixes"), py::arg("mixtures"),
         py::arg("config") = TrackConfig{}, py::arg("ground_truth") = py::none(),
-        "Filter a traversal: t (N), fixes (N, 2) NaN = no fix, mixtures (N, K, 4) car frame.");
+        py::arg("error_sigma") = py::none(),
+        "Filter a traversal: t (N), fixes (N, 2) NaN = no fix, mixtures (N, K, 4) car frame; "
+        "error_sigma (N) m: each fix's time-correlated error part (isotropic), the mixture then "
+        "being the white part (error_share must be 0).");
 }
 
 }  // namespace kse::py

@@ -65,6 +65,7 @@ std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& 
                                        const Eigen::Ref<const RowsX2>& fixes,
                                        const Eigen::Ref<const RowsX4>& mixtures,
                                        const Eigen::Ref<const RowsX2>& ground_truth,
+                                       const Eigen::Ref<const Eigen::VectorXd>& error_sigma,
                                        const TrackConfig& config, int& k_count) {
   const Eigen::Index n = t.size();
   KSE_CHECK(n >= 1, "t: must have at least one time stamp");
@@ -84,6 +85,13 @@ std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& 
                                                              << " rows");
   KSE_CHECK(ground_truth.allFinite(), "ground_truth: must be finite");
   config.check();
+  const bool sig = error_sigma.size() > 0;
+  KSE_CHECK(!sig || error_sigma.size() == n,
+            "error_sigma: must have shape (N,) with N = " << n << ", got " << error_sigma.size());
+  KSE_CHECK(!sig || config.error_share == 0.0,
+            "error_share: must be 0 with a per-fix error_sigma (one correlated part), got "
+                << config.error_share);
+  if (sig) config.sigma_points.check(7, "sigma_points");
   std::vector<std::uint8_t> has_fix(n, 0);
   for (Eigen::Index i = 0; i < n; ++i) {
     const bool nx = std::isnan(fixes(i, 0)), ny = std::isnan(fixes(i, 1));
@@ -103,9 +111,34 @@ std::vector<std::uint8_t> check_inputs(const Eigen::Ref<const Eigen::VectorXd>& 
                             << " m for the filters, got component " << k << " (" << row(1) << ", "
                             << row(2) << ")");
     }
+    KSE_CHECK(!sig || (std::isfinite(error_sigma(i)) && error_sigma(i) >= kTrackSigmaMin),
+              "error_sigma[" << i << "]: must be finite and >= " << kTrackSigmaMin
+                             << " m where there is a fix, got " << error_sigma(i));
     has_fix[i] = 1;
   }
   return has_fix;
+}
+
+// The mixture rows with each fix's correlated part added, (cov + min(sigma, max_sigma)^2 I): the
+// total noise of a fix, which the start from the fixes reads (rows without a fix are copied).
+RowsX4 with_correlated_part(const Eigen::Ref<const RowsX4>& mix,
+                            const Eigen::Ref<const Eigen::VectorXd>& sigma, int k_count,
+                            double max_sigma) {
+  RowsX4 out = mix;
+  for (Eigen::Index i = 0; i < sigma.size(); ++i) {
+    if (!std::isfinite(sigma(i))) continue;
+    const double s = std::min(sigma(i), max_sigma);
+    for (int k = 0; k < k_count; ++k) {
+      auto row = out.row(i * k_count + k);
+      if (!row.allFinite()) continue;
+      const double vx = row(1) * row(1) + s * s, vy = row(2) * row(2) + s * s;
+      const double cxy = row(3) * row(1) * row(2);
+      row(1) = std::sqrt(vx);
+      row(2) = std::sqrt(vy);
+      row(3) = cxy / (row(1) * row(2));
+    }
+  }
+  return out;
 }
 
 // chi2_2 quantile at 0.999: -2 ln(0.001).
@@ -116,8 +149,20 @@ class TrackRun {
  public:
   TrackRun(const Eigen::Ref<const Eigen::VectorXd>& t, const Eigen::Ref<const RowsX2>& fixes,
            const Eigen::Ref<const RowsX4>& mix, const Eigen::Ref<const RowsX2>& gt,
-           const TrackConfig& c, std::vector<std::uint8_t> has_fix, int k_count)
-      : t_(t), fixes_(fixes), mix_(mix), gt_(gt), c_(c), k_(k_count), n_(t.size()) {
+           const Eigen::Ref<const Eigen::VectorXd>& sigma, const TrackConfig& c,
+           std::vector<std::uint8_t> has_fix, int k_count)
+      : t_(t),
+        fixes_(fixes),
+        mix_(mix),
+        gt_(gt),
+        sigma_(sigma),
+        c_(c),
+        k_(k_count),
+        n_(t.size()),
+        correlated_(c.error_share > 0.0 || sigma.size() > 0),
+        total_(sigma.size() > 0 ? with_correlated_part(mix, sigma, k_count, c.error_max_sigma)
+                                : RowsX4()),
+        start_mix_(sigma.size() > 0 ? Eigen::Ref<const RowsX4>(total_) : mix) {
     res_.has_fix = std::move(has_fix);
     res_.states.resize(n_, 5);
     res_.covs.assign(n_, Mat5::Zero());
@@ -150,27 +195,42 @@ class TrackRun {
   }
 
  private:
+  // What a start from the fixes reads: each fix's total noise (with a per-fix error_sigma, the
+  // mixture plus the correlated part; error_share splits the mixture itself).
   [[nodiscard]] TrackInputs inputs() const {
-    return TrackInputs{t_, fixes_, mix_, k_, res_.has_fix};
+    return TrackInputs{t_, fixes_, start_mix_, k_, res_.has_fix};
+  }
+
+  // Step i's noise in the inertial frame of `heading`: the white part (the mixture, less the
+  // error_share) and the correlated part (error_share of the dominant component, or the
+  // per-fix error_sigma^2 I), bounded by error_max_sigma.
+  void fill_noise(Eigen::Index i, double heading, StepNoise& out) const {
+    if (sigma_.size() == 0) {
+      detail::fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, c_.error_max_sigma,
+                         out);
+      return;
+    }
+    detail::fill_noise(mix_, static_cast<int>(i), k_, heading, 0.0, out);
+    const double s = std::min(sigma_(i), c_.error_max_sigma);
+    out.correlated = s * s * Mat2::Identity();
   }
 
   // The correlated part's covariance of the first fix at or after `from`, rotated with heading.
   Mat2 error_cov_at(Eigen::Index from, double heading) const {
-    if (!(c_.error_share > 0.0)) return Mat2::Zero();
+    if (!correlated_) return Mat2::Zero();
     for (Eigen::Index i = from; i < n_; ++i) {
       if (!res_.has_fix[i]) continue;
       StepNoise nz;
-      detail::fill_noise(mix_, static_cast<int>(i), k_, heading, c_.error_share, c_.error_max_sigma,
-                         nz);
+      fill_noise(i, heading, nz);
       return nz.correlated;
     }
-    return c_.error_share * Mat2::Identity();
+    return (sigma_.size() > 0 ? 1.0 : c_.error_share) * Mat2::Identity();
   }
 
   void make_filter(const Vec5& s0, const Mat5& p0, Eigen::Index at) {
     last_b_ = error_cov_at(at, s0(2));
     try {
-      filter_ = detail::make_track_filter(c_, s0, p0, last_b_);
+      filter_ = detail::make_track_filter(c_, s0, p0, last_b_, correlated_);
     } catch (const InvalidArgument& e) {
       throw InvalidArgument(std::string(c_.initial_state ? "initial_cov/config: " : "") + e.what());
     }
@@ -228,9 +288,8 @@ class TrackRun {
     // The fix error's covariance at step i (the fix's dominant component, rotated with the
     // heading before the prediction), or the last one where there is no fix; m sub-steps of
     // correlation exp(-h / tau) with one covariance are exactly one step of exp(-dt / tau).
-    if (c_.error_share > 0.0 && res_.has_fix[i]) {
-      detail::fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
-                         c_.error_max_sigma, noise_);
+    if (correlated_ && res_.has_fix[i]) {
+      fill_noise(i, filter_->heading(), noise_);
       last_b_ = noise_.correlated;
     }
     const double phi = std::exp(-h / c_.error_tau);
@@ -241,8 +300,7 @@ class TrackRun {
   void use_fix(Eigen::Index i) {
     ++res_.n_fixes;
     const Vec2 z = fixes_.row(i).transpose();
-    detail::fill_noise(mix_, static_cast<int>(i), k_, filter_->heading(), c_.error_share,
-                       c_.error_max_sigma, noise_);
+    fill_noise(i, filter_->heading(), noise_);
     // NIS under the step's noise, and under its dominant component alone (lost track below).
     double nis_dom = 0.0;
     filter_->nis(z, noise_.condensed, (1.0 - c_.error_share) * noise_.dominant, res_.nis(i),
@@ -315,9 +373,13 @@ class TrackRun {
   const Eigen::Ref<const RowsX2>& fixes_;
   const Eigen::Ref<const RowsX4>& mix_;
   const Eigen::Ref<const RowsX2>& gt_;
+  const Eigen::Ref<const Eigen::VectorXd>& sigma_;
   const TrackConfig& c_;
   const int k_;
   const Eigen::Index n_;
+  const bool correlated_;  // the filter carries the fix-error state
+  const RowsX4 total_;     // with error_sigma: the mixture plus each fix's correlated part
+  const Eigen::Ref<const RowsX4> start_mix_;
   TrackResult res_;
   std::unique_ptr<TrackFilter> filter_;
   detail::Start first_, pending_;
@@ -335,11 +397,14 @@ class TrackRun {
 TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
                       const Eigen::Ref<const RowsX2>& fixes,
                       const Eigen::Ref<const RowsX4>& mixtures, const TrackConfig& config,
-                      const Eigen::Ref<const RowsX2>& ground_truth) {
+                      const Eigen::Ref<const RowsX2>& ground_truth,
+                      const Eigen::Ref<const Eigen::VectorXd>& error_sigma) {
   int k_count = 0;
   std::vector<std::uint8_t> has_fix =
-      check_inputs(t, fixes, mixtures, ground_truth, config, k_count);
-  return TrackRun(t, fixes, mixtures, ground_truth, config, std::move(has_fix), k_count).run();
+      check_inputs(t, fixes, mixtures, ground_truth, error_sigma, config, k_count);
+  return TrackRun(t, fixes, mixtures, ground_truth, error_sigma, config, std::move(has_fix),
+                  k_count)
+      .run();
 }
 
 }  // namespace kse

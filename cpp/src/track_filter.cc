@@ -161,9 +161,9 @@ class GsfAdapter final : public TrackFilter {
 }  // namespace
 
 std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5& s0, const Mat5& p0,
-                                               const Mat2& b0) {
+                                               const Mat2& b0, bool correlated) {
   const bool gsf = c.filter == FilterKind::kGsf;
-  if (!(c.error_share > 0.0)) {
+  if (!correlated) {
     if (gsf) return std::make_unique<GsfAdapter<5>>(s0, p0, c.sigma_points, c.gsf);
     return std::make_unique<SpfAdapter<5>>(s0, p0, c.sigma_points);
   }

@@ -452,6 +452,7 @@ def run_track(
     mixtures: _FilterArrayLike,
     config: TrackConfig = ...,
     ground_truth: _FilterArrayLike | None = None,
+    error_sigma: _FilterArrayLike | None = None,
 ) -> TrackResult: ...
 
 # --- end ctrv, sr_ukf, gsf, track ---

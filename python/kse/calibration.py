@@ -181,6 +181,29 @@ class Recalibration:
         r = self.regimes(dkpm, mask)
         return transform_params(p, np.asarray(self.scale)[r], np.asarray(self.floor)[r])
 
+    def split(
+        self,
+        params: np.ndarray,
+        dkpm: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``apply`` in its two parts: the mixtures scaled only, scale^2 R (N, K, 4), and each
+        fix's floor (N,) m, so that apply = scale^2 R + floor^2 I. The floor is the part of the
+        error that no input shows; kse.run_track can take it as the time-correlated part
+        (``error_sigma``) and the scaled mixture as the white part (docs/filters.md)."""
+        p = _check_params(params)
+        if self.n_regimes == 1:
+            r = np.zeros(p.shape[0], dtype=np.int64)
+        else:
+            if dkpm is None or mask is None:
+                raise ValueError(
+                    f"dkpm and mask are needed: this recalibration has {self.n_regimes} "
+                    "regimes chosen from the inputs"
+                )
+            _check_inputs(dkpm, mask, p.shape[0])
+            r = self.regimes(dkpm, mask)
+        return transform_params(p, np.asarray(self.scale)[r], 0.0), np.asarray(self.floor)[r]
+
     def to_dict(self) -> dict[str, Any]:
         return {"format": FORMAT, "version": VERSION, **asdict(self)}
 

@@ -390,3 +390,75 @@ def estimate_error_correlation(
         stride=stride,
     )
     return result, diag
+
+
+RegimeSegment = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # t, errors, params, regime
+
+
+def estimate_regime_sigma(
+    segments: Sequence[RegimeSegment],
+    tau: float,
+    n_regimes: int,
+    *,
+    lags: Sequence[float] = (1.0, 2.0),
+    inlier_d2: float = INLIER_D2_99,
+    min_sigma: float = 0.05,
+) -> np.ndarray:
+    """Per regime r, the size sigma_r (m, per axis) of the fix error's time-correlated part,
+    from the autocovariance of the car-frame errors in metres (no normalisation: the part that
+    persists need not scale with the predicted covariance):
+
+        sigma_r^2 = sum over pairs of (e_i . e_j / 2) / exp(-dt_ij / tau)  /  number of pairs,
+
+    over inlier fixes i of regime r (d2 < inlier_d2 under their dominant component, as in
+    estimate_error_correlation) and, for each lag L in ``lags`` (s), j the first fix of the
+    same traversal at least L later, kept when it is an inlier and dt_ij < 2 L. Under the
+    filters' model e = b + w (b Gauss-Markov with covariance sigma_r^2 I and correlation
+    exp(-dt / tau), w white) each pair's term has mean sigma_r^2 when the regime holds over the
+    lag. A regime with fewer than MIN_INLIERS pairs gets the pooled estimate; estimates are
+    floored at min_sigma. segments: one (t (N,), errors (N, 2), params (N, K, 4), regime (N,)
+    int) per traversal, NaN error rows = no fix. Returns (n_regimes,) float64."""
+    if isinstance(n_regimes, bool) or not isinstance(n_regimes, numbers.Integral) or n_regimes < 1:
+        raise ValueError(f"n_regimes must be an integer >= 1, got {n_regimes!r}")
+    if not (isinstance(tau, numbers.Real) and tau > 0):
+        raise ValueError(f"tau must be > 0 seconds (inf allowed), got {tau!r}")
+    lag_arr = np.asarray(lags, np.float64)
+    if lag_arr.ndim != 1 or lag_arr.size < 1 or not np.all(np.isfinite(lag_arr) & (lag_arr > 0)):
+        raise ValueError(f"lags must be positive seconds, got {list(lags)}")
+    if not min_sigma > 0:
+        raise ValueError(f"min_sigma must be > 0, got {min_sigma}")
+    sums = np.zeros(n_regimes)
+    counts = np.zeros(n_regimes, dtype=np.int64)
+    for i, seg in enumerate(segments):
+        if not isinstance(seg, Sequence) or len(seg) != 4:
+            raise ValueError(f"segments[{i}] must be a (t, errors, params, regime) tuple")
+        t, eta = _check_segment(i, seg[:3])
+        e_all = np.asarray(seg[1], np.float64)
+        reg_all = np.asarray(seg[3])
+        if reg_all.shape != (e_all.shape[0],):
+            raise ValueError(f"segments[{i}]: regime must have shape ({e_all.shape[0]},)")
+        ok = np.all(np.isfinite(e_all), axis=1)
+        e, reg = e_all[ok], reg_all[ok].astype(np.int64)
+        if reg.size and (reg.min() < 0 or reg.max() >= n_regimes):
+            raise ValueError(f"segments[{i}]: regime indices must lie in [0, {n_regimes})")
+        inl = np.einsum("ni,ni->n", eta, eta) < inlier_d2
+        origin = np.flatnonzero(inl)
+        for lag in lag_arr:
+            j = np.searchsorted(t, t[origin] + lag, side="left")
+            inside = j < t.shape[0]
+            o, jj = origin[inside], j[inside]
+            dt = t[jj] - t[o]
+            keep = (dt < 2 * lag) & inl[jj]
+            o, jj, dt = o[keep], jj[keep], dt[keep]
+            term = 0.5 * np.einsum("ni,ni->n", e[o], e[jj]) * np.exp(dt / tau)
+            np.add.at(sums, reg[o], term)
+            np.add.at(counts, reg[o], 1)
+    total = int(counts.sum())
+    if total < MIN_INLIERS:
+        raise ValueError(
+            f"segments: only {total} pairs of inlier fixes at lags {list(lags)} s; "
+            f"need at least {MIN_INLIERS}"
+        )
+    pooled = float(sums.sum()) / total
+    var = np.where(counts >= MIN_INLIERS, sums / np.maximum(counts, 1), pooled)
+    return np.sqrt(np.maximum(var, min_sigma**2))

@@ -7,6 +7,7 @@
 
 #include <cmath>
 #include <random>
+#include <string>
 #include <vector>
 
 #include "kse/errors.h"
@@ -132,6 +133,61 @@ TEST(TrackRun, BadCorrelationSettingsThrow) {
   c.error_tau = 1.0;
   c.max_speed = -1.0;
   EXPECT_THROW((void)kse::run_track(d.t, d.fixes, d.mix, c), kse::InvalidArgument);
+}
+
+TEST(TrackRun, PerFixErrorSigmaIsTheShareModelForIsotropicNoise) {
+  // One isotropic component of 2 m with error_share 0.6 against its white part sqrt(0.4) * 2 m
+  // with error_sigma = sqrt(0.6) * 2 m per fix: the same filter (two code paths), every gate.
+  const int n = 200;
+  Drive d = straight_drive(n, {50}, 3);
+  RowsX4 mix(n, 4), white(n, 4);
+  for (int i = 0; i < n; ++i) {
+    mix.row(i) << 1.0, 2.0, 2.0, 0.0;
+    white.row(i) << 1.0, 2.0 * std::sqrt(0.4), 2.0 * std::sqrt(0.4), 0.0;
+  }
+  const Eigen::VectorXd sigma = Eigen::VectorXd::Constant(n, 2.0 * std::sqrt(0.6));
+  for (auto filter : {kse::FilterKind::kSpf, kse::FilterKind::kGsf}) {
+    for (auto gating :
+         {kse::GatingMode::kNone, kse::GatingMode::kChi2, kse::GatingMode::kMixtureChi2}) {
+      kse::TrackConfig c;
+      c.filter = filter;
+      c.gating = gating;
+      c.reject_level = gating == kse::GatingMode::kNone ? 0.0 : 0.01;
+      c.error_tau = 5.0;
+      kse::Vec5 s0;
+      s0 << 0.0, 0.0, 0.0, 10.0, 0.0;
+      c.initial_state = s0;
+      kse::TrackConfig cs = c;
+      cs.error_share = 0.6;
+      const kse::TrackResult a = kse::run_track(d.t, d.fixes, mix, cs, d.truth);
+      const kse::TrackResult b = kse::run_track(d.t, d.fixes, white, c, d.truth, sigma);
+      EXPECT_LT((a.states - b.states).cwiseAbs().maxCoeff(), 1e-8);
+      EXPECT_EQ(a.rejected, b.rejected);
+      EXPECT_NEAR(a.anees, b.anees, 1e-8);
+    }
+  }
+}
+
+TEST(TrackRun, BadErrorSigmaThrowsNamingIt) {
+  const Drive d = straight_drive(20, {}, 1);
+  kse::TrackConfig c;
+  const auto message = [&](const Eigen::VectorXd& s, const kse::TrackConfig& cc) {
+    try {
+      (void)kse::run_track(d.t, d.fixes, d.mix, cc, RowsX2(0, 2), s);
+    } catch (const kse::InvalidArgument& e) {
+      return std::string(e.what());
+    }
+    return std::string();
+  };
+  EXPECT_NE(message(Eigen::VectorXd::Ones(19), c).find("error_sigma: must have shape (N,)"),
+            std::string::npos);
+  Eigen::VectorXd s = Eigen::VectorXd::Ones(20);
+  s(4) = -1.0;
+  EXPECT_NE(message(s, c).find("error_sigma[4]: must be finite and >= 1e-06"), std::string::npos);
+  s(4) = 1.0;
+  c.error_share = 0.5;
+  EXPECT_NE(message(s, c).find("error_share: must be 0 with a per-fix error_sigma"),
+            std::string::npos);
 }
 
 TEST(FilterCorrelated, FixErrorStepIsTheExactLinearPrediction) {

@@ -157,6 +157,35 @@ def test_transform_is_scaled_covariance_plus_isotropic_floor() -> None:
     np.testing.assert_array_equal(q[..., 0], p[..., 0])
 
 
+def test_split_is_apply_in_two_parts() -> None:
+    """split gives scale^2 R and the floor per fix: scale^2 R + floor^2 I is apply's output
+    (covariances written out by hand); regimes come from the inputs as in apply."""
+    rng = np.random.default_rng(16)
+    n = 400
+    many = np.arange(n) % 2 == 0
+    p = toy_mixtures(n, rng)
+    x, m = toy_inputs(n, rng, many)
+    rc = Recalibration(
+        scale=[1.3, 0.6],
+        floor=[0.2, 1.1],
+        centroids=[[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],
+        feature_mean=[0.0, 0.0, 0.0],
+        feature_std=[1.0, 1.0, 1.0],
+    )
+    white, floor = rc.split(p, x, m)
+    r = rc.regimes(x, m)
+    np.testing.assert_array_equal(floor, np.asarray(rc.floor)[r])
+    np.testing.assert_allclose(white[..., 1], p[..., 1] * np.asarray(rc.scale)[r][:, None])
+    np.testing.assert_allclose(white[..., 3], p[..., 3])  # scaling keeps the correlation
+    np.testing.assert_allclose(transform_params(white, 1.0, floor), rc.apply(p, x, m), rtol=1e-12)
+    with pytest.raises(ValueError, match="dkpm and mask are needed"):
+        rc.split(p)
+    one = Recalibration(scale=[2.0], floor=[0.5])
+    w1, f1 = one.split(p)
+    np.testing.assert_allclose(w1[..., 1:3], 2.0 * p[..., 1:3])
+    np.testing.assert_array_equal(f1, np.full(n, 0.5))
+
+
 def test_input_features() -> None:
     x = np.zeros((2, 4, 7), np.float32)
     m = np.array([[True, True, False, False], [False] * 4])

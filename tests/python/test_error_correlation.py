@@ -244,3 +244,52 @@ def test_bad_input_names_the_argument() -> None:
     e2, p2 = e.copy(), p.copy()
     e2[::7], p2[::7] = np.nan, np.nan
     assert estimate_error_correlation([(t, e2, p2)]).share > 0
+
+
+def _regime_drive(rng: np.random.Generator, n: int, sizes: list[float], tau: float):
+    """10 Hz; the regime cycles through `sizes` every 300 s (30 tau: its variance settles in the
+    first few per cent of a block); error = Gauss-Markov part of the regime's size (the filters'
+    model: innovation variance (1 - phi^2) size^2) + white 0.7 m."""
+    t = np.arange(n) * 0.1
+    reg = (t // 300).astype(int) % len(sizes)
+    s = np.asarray(sizes)[reg]
+    phi = np.exp(-0.1 / tau)
+    b = np.zeros((n, 2))
+    b[0] = rng.normal(0, s[0], 2)
+    for i in range(1, n):
+        b[i] = phi * b[i - 1] + rng.normal(0, s[i] * np.sqrt(1 - phi**2), 2)
+    e = b + rng.normal(0, 0.7, (n, 2))
+    tot = np.sqrt(s**2 + 0.49)
+    params = np.stack([np.ones(n), tot, tot, np.zeros(n)], 1)[:, None, :]
+    return t, e, params, reg
+
+
+def test_regime_sigma_recovers_the_sizes_per_regime() -> None:
+    from kse.error_correlation import estimate_regime_sigma
+
+    rng = np.random.default_rng(11)
+    sizes, tau = [0.8, 2.0, 3.5], 10.0
+    segs = [_regime_drive(rng, 18000, sizes, tau) for _ in range(4)]
+    got = estimate_regime_sigma(segs, tau, 3)
+    np.testing.assert_allclose(got, sizes, rtol=0.1)
+    # white errors only: no correlated part (floored at min_sigma's order)
+    t, e, p, reg = segs[0]
+    white = rng.normal(0, 1.0, e.shape)
+    got_w = estimate_regime_sigma([(t, white, p, reg)], tau, 3)
+    assert np.all(got_w < 0.2)
+
+
+def test_regime_sigma_errors_name_the_argument() -> None:
+    from kse.error_correlation import estimate_regime_sigma
+
+    t, e, p, reg = _regime_drive(np.random.default_rng(0), 4000, [1.0, 2.0], 10.0)
+    with pytest.raises(ValueError, match="n_regimes must be an integer >= 1"):
+        estimate_regime_sigma([(t, e, p, reg)], 10.0, 0)
+    with pytest.raises(ValueError, match=r"regime indices must lie in \[0, 1\)"):
+        estimate_regime_sigma([(t, e, p, reg)], 10.0, 1)
+    with pytest.raises(ValueError, match="tau must be > 0"):
+        estimate_regime_sigma([(t, e, p, reg)], -1.0, 2)
+    with pytest.raises(ValueError, match=r"regime must have shape \(4000,\)"):
+        estimate_regime_sigma([(t, e, p, reg[:-1])], 10.0, 2)
+    with pytest.raises(ValueError, match="lags must be positive"):
+        estimate_regime_sigma([(t, e, p, reg)], 10.0, 2, lags=[0.0])

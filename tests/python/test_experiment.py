@@ -33,11 +33,14 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     cfg = ExperimentConfig.load(profile="quick")
     rows = _table_rows(cfg)
     # paper layout: VAPOR, 3 baseline rows + per K: 2 (no gating) + 3 per gating level; then
-    # the correlated-error rows: the baseline SPF and per K the SPF and GSF, at every level
+    # the correlated-error rows: the baseline SPF and per K the SPF and GSF, at every level; then
+    # per K the SPF and GSF with the correlated part per regime, at every level
     paper = 1 + 3 + len(cfg.components) * (2 + 3 * 2)
-    assert len(rows) == paper + 3 + len(cfg.components) * 2 * 3
+    corr_rows = 3 + len(cfg.components) * 2 * 3
+    assert len(rows) == paper + corr_rows + len(cfg.components) * 2 * 3
     assert all("error_model" not in r for r in rows[:paper])
-    assert all(r["error_model"] == "correlated" for r in rows[paper:])
+    assert all(r["error_model"] == "correlated" for r in rows[paper : paper + corr_rows])
+    assert all(r["error_model"] == "regime" for r in rows[paper + corr_rows :])
     table = summary["table1"]
     assert [r["label"] for r in table] == [r["label"] for r in rows]
     for r in table:
@@ -63,6 +66,16 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     assert all(0 <= c["share"] < 1 for c in corr.values())
     rec = table[summary["recommended_row"] - 1]
     assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
+    assert (rec["error_model"], rec["level"]) == ("regime", 0.01)
+    for key in ("k1", "k3"):  # the per-regime sizes: one per recalibration regime, > 0
+        c = corr[key]
+        state = json.loads((out / "state.json").read_text())
+        n_reg = len(state["done"][f"train_{key}"]["recalibration"]["scale"])
+        assert len(c["regime_sigma"]) == n_reg and min(c["regime_sigma"]) > 0
+        assert c["regime_scale"] in [f["scale"] for f in c["regime_fit"]]
+        assert c["regime_scale"] == min(c["regime_fit"], key=lambda f: f["loss"])["scale"]
+        beside = json.loads((out / "models" / key / "error_correlation.json").read_text())
+        assert beside == c
     # Recall@N of the simulated retrieval per evaluation drive (its candidates are stored)
     assert set(summary["recall"]) == {"sunny", "night", "snowy"}
     for rec in summary["recall"].values():
@@ -170,6 +183,28 @@ def test_vapor_renders_do_not_depend_on_the_number_of_processes(
     assert not (d / "vapor" / "renders" / f"{q.name}.npz").exists()
 
 
+def test_localize_reads_the_experiments_error_correlation_file(
+    quick_run: tuple[Path, dict],
+) -> None:
+    """The file beside each model holds the per-regime sizes too; `kse localize` / `kse track`
+    read its share, tau and bound from it (the regime keys are the experiment's own)."""
+    import argparse
+
+    import kse
+    from kse.commands.track import apply_error_args
+
+    out, summary = quick_run
+    model = out / "models" / "k3" / "kse_net.pt"
+    c = summary["error_correlation"]["k3"]
+    cfg = kse.TrackConfig()
+    args = argparse.Namespace(error_correlation=None, error_share=None, error_tau=None)
+    note = apply_error_args(cfg, args, str(model))
+    assert cfg.error_share == pytest.approx(c["share"])
+    assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
+    assert cfg.error_max_sigma == pytest.approx(c["max_sigma"])
+    assert "error_correlation.json" in note
+
+
 def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
     quick_run: tuple[Path, dict], tmp_path: Path
 ) -> None:
@@ -270,6 +305,7 @@ def test_table_layout_is_the_papers() -> None:
     cfg = ExperimentConfig(components=[2], levels=[0.0, 0.01])
     b, k = "baseline [chen2023]", "KSE-Net K=2"
     cb, ck = f"{b}, correlated fix errors", f"{k}, correlated fix errors"
+    kr = f"{k}, correlated fix errors per regime"
     want = [
         ("VAPOR [zangeneh2023]", "vapor", "VAPOR GSF", "gsf", "none", 0.0),
         (b, "nkpm", "baseline SPF", "spf", "none", 0.0),
@@ -285,13 +321,17 @@ def test_table_layout_is_the_papers() -> None:
         (ck, "k2", "SPF + corr.", "spf", "chi2", 0.01),
         (ck, "k2", "GSF + corr.", "gsf", "none", 0.0),
         (ck, "k2", "GSF + corr.", "gsf", "mixture_chi2", 0.01),
+        (kr, "k2", "SPF + regime corr.", "spf", "none", 0.0),
+        (kr, "k2", "SPF + regime corr.", "spf", "chi2", 0.01),
+        (kr, "k2", "GSF + regime corr.", "gsf", "none", 0.0),
+        (kr, "k2", "GSF + regime corr.", "gsf", "mixture_chi2", 0.01),
     ]
     rows = _table_rows(cfg)
     got = [
         (r["group"], r["mixture"], r["label"], r["filter"], r["gating"], r["level"]) for r in rows
     ]
     assert got == want
-    assert [r.get("error_model") for r in rows] == [None] * 8 + ["correlated"] * 6
+    assert [r.get("error_model") for r in rows] == [None] * 8 + ["correlated"] * 6 + ["regime"] * 4
     # vapor off (or a dataset kse.sim did not write): the same rows without row 1
     assert _table_rows(ExperimentConfig(components=[2], levels=[0.0, 0.01], vapor=False)) == (
         _table_rows(cfg, vapor=False)

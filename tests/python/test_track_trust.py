@@ -53,6 +53,95 @@ def test_correlated_filter_is_consistent_where_the_white_one_is_not(filt: str) -
             assert anees > hi, (name, anees, hi)
 
 
+@pytest.mark.parametrize("filt", FILTERS)
+def test_per_fix_error_sigma_is_the_share_model_where_they_agree(filt: str) -> None:
+    """An isotropic mixture sigma with error_share c is the same filter as the white part
+    sqrt(1 - c) sigma with error_sigma = sqrt(c) sigma per fix (two code paths, one model; the
+    same start, as the start from the fixes reads the mixture given)."""
+    rng = np.random.default_rng(5)
+    share, tau = 0.6, 8.0
+    t, fixes, mix, gt = _ar1_drive(rng, 300, share, tau)
+    mix3 = mix[:, None, :]  # (N, 1, 4)
+    white = mix3.copy()
+    white[..., 1:3] *= np.sqrt(1 - share)
+    sig = np.full(len(t), np.sqrt(share) * 2.0)
+    start = np.array([gt[0, 0], gt[0, 1], 0.0, 10.0, 0.0])
+    for gating, level in (("none", 0.0), ("chi2", 0.01), ("mixture_chi2", 0.01)):
+        base = dict(filter=filt, gating=gating, reject_level=level, error_tau=tau,
+                    initial_state=start)  # fmt: skip
+        a = kse.run_track(t, fixes, mix3, kse.TrackConfig(**base, error_share=share), gt)
+        b = kse.run_track(t, fixes, white, kse.TrackConfig(**base), gt, error_sigma=sig)
+        np.testing.assert_allclose(a.states, b.states, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(a.covs, b.covs, rtol=1e-8, atol=1e-10)
+        np.testing.assert_array_equal(a.rejected, b.rejected)
+
+
+@pytest.mark.parametrize("filt", FILTERS)
+def test_per_fix_error_sigma_is_consistent_where_a_share_is_not(filt: str) -> None:
+    """Fix errors whose correlated part has its own size per fix (two regimes of 1 and 4 m
+    alternating every 20 s, white part 1 m, tau 10 s): the filter given error_sigma per fix has
+    its ANEES in the chi2 band in both regimes; one share of each fix's covariance cannot say
+    both sizes."""
+    rng = np.random.default_rng(7)
+    n, tau, runs = 600, 10.0, 40
+    t = np.arange(n) * 0.1
+    big = (t // 20).astype(int) % 2 == 1
+    sb = np.where(big, 4.0, 1.0)
+    phi = np.exp(-0.1 / tau)
+    mix = np.tile(np.array([[[1.0, 1.0, 1.0, 0.0]]]), (n, 1, 1))
+    total = mix.copy()
+    total[:, 0, 1] = total[:, 0, 2] = np.sqrt(1.0 + sb**2)
+    # one step late in each 20 s block (the regime has held for 17 s), after the first block
+    late = np.flatnonzero((np.round(t * 10).astype(int) % 200 == 170) & (t > 20))
+    nees: dict[tuple[str, bool], list[float]] = {}
+    share = float(np.mean(sb**2 / (1 + sb**2)))
+    for _ in range(runs):
+        heading = 0.002 * t
+        gt = np.cumsum(np.stack([10 * np.cos(heading), 10 * np.sin(heading)], 1) * 0.1, axis=0)
+        b = np.zeros((n, 2))  # the filters' Gauss-Markov model with the regime's size
+        b[0] = rng.normal(0, sb[0], 2)
+        for i in range(1, n):
+            b[i] = phi * b[i - 1] + rng.normal(0, sb[i] * np.sqrt(1 - phi**2), 2)
+        fixes = gt + b + rng.normal(0, 1.0, (n, 2))
+        r = kse.run_track(t, fixes, mix, kse.TrackConfig(filter=filt, error_tau=tau), gt,
+                          error_sigma=sb)  # fmt: skip
+        cfg_s = kse.TrackConfig(filter=filt, error_tau=tau, error_share=share)
+        rs = kse.run_track(t, fixes, total, cfg_s, gt)
+        assert r.nees is not None and rs.nees is not None
+        for name, res in (("sigma", r), ("share", rs)):
+            for i in late:
+                nees.setdefault((name, bool(big[i])), []).append(float(res.nees[i]))
+    # Oracle: the mean of R independent chi2_2 draws lies in chi2_{2R}/R's 95 % band.
+    outside = []
+    for (name, regime), vals in nees.items():
+        v = np.asarray(vals)
+        lo, hi = stats.chi2.ppf([0.025, 0.975], 2 * v.size) / v.size
+        inside = lo <= v.mean() <= hi
+        if name == "sigma":
+            assert inside, (name, regime, v.mean(), lo, hi)
+        elif not inside:
+            outside.append((regime, v.mean()))
+    assert outside, "one share fits both regimes"
+
+
+def test_error_sigma_errors_name_the_argument() -> None:
+    t, fixes, mix, gt = _ar1_drive(np.random.default_rng(1), 50, 0.0, 1.0)
+    ok = np.ones(len(t))
+    with pytest.raises(ValueError, match=r"error_sigma: must have shape \(N,\) = \(50,\)"):
+        kse.run_track(t, fixes, mix, error_sigma=ok[:-1])
+    bad = ok.copy()
+    bad[7] = np.nan
+    with pytest.raises(ValueError, match=r"error_sigma\[7\]: must be finite and >= 1e-06"):
+        kse.run_track(t, fixes, mix, error_sigma=bad)
+    bad[7] = 0.0
+    with pytest.raises(ValueError, match=r"error_sigma\[7\]"):
+        kse.run_track(t, fixes, mix, error_sigma=bad)
+    fixes[7] = np.nan  # no fix there: the entry is not used
+    assert kse.run_track(t, fixes, mix, error_sigma=bad).n_fixes > 0
+    with pytest.raises(ValueError, match="error_share: must be 0 with a per-fix error_sigma"):
+        kse.run_track(t, fixes, mix, kse.TrackConfig(error_share=0.5), error_sigma=ok)
+
+
 @pytest.mark.parametrize("share", [0.0, 0.6])
 def test_gsf_with_one_component_equals_the_spf(share: float) -> None:
     rng = np.random.default_rng(3)

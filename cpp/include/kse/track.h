@@ -119,12 +119,20 @@ inline constexpr double kCredibilityLevels[3] = {0.683, 0.954, 0.997};
 /// least 1e-6 m (a sharper fix would make the filter's covariance singular). Weights must sum to 1
 /// within kWeightSumTol (1e-6: float32 network output) and are renormalised. Throws InvalidArgument
 /// naming the argument.
+///
+/// error_sigma (N) or empty: the time-correlated fix-error part given per fix instead of as
+/// error_share of the mixture. Each fix's error is then b + w, with w the mixture as given
+/// (white) and b the Gauss-Markov part of covariance error_sigma[i]^2 I (isotropic, the same in
+/// every frame; bounded by error_max_sigma) and correlation exp(-dt / error_tau). Entries must be
+/// finite and >= 1e-6 m where there is a fix (ignored elsewhere); error_share must be 0 with it.
+/// A start from the fixes reads each fix's total noise, the mixture plus error_sigma[i]^2 I.
 [[nodiscard]] TrackResult run_track(
     const Eigen::Ref<const Eigen::VectorXd>& t,
     const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>>& fixes,
     const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>>& mixtures,
     const TrackConfig& config,
     const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>>&
-        ground_truth = Eigen::Matrix<double, 0, 2, Eigen::RowMajor>());
+        ground_truth = Eigen::Matrix<double, 0, 2, Eigen::RowMajor>(),
+    const Eigen::Ref<const Eigen::VectorXd>& error_sigma = Eigen::VectorXd());
 
 }  // namespace kse

@@ -58,11 +58,12 @@ class TrackFilter {
   [[nodiscard]] virtual std::int64_t merges() const = 0;
 };
 
-// The filter TrackConfig asks for, started at N(s0, p0); with config.error_share > 0 the fix
-// error b ~ N(0, b0) is appended (independent of the vehicle state), m = p + b.
+// The filter TrackConfig asks for, started at N(s0, p0); with `correlated` (error_share > 0 or a
+// per-fix error_sigma) the fix error b ~ N(0, b0) is appended (independent of the vehicle
+// state), m = p + b.
 [[nodiscard]] std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& config,
                                                              const Vec5& s0, const Mat5& p0,
-                                                             const Mat2& b0);
+                                                             const Mat2& b0, bool correlated);
 
 // The gate of TrackConfig::gating at reject_level: true = reject the fix. nis is the
 // filter's NIS of z (chi2 gate); nu is z minus the predicted measurement's centre.

@@ -40,6 +40,11 @@ def read_track_csv(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
+# keys of error_correlation.json that only the experiment's per-regime rows read (its filters
+# need each fix's recalibration regime; `kse track` and `kse localize` use share and tau)
+REGIME_KEYS = ("regime_sigma", "regime_scale", "regime_fit")
+
+
 def add_error_args(p: argparse.ArgumentParser) -> None:
     """The time-correlated fix-error options shared by `kse track` and `kse localize`."""
     g = p.add_argument_group("time-correlated fix errors (docs/filters.md)")
@@ -69,6 +74,9 @@ def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = Non
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"--error-correlation: cannot read {path}: {e}") from e
         max_sigma = raw.pop("max_sigma", None) if isinstance(raw, dict) else None
+        if isinstance(raw, dict):  # the experiment's per-regime sizes: not used here (yet)
+            for key in REGIME_KEYS:
+                raw.pop(key, None)
         c = ErrorCorrelation.from_json(raw)
         cfg.error_share, cfg.error_tau = c.share, c.tau
         if max_sigma is not None:

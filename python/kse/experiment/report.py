@@ -17,7 +17,14 @@ from kse._io import write_text_atomic
 from kse.dataset import Dataset
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.steps import _Query, _State
-from kse.experiment.table import RECOMMENDED, _csv, _recommended_row, _track_config
+from kse.experiment.table import (
+    RECOMMENDED,
+    RECOMMENDED_LABEL,
+    _csv,
+    _error_sigma,
+    _recommended_row,
+    _track_config,
+)
 
 __all__ = ["plot_fig3"]
 
@@ -108,6 +115,7 @@ def _plot_consistency(
     corr: dict[str, Any],
     cfg: ExperimentConfig,
     out: Path,
+    sigmas: Any = None,
 ) -> list[str]:
     """Per condition: error over time against the filter's 68.3 / 95.4 / 99.7 % radius and the
     windowed NEES with its band, for the baseline (its first row), the paper's K=max row with the
@@ -133,6 +141,7 @@ def _plot_consistency(
                 mixtures(q, r["mixture"]),
                 _track_config(r, cfg, corr),
                 ground_truth=q.tr.gt_xy,
+                error_sigma=_error_sigma(r, q, sigmas),
             )
             on = np.asarray(res.initialized)
             gate = "" if r["level"] == 0 else f", {r['gating']} {r['level'] * 100:g}%"
@@ -160,6 +169,7 @@ def _plot_trajectories(
     cfg: ExperimentConfig,
     out: Path,
     corr: dict[str, Any],
+    sigmas: Any = None,
 ) -> list[str]:
     import kse
     from kse.plotting import plot_track
@@ -174,6 +184,7 @@ def _plot_trajectories(
             mixtures(q, method),
             _track_config(spec, cfg, corr),
             ground_truth=q.tr.gt_xy,
+            error_sigma=_error_sigma(spec, q, sigmas),
         )
         name = f"trajectory_{q.tr.condition}.png"
         plot_track(
@@ -185,8 +196,8 @@ def _plot_trajectories(
             fixes=q.tr.fix_xy,
             rejected=np.asarray(res.rejected),
             every=cfg.plot_every,
-            title=f"{q.tr.condition}: recommended GSF + corr. with KSE-Net {method.upper()} "
-            f"(d_err {res.d_err:.2f} m)",
+            title=f"{q.tr.condition}: recommended {RECOMMENDED_LABEL} with KSE-Net "
+            f"{method.upper()} (d_err {res.d_err:.2f} m)",
         )
         files.append(name)
     return files

@@ -26,6 +26,7 @@ from kse.experiment.steps import (
     _log,
     _prepare,
     _Query,
+    _regime_error_sigma,
     _simulate,
     _State,
     predict_all,
@@ -46,6 +47,7 @@ def _table1(
     progress: bool,
     fixes: Any = None,
     vapor: bool = False,
+    sigmas: Any = None,
 ) -> list[dict[str, Any]]:
     """Step 6: every row of Table I (table1.json; resumed when done)."""
     table_path = out / "table1.json"
@@ -53,7 +55,7 @@ def _table1(
         return list(json.loads(table_path.read_text()))
     t0 = time.time()
     rows = _table_rows(cfg, vapor=vapor)
-    table = _run_table(rows, eval_q, mixtures, corr, cfg, progress, fixes)
+    table = _run_table(rows, eval_q, mixtures, corr, cfg, progress, fixes, sigmas)
     write_json_atomic(table_path, table)
     state.mark("table1", time.time() - t0)
     return table
@@ -163,12 +165,24 @@ def run_experiment(
     # 4b. time correlation of the fix errors, per uncertainty model, on the held-out drives (the
     # training drives without them): never on the evaluation drives
     corr = _error_correlations(val_q or train_q, mixtures, cfg, out)
+    # 4c. the correlated part's size per recalibration regime, on the same held-out drives
+    _regime_error_sigma(nets, val_q or train_q, mixtures, corr, cfg, out)
+    regime_cache: dict[tuple[str, str], np.ndarray] = {}
+
+    def sigmas(q: _Query, method: str) -> np.ndarray:
+        key = (q.tr.name, method)
+        if key not in regime_cache:
+            regime_cache[key] = models[method].regimes(q)  # type: ignore[attr-defined]
+        return np.asarray(corr[method]["regime_sigma"])[regime_cache[key]]
+
     # 5. Fig. 3
     assert const.cov is not None
     raw = max(nets, key=lambda n: n.k).raw_params
     calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out, raw, vapor)
     # 6. Table I
-    table = _table1(eval_q, mixtures, corr, cfg, state, out, progress, fixes, vapor is not None)
+    table = _table1(
+        eval_q, mixtures, corr, cfg, state, out, progress, fixes, vapor is not None, sigmas
+    )
     vapor_info = _vapor_summary(vapor, table, eval_q)
     own = (
         {"vapor": {c: v["mean"] for c, v in vapor_info["fix_error"].items()}} if vapor_info else {}
@@ -179,8 +193,8 @@ def run_experiment(
 
     # 7. trajectories + report
     kfig = max(cfg.components)
-    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr)
-    consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out)
+    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
+    consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out, sigmas)
     summary = {
         "config": asdict(cfg),
         "recall": _recall(refs, eval_q),

@@ -310,6 +310,21 @@ class KseNetModel:
     def params(self, q: _Query) -> np.ndarray:
         return self.predictions[f"{q.tr.name}/{self.key}"].astype(np.float64)
 
+    def recalibration(self) -> Any:
+        """The Recalibration exported with the model (state.json's train_k<K>), or None."""
+        from kse.calibration import Recalibration
+
+        d = self.state.d["done"].get(f"train_k{self.k}", {})
+        rc = d.get("recalibration") if isinstance(d, dict) else None
+        return None if rc is None else Recalibration.from_dict(rc)
+
+    def regimes(self, q: _Query) -> np.ndarray:
+        """The recalibration's regime of every fix of q (all 0 without one)."""
+        rc = self.recalibration()
+        if rc is None:
+            return np.zeros(len(q.tr), dtype=np.int64)
+        return np.asarray(rc.regimes(q.dkpm, q.mask))
+
     def raw_params(self, q: _Query) -> np.ndarray:
         """The network's output before the recalibration (= params without one)."""
         key = f"{q.tr.name}/{self.key}/raw"
@@ -343,6 +358,82 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
 
 # ----------------------------------------------------------------------------------------------
 # time correlation of the fix errors
+
+
+# the scale grid of the per-regime correlated part (see _regime_error_sigma)
+REGIME_SCALES = (0.8, 1.0, 1.2, 1.4, 1.7, 2.0)
+
+
+def _regime_spec(k: int) -> dict[str, Any]:
+    """The filter the per-regime scale is fitted with: the model's own recommended filter (the
+    GSF with the mixture chi2 gate at 1 % for a mixture, the SPF with chi2 at 1 % for K = 1)."""
+    if k > 1:
+        return {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
+    return {"filter": "spf", "gating": "chi2", "level": 0.01}
+
+
+def _regime_error_sigma(
+    nets: list[KseNetModel],
+    fit_q: list[_Query],
+    mixtures: Any,
+    corr: dict[str, dict[str, Any]],
+    cfg: ExperimentConfig,
+    out: Path,
+) -> None:
+    """The time-correlated fix-error part per recalibration regime (docs/filters.md, "The
+    correlated part per fix"), for every KSE-Net model with a recalibration, on the held-out
+    val drives (never the evaluation drives): sigma_r from the errors' autocovariance
+    (kse.error_correlation.estimate_regime_sigma, with the model's tau), times one scale from
+    REGIME_SCALES, the one whose filtered exact credibility on the same drives (the model's own
+    filter, _regime_spec) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense. Adds
+    regime_sigma (the scaled sizes), regime_scale and regime_fit to corr[key]; written with it to
+    error_correlation.json (and beside each model). Resumed when the file has them."""
+    import kse
+    from kse.error_correlation import estimate_regime_sigma
+    from kse.experiment.table import _track_config
+    from kse.metrics import track_metrics
+
+    nominal = np.array([68.3, 95.4, 99.7])
+    changed = False
+    for net in nets:
+        c = corr.get(net.key)
+        if c is None or "regime_sigma" in c:
+            continue
+        rc = net.recalibration()  # None: one regime
+        tau = float("inf") if c.get("tau") is None else float(c["tau"])
+        regimes = {q.tr.name: net.regimes(q) for q in fit_q}
+        segs = [(q.tr.t, q.err, mixtures(q, net.key), regimes[q.tr.name]) for q in fit_q]
+        base = estimate_regime_sigma(segs, tau, 1 if rc is None else rc.n_regimes)
+        spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "regime"}
+        fit = []
+        for scale in REGIME_SCALES:
+            trial = {**c, "regime_sigma": list(scale * base)}
+            tc = _track_config(spec, cfg, {net.key: trial})
+            cells = []
+            for q in fit_q:
+                assert q.tr.fix_xy is not None
+                res = kse.run_track(
+                    q.tr.t, q.tr.fix_xy, mixtures(q, net.key), tc, ground_truth=q.tr.gt_xy,
+                    error_sigma=(scale * base)[regimes[q.tr.name]],
+                )  # fmt: skip
+                cells.append(track_metrics(res)["credibility_exact"])
+            fit.append({"scale": scale, "loss": float(np.mean((np.array(cells) - nominal) ** 2))})
+        best = min(fit, key=lambda f: f["loss"])["scale"]
+        c.update(
+            regime_sigma=[float(v) for v in best * base],
+            regime_scale=best,
+            regime_fit=fit,
+        )
+        changed = True
+        _log(
+            f"fix-error correlation per regime ({net.key}): sigma "
+            f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best} of the "
+            f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
+        )
+    if changed:
+        write_json_atomic(out / "error_correlation.json", corr)
+        for net in nets:
+            write_json_atomic(net.dir / "error_correlation.json", corr[net.key])
 
 
 def _error_correlations(

@@ -25,7 +25,14 @@ from kse.experiment.config import ExperimentConfig
 from kse.experiment.steps import _Query
 from kse.metrics import track_metrics
 
-__all__ = ["RECOMMENDED", "TABLE_SECTIONS", "RowTemplate", "Section", "format_table"]
+__all__ = [
+    "RECOMMENDED",
+    "RECOMMENDED_LABEL",
+    "TABLE_SECTIONS",
+    "RowTemplate",
+    "Section",
+    "format_table",
+]
 
 
 @dataclass(frozen=True)
@@ -44,7 +51,9 @@ class Section:
     group: str  # title; {model} = the model's group name
     rows: tuple[RowTemplate, ...]
     order: str = "level"  # "level" or "template" (see the module doc)
-    error_model: str | None = None  # "correlated": the rows carry the fix-error state
+    # "correlated": the rows carry the fix-error state, its size a share of each fix's covariance;
+    # "regime": its size per recalibration regime (run_track's error_sigma)
+    error_model: str | None = None
 
 
 TABLE_SECTIONS: tuple[Section, ...] = (
@@ -73,6 +82,18 @@ TABLE_SECTIONS: tuple[Section, ...] = (
         ),
         order="template",
         error_model="correlated",
+    ),
+    # The correlated part per fix: its size per recalibration regime, fitted on the held-out
+    # drives (steps._regime_error_sigma; docs/filters.md "The correlated part per fix")
+    Section(
+        ("kse",),
+        "{model}, correlated fix errors per regime",
+        (
+            RowTemplate("SPF + regime corr.", "spf", "none", "chi2"),
+            RowTemplate("GSF + regime corr.", "gsf", "none", "mixture_chi2", multi_component=True),
+        ),
+        order="template",
+        error_model="regime",
     ),
 )
 
@@ -129,7 +150,20 @@ def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None)
         tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
         if c.get("max_sigma"):
             tc.error_max_sigma = c["max_sigma"]
+    if spec.get("error_model") == "regime" and corr is not None:
+        c = corr[spec["mixture"]]
+        tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
     return tc.with_overrides(cfg.track, prefix="track")
+
+
+def _error_sigma(spec: dict[str, Any], q: _Query, sigmas: Any) -> np.ndarray | None:
+    """run_track's error_sigma for a row: the per-regime sizes of its model for q's fixes
+    (``sigmas(q, mixture)``) on "regime" rows, None elsewhere."""
+    if spec.get("error_model") != "regime":
+        return None
+    if sigmas is None:
+        raise ValueError(f"row {spec.get('label')!r}: the per-regime fix-error sizes are missing")
+    return np.asarray(sigmas(q, spec["mixture"]), np.float64)
 
 
 def _run_table(
@@ -140,9 +174,11 @@ def _run_table(
     cfg: ExperimentConfig,
     progress: bool,
     fixes: Any = None,
+    sigmas: Any = None,
 ) -> list[dict[str, Any]]:
     """Every row's filter run on every evaluation query; ``fixes(q, mixture)`` gives a model's
-    own fixes (default: the retrieval's, q.tr.fix_xy)."""
+    own fixes (default: the retrieval's, q.tr.fix_xy), ``sigmas(q, mixture)`` the per-fix size
+    of its correlated part on "regime" rows."""
     from tqdm import tqdm
 
     import kse
@@ -165,6 +201,7 @@ def _run_table(
                 mixtures(q, spec["mixture"]),
                 _track_config(spec, cfg, corr),
                 ground_truth=q.tr.gt_xy,
+                error_sigma=_error_sigma(spec, q, sigmas),
             )
             row["results"][q.tr.condition] = track_metrics(res)
             bar.update(1)
@@ -173,15 +210,18 @@ def _run_table(
     return table
 
 
-# The recommended configuration, fixed before any evaluation (docs/experiment.md): the largest
-# KSE-Net mixture in the GSF with the correlated fix-error state and the mixture chi2 gate at 1 %
-# (a gate whose false-rejection rate is at most its level, plus the lost-track restart).
+# The recommended configuration (docs/experiment.md, "The recommended configuration"): the
+# largest KSE-Net mixture in the GSF with the time-correlated fix-error state sized per
+# recalibration regime and the mixture chi2 gate at 1 % (a gate whose false-rejection rate is at
+# most its level, plus the lost-track restart). Chosen on the held-out val drives: there its
+# filtered exact credibility is nearest nominal of the correlated models.
 RECOMMENDED = {
     "filter": "gsf",
     "gating": "mixture_chi2",
     "level": 0.01,
-    "error_model": "correlated",
+    "error_model": "regime",
 }
+RECOMMENDED_LABEL = "GSF + regime corr."
 
 
 def _recommended_row(table: list[dict[str, Any]]) -> int | None:
