@@ -161,6 +161,20 @@ class Recalibration:
         c = np.asarray(self.centroids)
         return np.argmin(((z[:, None, :] - c[None]) ** 2).sum(axis=-1), axis=1)
 
+    def _fix_regimes(
+        self, p: np.ndarray, dkpm: np.ndarray | None, mask: np.ndarray | None
+    ) -> np.ndarray | None:
+        """The regime of every row of p (None with one regime: no inputs needed)."""
+        if self.n_regimes == 1:
+            return None
+        if dkpm is None or mask is None:
+            raise ValueError(
+                f"dkpm and mask are needed: this recalibration has {self.n_regimes} regimes "
+                "chosen from the inputs"
+            )
+        _check_inputs(dkpm, mask, p.shape[0])
+        return self.regimes(dkpm, mask)
+
     def apply(
         self,
         params: np.ndarray,
@@ -170,15 +184,9 @@ class Recalibration:
         """Recalibrated mixtures (N, K, 4) float64; the weights are kept. dkpm (N, Len, 7) and
         mask (N, Len) are needed when there is more than one regime."""
         p = _check_params(params)
-        if self.n_regimes == 1:
+        r = self._fix_regimes(p, dkpm, mask)
+        if r is None:
             return transform_params(p, self.scale[0], self.floor[0])
-        if dkpm is None or mask is None:
-            raise ValueError(
-                f"dkpm and mask are needed: this recalibration has {self.n_regimes} regimes "
-                "chosen from the inputs"
-            )
-        _check_inputs(dkpm, mask, p.shape[0])
-        r = self.regimes(dkpm, mask)
         return transform_params(p, np.asarray(self.scale)[r], np.asarray(self.floor)[r])
 
     def split(
@@ -192,16 +200,9 @@ class Recalibration:
         error that no input shows; kse.run_track can take it as the time-correlated part
         (``error_sigma``) and the scaled mixture as the white part (docs/filters.md)."""
         p = _check_params(params)
-        if self.n_regimes == 1:
+        r = self._fix_regimes(p, dkpm, mask)
+        if r is None:
             r = np.zeros(p.shape[0], dtype=np.int64)
-        else:
-            if dkpm is None or mask is None:
-                raise ValueError(
-                    f"dkpm and mask are needed: this recalibration has {self.n_regimes} "
-                    "regimes chosen from the inputs"
-                )
-            _check_inputs(dkpm, mask, p.shape[0])
-            r = self.regimes(dkpm, mask)
         return transform_params(p, np.asarray(self.scale)[r], 0.0), np.asarray(self.floor)[r]
 
     def to_dict(self) -> dict[str, Any]:
