@@ -191,7 +191,7 @@ def test_localize_reads_the_experiments_error_correlation_file(
     import argparse
 
     import kse
-    from kse.commands.track import apply_error_args
+    from kse.commands.track import apply_error_args, error_settings
 
     out, summary = quick_run
     model = out / "models" / "k3" / "kse_net.pt"
@@ -203,6 +203,16 @@ def test_localize_reads_the_experiments_error_correlation_file(
     assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
     assert cfg.error_max_sigma == pytest.approx(c["max_sigma"])
     assert "error_correlation.json" in note
+    # kse localize (it has each fix's regime): the per-regime sizes, no share
+    cfg = kse.TrackConfig()
+    note, regime = error_settings(cfg, args, str(model), per_regime=True)
+    assert regime == pytest.approx(c["regime_sigma"]) and cfg.error_share == 0.0
+    assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
+    assert "per regime" in note
+    # an explicit --error-share wins over the file's per-regime sizes
+    args.error_share = 0.3
+    note, regime = error_settings(kse.TrackConfig(), args, str(model), per_regime=True)
+    assert regime is None and "from the options" in note
 
 
 def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
@@ -252,6 +262,29 @@ def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]
     assert ckpt.stat().st_mtime_ns == mtime  # the models were not trained again
     assert vmodel.stat().st_mtime_ns == vtime  # nor VAPOR
     assert again["table1"] == summary["table1"]  # deterministic filters: same Table I
+    # interrupted inside Table I: the rows in table1.partial.json are taken, not run again
+    # (marked here so that a rerun would show), the rest are run; the partial file goes
+    state = json.loads((out / "state.json").read_text())
+    del state["done"]["table1"]
+    (out / "state.json").write_text(json.dumps(state))
+    first = json.loads(json.dumps(summary["table1"][:5]))
+    for r in first:
+        r["row"] += 100  # numbers are the layout's, not the file's
+        for res in r["results"].values():
+            res["d_err"] = 999.0
+    (out / "table1.partial.json").write_text(json.dumps(first))
+    third = run_experiment(ExperimentConfig.load(profile="quick"), out, progress=False)
+    assert [r["row"] for r in third["table1"]] == [r["row"] for r in summary["table1"]]
+    assert all(v["d_err"] == 999.0 for r in third["table1"][:5] for v in r["results"].values())
+    assert third["table1"][5:] == summary["table1"][5:]
+    assert not (out / "table1.partial.json").exists()
+    state = json.loads((out / "state.json").read_text())
+    del state["done"]["table1"]
+    (out / "state.json").write_text(json.dumps(state))
+    assert (
+        run_experiment(ExperimentConfig.load(profile="quick"), out, progress=False)["table1"]
+        == summary["table1"]
+    )
 
 
 def test_other_config_in_same_folder_is_refused(quick_run: tuple[Path, dict]) -> None:

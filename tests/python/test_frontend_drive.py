@@ -324,6 +324,19 @@ def test_localize_called_directly(drive: dict[str, Any], tmp_path: Path) -> None
     with (tmp_path / "out" / "track.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     np.testing.assert_array_equal([[float(r["x"]), float(r["y"])] for r in rows], xy)
+    # the correlated part per regime (a model without a recalibration has one regime): the
+    # track is run_track's with each fix's size as error_sigma
+    cfg_r = kse.TrackConfig(filter="spf", gating="chi2", reject_level=0.01, error_tau=30.0)
+    loc_r = localize(idx, model, paths, root, t, cfg_r, gps, labels=labels, top_n=TOP_N,
+                     progress=False, regime_sigma=[1.5])  # fmt: skip
+    has = np.all(np.isfinite(loc_r.results.fix_xy), axis=1)
+    want = kse.run_track(t, loc_r.results.fix_xy, loc_r.mixtures, cfg_r, gps,
+                         error_sigma=np.where(has, 1.5, 1.0))  # fmt: skip
+    np.testing.assert_array_equal(loc_r.states, want.states)
+    assert not np.array_equal(loc_r.states, loc.states)
+    with pytest.raises(ValueError, match=r"regime_sigma: must hold one size per regime .*\(1\)"):
+        localize(idx, model, paths, root, t, cfg_r, gps, labels=labels, top_n=TOP_N,
+                 progress=False, regime_sigma=[1.5, 2.0])  # fmt: skip
 
 
 def test_extractor_registry_serves_cli_and_index() -> None:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from kse.commands.track import add_error_args, apply_error_args
+from kse.commands.track import add_error_args, error_settings
 
 
 def _origin(text: str | None) -> Any:
@@ -470,7 +470,7 @@ def _run_localize(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     q = _localize_queries(args, idx, read_query_images)
     cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
-    note = apply_error_args(cfg, args, args.model)
+    note, regime = error_settings(cfg, args, args.model, per_regime=True)
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:
         extra["heading_sigma"] = args.heading_sigma
@@ -479,7 +479,7 @@ def _run_localize(args: argparse.Namespace) -> int:
         matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
         checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
         verify=_verify(args), min_inliers=args.min_inliers, jobs=args.jobs, heading=q.heading,
-        prior=args.prior, **extra,
+        prior=args.prior, regime_sigma=regime, **extra,
     )  # fmt: skip
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")

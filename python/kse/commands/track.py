@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -61,6 +62,16 @@ def add_error_args(p: argparse.ArgumentParser) -> None:
 def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = None) -> str:
     """Sets cfg.error_share / error_tau from the options (explicit values win over the file);
     returns a note saying where they came from."""
+    return error_settings(cfg, args, model)[0]
+
+
+def error_settings(
+    cfg: Any, args: argparse.Namespace, model: str | None = None, per_regime: bool = False
+) -> tuple[str, list[float] | None]:
+    """apply_error_args, and with ``per_regime`` (kse localize: it has each fix's D_kpm, so the
+    model's recalibration regime) the experiment's per-regime sizes of the correlated part when
+    the file holds them and --error-share is not given: then cfg.error_share = 0, tau from the
+    file, and the sizes are returned for run_track's error_sigma (docs/filters.md)."""
     from kse.error_correlation import ErrorCorrelation
 
     path = args.error_correlation
@@ -68,13 +79,15 @@ def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = Non
         beside = Path(model).with_name("error_correlation.json")
         path = str(beside) if beside.is_file() else None
     note = "white fix errors"
+    regime: list[float] | None = None
     if path is not None:
         try:
             raw = json.loads(Path(path).read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise ValueError(f"--error-correlation: cannot read {path}: {e}") from e
         max_sigma = raw.pop("max_sigma", None) if isinstance(raw, dict) else None
-        if isinstance(raw, dict):  # the experiment's per-regime sizes: not used here (yet)
+        if isinstance(raw, dict):
+            regime = raw.pop("regime_sigma", None)
             for key in REGIME_KEYS:
                 raw.pop(key, None)
         c = ErrorCorrelation.from_json(raw)
@@ -82,12 +95,25 @@ def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = Non
         if max_sigma is not None:
             cfg.error_max_sigma = float(max_sigma)
         note = f"fix-error correlation from {path}"
+        if regime is not None and not (
+            isinstance(regime, list)
+            and regime
+            and all(isinstance(v, (int, float)) and math.isfinite(v) and v > 0 for v in regime)
+        ):
+            raise ValueError(f"{path}: regime_sigma: must be a list of sizes > 0 m, got {regime!r}")
     if args.error_share is not None:
         cfg.error_share = args.error_share
         note = "fix-error correlation from the options"
+        regime = None
     if args.error_tau is not None:
         cfg.error_tau = args.error_tau
-    return f"{note} (share {cfg.error_share:g}, tau {cfg.error_tau:g} s)"
+    if per_regime and regime is not None:
+        cfg.error_share = 0.0
+        cfg.error_max_sigma = math.inf
+        sizes = ", ".join(f"{v:.2f}" for v in regime)
+        note = f"{note} (per regime: {sizes} m, tau {cfg.error_tau:g} s)"
+        return note, [float(v) for v in regime]
+    return f"{note} (share {cfg.error_share:g}, tau {cfg.error_tau:g} s)", None
 
 
 def _run(args: argparse.Namespace) -> int:

@@ -31,7 +31,14 @@ from kse.experiment.steps import (
     _State,
     predict_all,
 )
-from kse.experiment.table import _recommended_row, _run_table, _table_csv, _table_rows, format_table
+from kse.experiment.table import (
+    _recommended_row,
+    _run_table,
+    _table_csv,
+    _table_rows,
+    format_table,
+    row_key,
+)
 from kse.experiment.vapor import VaporModel
 
 __all__ = ["run_experiment"]
@@ -55,8 +62,18 @@ def _table1(
         return list(json.loads(table_path.read_text()))
     t0 = time.time()
     rows = _table_rows(cfg, vapor=vapor)
-    table = _run_table(rows, eval_q, mixtures, corr, cfg, progress, fixes, sigmas)
+    # rows of an interrupted table (written after every row) are not run again
+    partial = out / "table1.partial.json"
+    done = {}
+    if partial.is_file():
+        done = {row_key(r): r["results"] for r in json.loads(partial.read_text())}
+        _log(f"Table I: {len(done)} rows from {partial.name}")
+    table = _run_table(
+        rows, eval_q, mixtures, corr, cfg, progress, fixes, sigmas, done,
+        on_row=lambda t: write_json_atomic(partial, t),
+    )  # fmt: skip
     write_json_atomic(table_path, table)
+    partial.unlink(missing_ok=True)
     state.mark("table1", time.time() - t0)
     return table
 

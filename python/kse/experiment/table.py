@@ -175,14 +175,19 @@ def _run_table(
     progress: bool,
     fixes: Any = None,
     sigmas: Any = None,
+    done: dict[tuple[Any, ...], dict[str, Any]] | None = None,
+    on_row: Any = None,
 ) -> list[dict[str, Any]]:
     """Every row's filter run on every evaluation query; ``fixes(q, mixture)`` gives a model's
     own fixes (default: the retrieval's, q.tr.fix_xy), ``sigmas(q, mixture)`` the per-fix size
-    of its correlated part on "regime" rows."""
+    of its correlated part on "regime" rows. ``done``: results of rows already run, by
+    ``row_key`` (an interrupted table resumes; rows are renumbered by the layout);
+    ``on_row(table)`` after each row."""
     from tqdm import tqdm
 
     import kse
 
+    done = done or {}
     table = []
     bar = tqdm(
         total=len(rows_spec) * len(eval_q),
@@ -192,6 +197,12 @@ def _run_table(
     )
     for i, spec in enumerate(rows_spec, start=1):
         row = {"row": i, **spec, "results": {}}
+        prev = done.get(row_key(spec))
+        if prev is not None and set(prev) == {q.tr.condition for q in eval_q}:
+            row["results"] = prev
+            table.append(row)
+            bar.update(len(eval_q))
+            continue
         for q in eval_q:
             fix = fixes(q, spec["mixture"]) if fixes is not None else q.tr.fix_xy
             assert fix is not None
@@ -206,8 +217,18 @@ def _run_table(
             row["results"][q.tr.condition] = track_metrics(res)
             bar.update(1)
         table.append(row)
+        if on_row is not None:
+            on_row(table)
     bar.close()
     return table
+
+
+ROW_KEY = ("group", "mixture", "label", "filter", "gating", "level", "error_model")
+
+
+def row_key(spec: dict[str, Any]) -> tuple[Any, ...]:
+    """What identifies a Table I row apart from its number (which the layout assigns)."""
+    return tuple(spec.get(k) for k in ROW_KEY)
 
 
 # The recommended configuration (docs/experiment.md, "The recommended configuration"): the

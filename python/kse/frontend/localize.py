@@ -180,11 +180,11 @@ def _track_config(
     return cfg
 
 
-def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, np.ndarray]:
-    """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures) of query results."""
+def _dkpm(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, Any, Any]:
+    """(D_kpm rows, mask, n_kpm before D_kpm's crop) of query results."""
     assert index.refs.image_size is not None
     size_r = np.asarray(index.refs.image_size[np.clip(res.ref, 0, None)], np.int32)  # own sizes
-    rows, mask, n_kpm = build_dkpm_batch(
+    return build_dkpm_batch(
         res.offsets,
         res.kp_q,
         res.kp_r,
@@ -195,7 +195,31 @@ def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any
         np.ascontiguousarray(size_r),
         len=model.len,
     )
+
+
+def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, np.ndarray]:
+    """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures) of query results."""
+    rows, mask, n_kpm = _dkpm(index, res, model)
     return n_kpm, model.predict(rows, mask)  # (N, K, 4) car frame
+
+
+def regime_error_sigma(
+    index: ReferenceIndex, res: QueryResults, model: Any, regime_sigma: Sequence[float]
+) -> np.ndarray:
+    """(N,) size of each fix's time-correlated error part: regime_sigma (the experiment's
+    per-regime sizes, error_correlation.json) at the fix's recalibration regime (one regime
+    for a model without a recalibration); 1 m where there is no fix (not used)."""
+    rc = getattr(model, "recalibration", None)
+    n_reg = 1 if rc is None else rc.n_regimes
+    if len(regime_sigma) != n_reg:
+        raise ValueError(
+            f"regime_sigma: must hold one size per regime of the model's recalibration "
+            f"({n_reg}), got {len(regime_sigma)}"
+        )
+    rows, mask, _ = _dkpm(index, res, model)
+    reg = np.zeros(len(res), np.int64) if rc is None else np.asarray(rc.regimes(rows, mask))
+    sig = np.asarray(regime_sigma, np.float64)[reg]
+    return np.where(np.all(np.isfinite(res.fix_xy), axis=1), sig, 1.0)
 
 
 def localize(
@@ -219,6 +243,7 @@ def localize(
     heading: np.ndarray | None = None,
     heading_sigma: float = HEADING_SIGMA,
     prior: bool = False,
+    regime_sigma: Sequence[float] | None = None,
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
@@ -226,7 +251,11 @@ def localize(
     removes it first). ``gps`` (N, 2), if given, is the ground truth of the track's d_err.
     ``verify``, ``min_inliers``, ``jobs``: as kse.frontend.localize_images. ``heading`` (N,)
     (a manifest's heading column): the filter starts from heading[0] (spread
-    ``heading_sigma``) at the first fix. ``prior``: the location prior (kse.frontend.prior)."""
+    ``heading_sigma``) at the first fix. ``prior``: the location prior (kse.frontend.prior).
+    ``regime_sigma``: the correlated part's size per recalibration regime (the experiment's
+    error_correlation.json; track_config.error_share must be 0): each fix gets its regime's as
+    run_track's error_sigma (docs/filters.md, "The correlated part per fix"); the prior's own
+    track runs without it."""
     import kse
 
     ck = Path(checkpoint) if checkpoint is not None else None
@@ -248,7 +277,8 @@ def localize(
     if prior:
         res, n_kpm, mix = _apply_prior(index, model, paths, Path(root), t, res, mix, cfg, kw)
         cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
-    track = kse.run_track(t, res.fix_xy, mix, cfg, gps)
+    sigma = None if regime_sigma is None else regime_error_sigma(index, res, model, regime_sigma)
+    track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
 
 
