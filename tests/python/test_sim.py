@@ -263,3 +263,37 @@ def test_val_drives_come_last_and_leave_the_other_plans_unchanged() -> None:
             np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
     v, e = with_val.traversal("val_night"), with_val.traversal("eval_night")
     assert not np.array_equal(v.t, e.t[: len(v.t)])
+
+
+def test_second_world_config_is_the_default_with_the_documented_changes() -> None:
+    """scripts/second_world.json (docs/experiment.md, "Second world") loads, and differs from
+    the built-in config in exactly the knobs the docs name."""
+    root = Path(__file__).resolve().parents[2]
+    alt = SimConfig.load(root / "scripts" / "second_world.json", profile="demo").to_dict()
+    base = SimConfig.load(profile="demo").to_dict()
+
+    def flat(d: Any, pre: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in d.items():
+            if isinstance(v, dict):
+                out |= flat(v, f"{pre}{k}.")
+            else:
+                out[f"{pre}{k}"] = v
+        return out
+
+    fa, fb = flat(alt), flat(base)
+    changed = {k for k in fa if fa[k] != fb.get(k)}
+    assert changed == {
+        "seed",
+        "route.pattern",
+        "traversals.gps_bias_m",
+        "traversals.gps_bias_time_s",
+        "traversals.stops_per_km",
+        "traversals.query_spacing_m.urban",
+        "traversals.query_spacing_m.residential",
+        "traversals.query_spacing_m.highway",
+        "traversals.speed_mps.urban",
+        "traversals.speed_mps.residential",
+        "traversals.speed_mps.highway",
+    }, changed
+    assert fa["seed"] == 3 and fa["traversals.stops_per_km"] == 3.0
