@@ -332,6 +332,28 @@ def test_config_errors_name_the_key() -> None:
         ExperimentConfig.load(profile="quick", overrides={"levels": [0.0, 1.5]})
 
 
+def test_regime_scale_walk_finds_the_grid_minimum() -> None:
+    """_walk_scale on losses with a known minimum: the grid point nearest it (log scale), a
+    minimum beyond the grid stops at its end, few evaluations; the result is the lowest seen."""
+    import math
+
+    from kse.experiment.steps import REGIME_SCALE_RATIO, REGIME_SCALE_STEPS, _walk_scale
+
+    for target, want in ((0.7, -2), (1.0, 0), (1.5, 2), (100.0, REGIME_SCALE_STEPS),
+                         (0.01, -REGIME_SCALE_STEPS)):  # fmt: skip
+        calls: list[float] = []
+
+        def loss(s: float, target: float = target, calls: list[float] = calls) -> float:
+            calls.append(s)
+            return (math.log(s) - math.log(target)) ** 2
+
+        k, fit = _walk_scale(loss)
+        assert k == want, (target, k)
+        assert len(calls) == len(set(calls)) <= REGIME_SCALE_STEPS + 3
+        assert [f["scale"] for f in fit] == sorted(f["scale"] for f in fit)
+        assert min(fit, key=lambda f: f["loss"])["scale"] == REGIME_SCALE_RATIO**k
+
+
 def test_table_layout_is_the_papers() -> None:
     """Table I's rows for K = 2 and levels 0 / 1 %, written out by hand from the paper's layout
     (§IV-C) and the correlated-error rows (docs/experiment.md)."""
