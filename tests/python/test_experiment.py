@@ -314,11 +314,13 @@ def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
         _State(tmp_path, other)
 
 
-def test_only_the_paper_profile_trains_packed() -> None:
-    """The demo's numbers (the README's) come from the padded path, bit for bit as before."""
+def test_demo_and_paper_profiles_train_packed() -> None:
+    """The demo and paper profiles train through the packed path; the quick one (make test's run)
+    keeps the padded path end to end; the default is the padded path."""
     assert ExperimentConfig.load(profile="paper").packed_training
-    assert not ExperimentConfig.load(profile="demo").packed_training
+    assert ExperimentConfig.load(profile="demo").packed_training
     assert not ExperimentConfig.load(profile="quick").packed_training
+    assert not ExperimentConfig().packed_training
     with pytest.raises(ValueError, match="threads must be >= 0"):
         ExperimentConfig.load(profile="quick", overrides={"threads": -1})
 

@@ -50,8 +50,9 @@ class ExperimentConfig:
     device: str = "cpu"
     # KSE-Net training through KseNet.forward_packed (kse.train.TrainConfig.packed): the same
     # protocol, equal to the padded path up to float rounding, several times faster; a resumed
-    # run may change it (steps.RESUME_IGNORED). Off by default so that the demo's numbers stay
-    # bit for bit those of the README; the paper profile turns it on.
+    # run may change it (steps.RESUME_IGNORED). Off by default (the padded path, as the paper
+    # describes it); the demo and paper profiles turn it on, the quick profile keeps the padded
+    # path end to end in `make test`.
     packed_training: bool = False
     # torch threads of the run (0: one per core, as before this key existed). On a 2-core machine
     # that another job shares, 1 is the safe choice: 2 threads then wait on each other at every
