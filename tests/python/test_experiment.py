@@ -339,7 +339,7 @@ def test_regime_scale_walk_finds_the_grid_minimum() -> None:
     minimum beyond the grid stops at its end, few evaluations; the result is the lowest seen."""
     import math
 
-    from kse.experiment.steps import REGIME_SCALE_RATIO, REGIME_SCALE_STEPS, _walk_scale
+    from kse.experiment.regime import REGIME_SCALE_RATIO, REGIME_SCALE_STEPS, _walk_scale
 
     for target, want in ((0.7, -2), (1.0, 0), (1.5, 2), (100.0, REGIME_SCALE_STEPS),
                          (0.01, -REGIME_SCALE_STEPS)):  # fmt: skip

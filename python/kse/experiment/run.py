@@ -15,6 +15,7 @@ import numpy as np
 from kse._io import write_json_atomic, write_text_atomic
 from kse.dataset import Dataset, Traversal
 from kse.experiment.config import ExperimentConfig
+from kse.experiment.regime import regime_sigmas
 from kse.experiment.report import _plot_consistency, _plot_trajectories, _report, plot_fig3
 from kse.experiment.steps import (
     ConstantCovariance,
@@ -26,7 +27,6 @@ from kse.experiment.steps import (
     _log,
     _prepare,
     _Query,
-    _regime_error_sigma,
     _simulate,
     _State,
     predict_all,
@@ -179,18 +179,10 @@ def run_experiment(
         assert q.tr.fix_xy is not None
         return q.tr.fix_xy
 
-    # 4b. time correlation of the fix errors, per uncertainty model, on the held-out drives (the
-    # training drives without them): never on the evaluation drives
+    # 4b.-c. time correlation of the fix errors per uncertainty model, and the correlated part's
+    # size per recalibration regime, on the held-out drives (the training drives without them)
     corr = _error_correlations(val_q or train_q, mixtures, cfg, out)
-    # 4c. the correlated part's size per recalibration regime, on the same held-out drives
-    _regime_error_sigma(nets, val_q or train_q, mixtures, corr, cfg, out)
-    regime_cache: dict[tuple[str, str], np.ndarray] = {}
-
-    def sigmas(q: _Query, method: str) -> np.ndarray:
-        key = (q.tr.name, method)
-        if key not in regime_cache:
-            regime_cache[key] = models[method].regimes(q)  # type: ignore[attr-defined]
-        return np.asarray(corr[method]["regime_sigma"])[regime_cache[key]]
+    sigmas = regime_sigmas(nets, val_q or train_q, mixtures, corr, cfg, out)
 
     # 5. Fig. 3
     assert const.cov is not None

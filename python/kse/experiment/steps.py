@@ -6,7 +6,6 @@ KSE-Net per K; all follow :class:`UncertaintyModel`) and the fix-error time corr
 
 from __future__ import annotations
 
-import functools
 import json
 import time
 from dataclasses import asdict, dataclass
@@ -359,117 +358,6 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
 
 # ----------------------------------------------------------------------------------------------
 # time correlation of the fix errors
-
-
-# the scales the per-regime correlated part is tried at (see _regime_error_sigma): RATIO**k for
-# |k| <= STEPS, i.e. 0.33 to 2.99
-REGIME_SCALE_RATIO = 1.2
-REGIME_SCALE_STEPS = 6
-
-
-def _walk_scale(loss: Any) -> tuple[int, list[dict[str, float]]]:
-    """The k in [-STEPS, STEPS] of the lowest loss(RATIO**k) found by walking from k = 0 in the
-    descending direction until the loss rises (a local minimum on the log grid; deterministic,
-    typically 3-5 evaluations). Returns k and every evaluation, in scale order."""
-    seen: dict[int, float] = {}
-
-    def f(k: int) -> float:
-        if k not in seen:
-            seen[k] = float(loss(REGIME_SCALE_RATIO**k))
-        return seen[k]
-
-    k = min((-1, 0, 1), key=f)  # towards the lower neighbour (ties: the smaller scale)
-    step = k
-    while step and abs(k + step) <= REGIME_SCALE_STEPS and f(k + step) < f(k):
-        k += step
-    fit = [{"scale": REGIME_SCALE_RATIO**j, "loss": seen[j]} for j in sorted(seen)]
-    return min(seen, key=lambda j: (seen[j], j)), fit
-
-
-def _regime_loss(
-    scale: float,
-    key: str,
-    base: np.ndarray,
-    regimes: dict[str, np.ndarray],
-    tc: Any,
-    fit_q: list[_Query],
-    mixtures: Any,
-) -> float:
-    """Mean squared distance (points^2) of the filtered exact credibility of model ``key`` on
-    the drives fit_q from 68.3 / 95.4 / 99.7 %, with the per-regime sizes scale * base."""
-    import kse
-    from kse.metrics import track_metrics
-
-    cells = []
-    for q in fit_q:
-        assert q.tr.fix_xy is not None
-        res = kse.run_track(
-            q.tr.t, q.tr.fix_xy, mixtures(q, key), tc, ground_truth=q.tr.gt_xy,
-            error_sigma=(scale * base)[regimes[q.tr.name]],
-        )  # fmt: skip
-        cells.append(track_metrics(res)["credibility_exact"])
-    return float(np.mean((np.array(cells) - np.array([68.3, 95.4, 99.7])) ** 2))
-
-
-def _regime_spec(k: int) -> dict[str, Any]:
-    """The filter the per-regime scale is fitted with: the model's own recommended filter (the
-    GSF with the mixture chi2 gate at 1 % for a mixture, the SPF with chi2 at 1 % for K = 1)."""
-    if k > 1:
-        return {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
-    return {"filter": "spf", "gating": "chi2", "level": 0.01}
-
-
-def _regime_error_sigma(
-    nets: list[KseNetModel],
-    fit_q: list[_Query],
-    mixtures: Any,
-    corr: dict[str, dict[str, Any]],
-    cfg: ExperimentConfig,
-    out: Path,
-) -> None:
-    """The time-correlated fix-error part per recalibration regime (docs/filters.md, "The
-    correlated part per fix"), for every KSE-Net model with a recalibration, on the held-out
-    val drives (never the evaluation drives): sigma_r from the errors' autocovariance
-    (kse.error_correlation.estimate_regime_sigma, with the model's tau), times one scale
-    RATIO**k (_walk_scale), the one whose filtered exact credibility on the same drives (the
-    model's own filter, _regime_spec) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense
-    (a local minimum on the grid, walking from 1). Adds
-    regime_sigma (the scaled sizes), regime_scale and regime_fit to corr[key]; written with it to
-    error_correlation.json (and beside each model). Resumed when the file has them."""
-    from kse.error_correlation import estimate_regime_sigma
-    from kse.experiment.table import _track_config
-
-    changed = False
-    for net in nets:
-        c = corr.get(net.key)
-        if c is None or "regime_sigma" in c:
-            continue
-        rc = net.recalibration()  # None: one regime
-        tau = float("inf") if c.get("tau") is None else float(c["tau"])
-        regimes = {q.tr.name: net.regimes(q) for q in fit_q}
-        segs = [(q.tr.t, q.err, mixtures(q, net.key), regimes[q.tr.name]) for q in fit_q]
-        base = estimate_regime_sigma(segs, tau, 1 if rc is None else rc.n_regimes)
-        spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "regime"}
-        tc = _track_config(spec, cfg, {net.key: c})
-        loss = functools.partial(_regime_loss, key=net.key, base=base, regimes=regimes, tc=tc,
-                                 fit_q=fit_q, mixtures=mixtures)  # fmt: skip
-        k_best, fit = _walk_scale(loss)
-        best = REGIME_SCALE_RATIO**k_best
-        c.update(
-            regime_sigma=[float(v) for v in best * base],
-            regime_scale=best,
-            regime_fit=fit,
-        )
-        changed = True
-        _log(
-            f"fix-error correlation per regime ({net.key}): sigma "
-            f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best:.3g} of the "
-            f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
-        )
-    if changed:
-        write_json_atomic(out / "error_correlation.json", corr)
-        for net in nets:
-            write_json_atomic(net.dir / "error_correlation.json", corr[net.key])
 
 
 def _error_correlations(
