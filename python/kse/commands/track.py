@@ -87,7 +87,7 @@ def error_settings(
             raise ValueError(f"--error-correlation: cannot read {path}: {e}") from e
         max_sigma = raw.pop("max_sigma", None) if isinstance(raw, dict) else None
         if isinstance(raw, dict):
-            regime = raw.pop("regime_sigma", None)
+            regime = raw.get("regime_sigma")
             for key in REGIME_KEYS:
                 raw.pop(key, None)
         c = ErrorCorrelation.from_json(raw)

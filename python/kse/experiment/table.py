@@ -84,7 +84,7 @@ TABLE_SECTIONS: tuple[Section, ...] = (
         error_model="correlated",
     ),
     # The correlated part per fix: its size per recalibration regime, fitted on the held-out
-    # drives (steps._regime_error_sigma; docs/filters.md "The correlated part per fix")
+    # drives (regime._regime_error_sigma; docs/filters.md "The correlated part per fix")
     Section(
         ("kse",),
         "{model}, correlated fix errors per regime",

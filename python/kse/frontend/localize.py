@@ -204,11 +204,16 @@ def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any
 
 
 def regime_error_sigma(
-    index: ReferenceIndex, res: QueryResults, model: Any, regime_sigma: Sequence[float]
+    model: Any,
+    rows: np.ndarray,
+    mask: np.ndarray,
+    fix_xy: np.ndarray,
+    regime_sigma: Sequence[float],
 ) -> np.ndarray:
     """(N,) size of each fix's time-correlated error part: regime_sigma (the experiment's
-    per-regime sizes, error_correlation.json) at the fix's recalibration regime (one regime
-    for a model without a recalibration); 1 m where there is no fix (not used)."""
+    per-regime sizes, error_correlation.json) at the fix's recalibration regime, read from its
+    D_kpm rows / mask (one regime for a model without a recalibration); 1 m where there is no
+    fix (not used)."""
     rc = getattr(model, "recalibration", None)
     n_reg = 1 if rc is None else rc.n_regimes
     if len(regime_sigma) != n_reg:
@@ -216,10 +221,9 @@ def regime_error_sigma(
             f"regime_sigma: must hold one size per regime of the model's recalibration "
             f"({n_reg}), got {len(regime_sigma)}"
         )
-    rows, mask, _ = _dkpm(index, res, model)
-    reg = np.zeros(len(res), np.int64) if rc is None else np.asarray(rc.regimes(rows, mask))
+    reg = np.zeros(len(fix_xy), np.int64) if rc is None else np.asarray(rc.regimes(rows, mask))
     sig = np.asarray(regime_sigma, np.float64)[reg]
-    return np.where(np.all(np.isfinite(res.fix_xy), axis=1), sig, 1.0)
+    return np.where(np.all(np.isfinite(fix_xy), axis=1), sig, 1.0)
 
 
 def localize(
@@ -270,14 +274,19 @@ def localize(
         min_inliers=min_inliers, jobs=jobs, **kw,
     )  # fmt: skip
     kw["min_inliers"] = min_inliers
-    n_kpm, mix = _mixtures(index, res, model)
+    rows, mask, n_kpm = _dkpm(index, res, model)
+    mix = model.predict(rows, mask)  # (N, K, 4) car frame
     if track_config is None:
         track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
     cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
     if prior:
-        res, n_kpm, mix = _apply_prior(index, model, paths, Path(root), t, res, mix, cfg, kw)
+        res, rows, mask, n_kpm, mix = _apply_prior(
+            index, model, paths, Path(root), t, res, mix, cfg, kw
+        )
         cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
-    sigma = None if regime_sigma is None else regime_error_sigma(index, res, model, regime_sigma)
+    sigma = None
+    if regime_sigma is not None:
+        sigma = regime_error_sigma(model, rows, mask, res.fix_xy, regime_sigma)
     track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
 
@@ -292,9 +301,10 @@ def _apply_prior(
     mix: np.ndarray,
     cfg: Any,
     kw: dict[str, Any],
-) -> tuple[QueryResults, Any, np.ndarray]:
+) -> tuple[QueryResults, Any, Any, Any, np.ndarray]:
     """The location prior over the front end's candidates; the frames it changes are matched
-    again with their new reference (their rows replaced in the results)."""
+    again with their new reference (their rows replaced in the results). Returns the results,
+    their D_kpm rows, mask and n_kpm, and the prior's mixtures."""
     from kse.frontend.pipeline import index_extractor, match_pair, pair_result
     from kse.frontend.prior import choose_with_prior
 
@@ -318,8 +328,8 @@ def _apply_prior(
     for i in np.flatnonzero(pc.changed & (pc.ref < 0)):
         rows[i] = rows[i].without_fix()
     out = QueryResults.concat(rows)
-    n_kpm, _ = _mixtures(index, out, model)
-    return out, n_kpm, pc.mixtures
+    d_rows, d_mask, n_kpm = _dkpm(index, out, model)
+    return out, d_rows, d_mask, n_kpm, pc.mixtures
 
 
 def _write_csv(path: Path, header: list[str], cols: list[Any]) -> None:
