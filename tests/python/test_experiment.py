@@ -66,7 +66,11 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     assert all(0 <= c["share"] < 1 for c in corr.values())
     rec = table[summary["recommended_row"] - 1]
     assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
-    assert (rec["error_model"], rec["level"]) == ("regime", 0.01)
+    # its error model: the one of lower filtered-credibility loss on the val drives
+    k3 = corr["k3"]
+    assert k3["regime_loss"] == min(f["loss"] for f in k3["regime_fit"])
+    chosen = "regime" if k3["regime_loss"] < k3["share_loss"] else "correlated"
+    assert (rec["error_model"], rec["level"]) == (k3["error_model"], 0.01) == (chosen, 0.01)
     for key in ("k1", "k3"):  # the per-regime sizes: one per recalibration regime, > 0
         c = corr[key]
         state = json.loads((out / "state.json").read_text())
@@ -184,7 +188,7 @@ def test_vapor_renders_do_not_depend_on_the_number_of_processes(
 
 
 def test_localize_reads_the_experiments_error_correlation_file(
-    quick_run: tuple[Path, dict],
+    quick_run: tuple[Path, dict], tmp_path: Path
 ) -> None:
     """The file beside each model holds the per-regime sizes too; `kse localize` / `kse track`
     read its share, tau and bound from it (the regime keys are the experiment's own)."""
@@ -203,16 +207,58 @@ def test_localize_reads_the_experiments_error_correlation_file(
     assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
     assert cfg.error_max_sigma == pytest.approx(c["max_sigma"])
     assert "error_correlation.json" in note
-    # kse localize (it has each fix's regime): the per-regime sizes, no share
+    # kse localize (it has each fix's regime): the error model the val drives chose, read from
+    # the file beside the model (the per-regime sizes, no share) or given by --error-correlation
     cfg = kse.TrackConfig()
     note, regime = error_settings(cfg, args, str(model), per_regime=True)
-    assert regime == pytest.approx(c["regime_sigma"]) and cfg.error_share == 0.0
-    assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
-    assert "per regime" in note
+    assert (regime is not None) == (c["error_model"] == "regime")
+    for choice in ("regime", "correlated"):
+        f = tmp_path / f"{choice}.json"
+        f.write_text(json.dumps({**c, "error_model": choice}))
+        a = argparse.Namespace(error_correlation=str(f), error_share=None, error_tau=None)
+        cfg = kse.TrackConfig()
+        note, regime = error_settings(cfg, a, str(model), per_regime=True)
+        assert cfg.error_tau == pytest.approx(c["tau"] if c["tau"] is not None else float("inf"))
+        if choice == "regime":
+            assert regime == pytest.approx(c["regime_sigma"]) and cfg.error_share == 0.0
+            assert "per regime" in note
+        else:
+            assert regime is None and c["share"] > 0
+            assert cfg.error_share == pytest.approx(c["share"])
+            assert "the val drives' choice" in note
+    f.write_text(json.dumps({**c, "error_model": "share"}))
+    with pytest.raises(ValueError, match=r"error_model: must be 'regime' or 'correlated'"):
+        error_settings(kse.TrackConfig(), a, str(model), per_regime=True)
     # an explicit --error-share wins over the file's per-regime sizes
     args.error_share = 0.3
     note, regime = error_settings(kse.TrackConfig(), args, str(model), per_regime=True)
     assert regime is None and "from the options" in note
+
+
+def test_the_error_model_choice_is_the_val_drives_loss(quick_run: tuple[Path, dict]) -> None:
+    """share_loss recomputed from the saved val predictions: the K=3 GSF with the mixture chi2
+    gate at 1 % and the share model, on every val drive, its exact credibility's mean squared
+    distance from 68.3 / 95.4 / 99.7 (track_metrics; the same formula written out here)."""
+    import kse
+    from kse.dataset import Dataset
+    from kse.metrics import track_metrics
+
+    out, summary = quick_run
+    c = summary["error_correlation"]["k3"]
+    tc = kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01)
+    tc.error_share = c["share"]
+    tc.error_tau = float("inf") if c["tau"] is None else c["tau"]
+    tc.error_max_sigma = c["max_sigma"]
+    ds = Dataset.open(out / "dataset")
+    d2 = []
+    with np.load(out / "predictions.npz") as z:
+        for tr in ds.queries("val"):
+            mix = z[f"{tr.name}/k3"].astype(np.float64)
+            res = kse.run_track(tr.t, tr.fix_xy, mix, tc, ground_truth=tr.gt_xy)
+            exact = np.asarray(track_metrics(res)["credibility_exact"])
+            d2 += list((exact - np.array([68.3, 95.4, 99.7])) ** 2)
+    assert len(d2) == 3 * len(list(ds.queries("val"))) >= 9
+    assert c["share_loss"] == pytest.approx(float(np.mean(d2)), rel=1e-9)
 
 
 def test_kse_net_is_recalibrated_on_the_held_out_drives_only(

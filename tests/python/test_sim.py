@@ -263,6 +263,14 @@ def test_val_drives_come_last_and_leave_the_other_plans_unchanged() -> None:
             np.testing.assert_array_equal(getattr(a, key), getattr(b, key))
     v, e = with_val.traversal("val_night"), with_val.traversal("eval_night")
     assert not np.array_equal(v.t, e.t[: len(v.t)])
+    # a condition listed twice: a second, independent val drive after the first ones
+    twice = world(["sunny", "night", "sunny"])
+    assert [p.name for p in twice.traversals[-3:]] == ["val_sunny", "val_night", "val_sunny_2"]
+    assert twice.traversal("val_sunny_2").condition == "sunny"
+    for a, b in zip(with_val.traversals, twice.traversals, strict=False):
+        np.testing.assert_array_equal(a.xy, b.xy)
+    v2 = twice.traversal("val_sunny_2")
+    assert not np.array_equal(v2.t[:10], twice.traversal("val_sunny").t[:10])
 
 
 def test_second_world_config_is_the_default_with_the_documented_changes() -> None:

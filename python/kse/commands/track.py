@@ -41,9 +41,13 @@ def read_track_csv(path: str | os.PathLike[str]) -> dict[str, Any]:
     }
 
 
-# keys of error_correlation.json that only the experiment's per-regime rows read (its filters
-# need each fix's recalibration regime; `kse track` and `kse localize` use share and tau)
-REGIME_KEYS = ("regime_sigma", "regime_scale", "regime_fit")
+# keys of error_correlation.json beside share and tau: the per-regime sizes (their filters need
+# each fix's recalibration regime, so `kse localize` reads them and `kse track` does not), their
+# fit, and the error model the experiment's val drives chose ("correlated": the share model;
+# "regime": the per-regime sizes)
+REGIME_KEYS = (
+    "regime_sigma", "regime_scale", "regime_fit", "share_loss", "regime_loss", "error_model",
+)  # fmt: skip
 
 
 def add_error_args(p: argparse.ArgumentParser) -> None:
@@ -70,8 +74,9 @@ def error_settings(
 ) -> tuple[str, list[float] | None]:
     """apply_error_args, and with ``per_regime`` (kse localize: it has each fix's D_kpm, so the
     model's recalibration regime) the experiment's per-regime sizes of the correlated part when
-    the file holds them and --error-share is not given: then cfg.error_share = 0, tau from the
-    file, and the sizes are returned for run_track's error_sigma (docs/filters.md)."""
+    the file holds them, its val drives chose them (error_model "regime", or no choice recorded)
+    and --error-share is not given: then cfg.error_share = 0, tau from the file, and the sizes
+    are returned for run_track's error_sigma (docs/filters.md)."""
     from kse.error_correlation import ErrorCorrelation
 
     path = args.error_correlation
@@ -79,6 +84,7 @@ def error_settings(
         beside = Path(model).with_name("error_correlation.json")
         path = str(beside) if beside.is_file() else None
     note = "white fix errors"
+    note_choice = ""
     regime: list[float] | None = None
     if path is not None:
         try:
@@ -88,13 +94,21 @@ def error_settings(
         max_sigma = raw.pop("max_sigma", None) if isinstance(raw, dict) else None
         if isinstance(raw, dict):
             regime = raw.get("regime_sigma")
+            choice = raw.get("error_model", "regime")
+            if choice not in ("regime", "correlated"):
+                raise ValueError(
+                    f"{path}: error_model: must be 'regime' or 'correlated', got {choice!r}"
+                )
+            if choice == "correlated" and regime is not None:
+                regime = None
+                note_choice = " (the share model: the val drives' choice)"
             for key in REGIME_KEYS:
                 raw.pop(key, None)
         c = ErrorCorrelation.from_json(raw)
         cfg.error_share, cfg.error_tau = c.share, c.tau
         if max_sigma is not None:
             cfg.error_max_sigma = float(max_sigma)
-        note = f"fix-error correlation from {path}"
+        note = f"fix-error correlation from {path}{note_choice}"
         if regime is not None and not (
             isinstance(regime, list)
             and regime

@@ -45,6 +45,7 @@ from kse.experiment.table import (
     _table_rows,
     _track_config,
     format_table,
+    recommended_spec,
 )
 from kse.experiment.vapor import VaporModel
 
@@ -65,5 +66,6 @@ __all__ = [
     "_table_rows",
     "_track_config",
     "format_table",
+    "recommended_spec",
     "run_experiment",
 ]

@@ -44,6 +44,26 @@ def _walk_scale(loss: Any) -> tuple[int, list[dict[str, float]]]:
     return min(seen, key=lambda j: (seen[j], j)), fit
 
 
+def _filtered_loss(
+    key: str, tc: Any, fit_q: list[_Query], mixtures: Any, sigma: Any = None
+) -> float:
+    """Mean squared distance (points^2) of the filtered exact credibility of model ``key`` in
+    filter tc on the drives fit_q from 68.3 / 95.4 / 99.7 %; ``sigma(q)``: run_track's per-fix
+    error_sigma for drive q (None: the share model of tc, or white errors)."""
+    import kse
+    from kse.metrics import track_metrics
+
+    cells = []
+    for q in fit_q:
+        assert q.tr.fix_xy is not None
+        res = kse.run_track(
+            q.tr.t, q.tr.fix_xy, mixtures(q, key), tc, ground_truth=q.tr.gt_xy,
+            error_sigma=None if sigma is None else sigma(q),
+        )  # fmt: skip
+        cells.append(track_metrics(res)["credibility_exact"])
+    return float(np.mean((np.array(cells) - np.array([68.3, 95.4, 99.7])) ** 2))
+
+
 def _regime_loss(
     scale: float,
     key: str,
@@ -53,20 +73,8 @@ def _regime_loss(
     fit_q: list[_Query],
     mixtures: Any,
 ) -> float:
-    """Mean squared distance (points^2) of the filtered exact credibility of model ``key`` on
-    the drives fit_q from 68.3 / 95.4 / 99.7 %, with the per-regime sizes scale * base."""
-    import kse
-    from kse.metrics import track_metrics
-
-    cells = []
-    for q in fit_q:
-        assert q.tr.fix_xy is not None
-        res = kse.run_track(
-            q.tr.t, q.tr.fix_xy, mixtures(q, key), tc, ground_truth=q.tr.gt_xy,
-            error_sigma=(scale * base)[regimes[q.tr.name]],
-        )  # fmt: skip
-        cells.append(track_metrics(res)["credibility_exact"])
-    return float(np.mean((np.array(cells) - np.array([68.3, 95.4, 99.7])) ** 2))
+    """_filtered_loss of model ``key`` with the per-regime sizes scale * base."""
+    return _filtered_loss(key, tc, fit_q, mixtures, lambda q: (scale * base)[regimes[q.tr.name]])
 
 
 def _regime_spec(k: int) -> dict[str, Any]:
@@ -75,6 +83,58 @@ def _regime_spec(k: int) -> dict[str, Any]:
     if k > 1:
         return {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
     return {"filter": "spf", "gating": "chi2", "level": 0.01}
+
+
+def _fit_regime(
+    net: KseNetModel,
+    c: dict[str, Any],
+    fit_q: list[_Query],
+    mixtures: Any,
+    cfg: ExperimentConfig,
+) -> None:
+    """The per-regime sizes of model net (see _regime_error_sigma) into c."""
+    from kse.error_correlation import estimate_regime_sigma
+
+    rc = net.recalibration()  # None: one regime
+    tau = float("inf") if c.get("tau") is None else float(c["tau"])
+    regimes = {q.tr.name: net.regimes(q) for q in fit_q}
+    segs = [(q.tr.t, q.err, mixtures(q, net.key), regimes[q.tr.name]) for q in fit_q]
+    base = estimate_regime_sigma(segs, tau, 1 if rc is None else rc.n_regimes)
+    spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "regime"}
+    tc = _track_config(spec, cfg, {net.key: c})
+    loss = functools.partial(_regime_loss, key=net.key, base=base, regimes=regimes, tc=tc,
+                             fit_q=fit_q, mixtures=mixtures)  # fmt: skip
+    k_best, fit = _walk_scale(loss)
+    best = REGIME_SCALE_RATIO**k_best
+    c.update(regime_sigma=[float(v) for v in best * base], regime_scale=best, regime_fit=fit)
+    _log(
+        f"fix-error correlation per regime ({net.key}): sigma "
+        f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best:.3g} of the "
+        f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
+    )
+
+
+def _choose_error_model(
+    net: KseNetModel,
+    c: dict[str, Any],
+    fit_q: list[_Query],
+    mixtures: Any,
+    cfg: ExperimentConfig,
+) -> None:
+    """Which fix-error model the recommended configuration uses with model net, chosen on the
+    same held-out drives as the sizes: the share model (``"correlated"``) or the per-regime one
+    (``"regime"``), whichever puts the filtered exact credibility of the model's own filter
+    (_regime_spec) nearer 68.3 / 95.4 / 99.7 % (_filtered_loss; a tie keeps the share model, the
+    simpler one). Adds share_loss, regime_loss and error_model to c."""
+    spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "correlated"}
+    share_loss = _filtered_loss(net.key, _track_config(spec, cfg, {net.key: c}), fit_q, mixtures)
+    regime_loss = min(f["loss"] for f in c["regime_fit"])
+    choice = "regime" if regime_loss < share_loss else "correlated"
+    c.update(share_loss=share_loss, regime_loss=regime_loss, error_model=choice)
+    _log(
+        f"fix-error model ({net.key}): {choice} (filtered-credibility loss on {len(fit_q)} "
+        f"held-out drives: share {share_loss:.1f}, per regime {regime_loss:.1f} points^2)"
+    )
 
 
 def _regime_error_sigma(
@@ -91,38 +151,21 @@ def _regime_error_sigma(
     (kse.error_correlation.estimate_regime_sigma, with the model's tau), times one scale
     RATIO**k (_walk_scale), the one whose filtered exact credibility on the same drives (the
     model's own filter, _regime_spec) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense
-    (a local minimum on the grid, walking from 1). Adds
-    regime_sigma (the scaled sizes), regime_scale and regime_fit to corr[key]; written with it to
+    (a local minimum on the grid, walking from 1); then the error model of the recommended row
+    (_choose_error_model). Adds regime_sigma (the scaled sizes), regime_scale, regime_fit,
+    share_loss, regime_loss and error_model to corr[key]; written with it to
     error_correlation.json (and beside each model). Resumed when the file has them."""
-    from kse.error_correlation import estimate_regime_sigma
-
     changed = False
     for net in nets:
         c = corr.get(net.key)
-        if c is None or "regime_sigma" in c:
+        if c is None:
             continue
-        rc = net.recalibration()  # None: one regime
-        tau = float("inf") if c.get("tau") is None else float(c["tau"])
-        regimes = {q.tr.name: net.regimes(q) for q in fit_q}
-        segs = [(q.tr.t, q.err, mixtures(q, net.key), regimes[q.tr.name]) for q in fit_q]
-        base = estimate_regime_sigma(segs, tau, 1 if rc is None else rc.n_regimes)
-        spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "regime"}
-        tc = _track_config(spec, cfg, {net.key: c})
-        loss = functools.partial(_regime_loss, key=net.key, base=base, regimes=regimes, tc=tc,
-                                 fit_q=fit_q, mixtures=mixtures)  # fmt: skip
-        k_best, fit = _walk_scale(loss)
-        best = REGIME_SCALE_RATIO**k_best
-        c.update(
-            regime_sigma=[float(v) for v in best * base],
-            regime_scale=best,
-            regime_fit=fit,
-        )
-        changed = True
-        _log(
-            f"fix-error correlation per regime ({net.key}): sigma "
-            f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best:.3g} of the "
-            f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
-        )
+        if "regime_sigma" not in c:
+            _fit_regime(net, c, fit_q, mixtures, cfg)
+            changed = True
+        if "error_model" not in c:
+            _choose_error_model(net, c, fit_q, mixtures, cfg)
+            changed = True
     if changed:
         write_json_atomic(out / "error_correlation.json", corr)
         for net in nets:

@@ -18,12 +18,12 @@ from kse.dataset import Dataset
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.steps import _Query, _State
 from kse.experiment.table import (
-    RECOMMENDED,
-    RECOMMENDED_LABEL,
+    RECOMMENDED_LABELS,
     _csv,
     _error_sigma,
     _recommended_row,
     _track_config,
+    recommended_spec,
 )
 
 __all__ = ["plot_fig3"]
@@ -127,7 +127,7 @@ def _plot_consistency(
     paper = [r for r in table if r["mixture"] == f"k{kmax}" and "error_model" not in r]
     best = min(paper, key=lambda r: np.mean([v["d_err"] for v in r["results"].values()]))
     picks = [next(r for r in table if r["mixture"] == "nkpm"), best]
-    rec = _recommended_row(table)
+    rec = _recommended_row(table, corr)
     if rec is not None:
         picks.append(table[rec - 1])
     files = []
@@ -174,9 +174,10 @@ def _plot_trajectories(
     import kse
     from kse.plotting import plot_track
 
+    spec = recommended_spec(int(method[1:]), corr)
+    label = RECOMMENDED_LABELS[spec["error_model"]]
     files = []
     for q in eval_q:
-        spec = {**RECOMMENDED, "mixture": method}
         assert q.tr.fix_xy is not None
         res = kse.run_track(
             q.tr.t,
@@ -196,7 +197,7 @@ def _plot_trajectories(
             fixes=q.tr.fix_xy,
             rejected=np.asarray(res.rejected),
             every=cfg.plot_every,
-            title=f"{q.tr.condition}: recommended {RECOMMENDED_LABEL} with KSE-Net "
+            title=f"{q.tr.condition}: recommended {label} with KSE-Net "
             f"{method.upper()} (d_err {res.d_err:.2f} m)",
         )
         files.append(name)

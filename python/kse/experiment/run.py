@@ -211,7 +211,7 @@ def run_experiment(
         "table1": table,
         "calibration": calib_rows,
         "error_correlation": corr,
-        "recommended_row": _recommended_row(table),
+        "recommended_row": _recommended_row(table, corr),
         "vapor": vapor_info,
         "figures": {
             "fig3": "fig3_calibration.png",

@@ -27,11 +27,12 @@ from kse.metrics import track_metrics
 
 __all__ = [
     "RECOMMENDED",
-    "RECOMMENDED_LABEL",
+    "RECOMMENDED_LABELS",
     "TABLE_SECTIONS",
     "RowTemplate",
     "Section",
     "format_table",
+    "recommended_spec",
 ]
 
 
@@ -232,23 +233,33 @@ def row_key(spec: dict[str, Any]) -> tuple[Any, ...]:
 
 
 # The recommended configuration (docs/experiment.md, "The recommended configuration"): the
-# largest KSE-Net mixture in the GSF with the time-correlated fix-error state sized per
-# recalibration regime and the mixture chi2 gate at 1 % (a gate whose false-rejection rate is at
-# most its level, plus the lost-track restart). Chosen on the held-out val drives: there its
-# filtered exact credibility is nearest nominal of the correlated models.
-RECOMMENDED = {
-    "filter": "gsf",
-    "gating": "mixture_chi2",
-    "level": 0.01,
-    "error_model": "regime",
-}
-RECOMMENDED_LABEL = "GSF + regime corr."
+# largest KSE-Net mixture in the GSF with the time-correlated fix-error state and the mixture
+# chi2 gate at 1 % (a gate whose false-rejection rate is at most its level, plus the lost-track
+# restart). Its error model (the share model or the size per recalibration regime) is the one
+# each run's held-out val drives choose (regime._choose_error_model, corr[key]["error_model"]);
+# "regime" when the file does not say.
+RECOMMENDED = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
+RECOMMENDED_LABELS = {"correlated": "GSF + corr.", "regime": "GSF + regime corr."}
 
 
-def _recommended_row(table: list[dict[str, Any]]) -> int | None:
+def recommended_spec(kmax: int, corr: dict[str, Any] | None) -> dict[str, Any]:
+    """The recommended row's spec for KSE-Net K = kmax: RECOMMENDED and the error model the
+    val drives chose for it."""
+    key = f"k{kmax}"
+    model = ((corr or {}).get(key) or {}).get("error_model", "regime")
+    if model not in RECOMMENDED_LABELS:
+        raise ValueError(
+            f"error_correlation[{key!r}].error_model: must be one of "
+            f"{sorted(RECOMMENDED_LABELS)}, got {model!r}"
+        )
+    return {**RECOMMENDED, "mixture": key, "error_model": model}
+
+
+def _recommended_row(table: list[dict[str, Any]], corr: dict[str, Any] | None) -> int | None:
     kmax = max((int(r["mixture"][1:]) for r in table if r["mixture"].startswith("k")), default=0)
+    spec = recommended_spec(kmax, corr)
     for r in table:
-        if r["mixture"] == f"k{kmax}" and all(r.get(k) == v for k, v in RECOMMENDED.items()):
+        if all(r.get(k) == v for k, v in spec.items()):
             return int(r["row"])
     return None
 

@@ -186,7 +186,8 @@ class TraversalsConfig:
     train_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     eval_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     # held-out query drives (split "val"): the experiment fits its post-hoc recalibration of the
-    # uncertainty models on them, never on the evaluation drives (docs/simulator.md)
+    # uncertainty models on them, never on the evaluation drives (docs/simulator.md); a condition
+    # listed n times gets n drives (val_<c>, val_<c>_2, ..., val_<c>_n)
     val_conditions: list[str] = field(default_factory=lambda: ["sunny", "night", "snowy"])
     reference_spacing_m: float = 1.0
     query_spacing_m: dict[str, float] = field(

@@ -601,7 +601,11 @@ def _plan_traversals(
     specs += [(f"train_{c}", "query", c, "train") for c in tv.train_conditions]
     specs += [(f"eval_{c}", "query", c, "eval") for c in tv.eval_conditions]
     # last, so that adding or removing them leaves the other drives' plans as they are
-    specs += [(f"val_{c}", "query", c, "val") for c in tv.val_conditions]
+    # (a condition listed n times gets n val drives: val_<c>, val_<c>_2, ..., val_<c>_n)
+    seen: dict[str, int] = {}
+    for c in tv.val_conditions:
+        seen[c] = seen.get(c, 0) + 1
+        specs.append((f"val_{c}" if seen[c] == 1 else f"val_{c}_{seen[c]}", "query", c, "val"))
     names = [s[0] for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f"traversals: duplicate traversal names {names}")
