@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from kse import _core
 from kse.metrics import CREDIBILITY_LEVELS as LEVELS
 
 FORMAT = "kse-recalibration"
@@ -259,14 +260,26 @@ def _kmeans(z: np.ndarray, k: int, iters: int = 100) -> tuple[np.ndarray, np.nda
 
 
 class _Levels:
-    """HPD levels (kse.evaluation.hpd_level, the same estimator) of fixed errors under maps
-    R' = c^2 R + tau^2 I of fixed mixtures, with the Monte Carlo draws made once: the maps keep
-    the weights, so each draw's component and standard-normal pair can be reused (common random
-    numbers make the coverage a deterministic function of (c, tau))."""
+    """HPD levels of fixed errors under maps R' = c^2 R + tau^2 I of fixed mixtures, as a
+    deterministic function of (c, tau). ``method="exact"``: the quadrature of
+    kse.hpd_level_batch (the level the evaluation reports), every fix. ``"monte_carlo"``: the
+    estimator of kse.evaluation.hpd_level with the draws made once (the maps keep the weights,
+    so each draw's component and standard-normal pair can be reused: common random numbers),
+    on a seeded subset of at most max_fixes fixes (bounded memory)."""
 
     def __init__(
-        self, e: np.ndarray, p: np.ndarray, samples: int, seed: int, max_fixes: int
+        self,
+        e: np.ndarray,
+        p: np.ndarray,
+        samples: int,
+        seed: int,
+        max_fixes: int,
+        method: str = "exact",
     ) -> None:
+        self.method = method
+        self.e, self.p = e, p
+        if method == "exact":
+            return
         rng = np.random.default_rng(seed)
         if p.shape[0] > max_fixes:  # a seeded subset: bounded memory, coverage to < 1 point
             keep = np.sort(rng.choice(p.shape[0], size=max_fixes, replace=False))
@@ -282,6 +295,8 @@ class _Levels:
         from kse.evaluation import _mixture_logpdf
 
         q = transform_params(self.p, c, tau)
+        if self.method == "exact":
+            return np.asarray(_core.hpd_level_batch(q, self.e))
         sx, sy, rho = q[..., 1], q[..., 2], q[..., 3]
         take = np.take_along_axis
         sxc, syc, rc = (take(v, self.comp, axis=1) for v in (sx, sy, rho))
@@ -336,6 +351,18 @@ def _fit_floor(
     return best[2], best[1]
 
 
+def _check_fit_sizes(min_fixes: int, samples: int, max_fixes: int, method: str) -> None:
+    """fit_recalibration's size and method arguments (ValueError naming the argument)."""
+    if min_fixes < 10:
+        raise ValueError(f"min_fixes must be >= 10, got {min_fixes}")
+    if method not in ("exact", "monte_carlo"):
+        raise ValueError(f"method must be 'exact' or 'monte_carlo', got {method!r}")
+    if samples < 10:
+        raise ValueError(f"samples must be >= 10, got {samples}")
+    if max_fixes < min_fixes:
+        raise ValueError(f"max_fixes must be >= min_fixes = {min_fixes}, got {max_fixes}")
+
+
 def fit_recalibration(
     params: np.ndarray,
     errors: np.ndarray,
@@ -350,6 +377,7 @@ def fit_recalibration(
     samples: int = 1000,
     seed: int = 0,
     max_fixes: int = 5000,
+    method: str = "exact",
 ) -> Recalibration:
     """Fit a Recalibration on held-out fixes: predicted mixtures params (N, K, 4), their
     car-frame errors (N, 2) and, for regimes chosen from the inputs, their dkpm (N, Len, 7) and
@@ -357,8 +385,10 @@ def fit_recalibration(
     ``floors``: candidate floors tau in units of the typical predicted sigma (the median of the
     dominant component's sqrt(sigma_x sigma_y)); ``floor_per_regime``: each regime fits its own
     floor with its scale (else one floor for all, fitted with one global scale);
-    ``samples``/``seed``: the Monte Carlo HPD levels of the fit; ``max_fixes``: larger fits (and
-    regimes) use a seeded subset of that many fixes. Never fit on the data you evaluate on."""
+    ``method``: the fit's HPD levels, ``"exact"`` (kse.hpd_level_batch's quadrature on every
+    fix, the level the evaluation reports; the default) or ``"monte_carlo"`` (``samples`` draws
+    per fix with ``seed``, on a seeded subset of at most ``max_fixes`` fixes per fit and regime;
+    the only method before this release). Never fit on the data you evaluate on."""
     p = _check_params(params)
     e = np.asarray(errors, np.float64)
     if e.shape != (p.shape[0], 2):
@@ -368,12 +398,7 @@ def fit_recalibration(
     lv = np.asarray(levels, np.float64)
     if lv.ndim != 1 or lv.size < 1 or np.any(lv <= 0) or np.any(lv >= 1):
         raise ValueError(f"levels must be values in (0, 1), got {list(levels)}")
-    if min_fixes < 10:
-        raise ValueError(f"min_fixes must be >= 10, got {min_fixes}")
-    if samples < 10:
-        raise ValueError(f"samples must be >= 10, got {samples}")
-    if max_fixes < min_fixes:
-        raise ValueError(f"max_fixes must be >= min_fixes = {min_fixes}, got {max_fixes}")
+    _check_fit_sizes(min_fixes, samples, max_fixes, method)
     if p.shape[0] < min_fixes:
         raise ValueError(f"params: need at least min_fixes = {min_fixes} fixes, got {p.shape[0]}")
     fl = [float(v) for v in floors]
@@ -414,13 +439,13 @@ def fit_recalibration(
     # cost of a fit, a full grid of floors over every fitting fix)
     tau, c = 0.0, 1.0
     if k == 1 or not floor_per_regime:
-        tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes), lv, fl, typical)
+        tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes, method), lv, fl, typical)
     scales, taus, counts = [c], [tau], [p.shape[0]]
     if k > 1:
         scales, taus, counts = [], [], []
         for j in range(k):
             sel = assign == j
-            levels_j = _Levels(e[sel], p[sel], samples, seed, max_fixes)
+            levels_j = _Levels(e[sel], p[sel], samples, seed, max_fixes, method)
             tau_j, c_j = (
                 _fit_floor(levels_j, lv, fl, typical)
                 if floor_per_regime

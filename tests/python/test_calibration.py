@@ -85,9 +85,14 @@ def test_recovers_a_known_scale_factor() -> None:
     rc = fit_recalibration(p, e, floors=(0.0,), samples=300)
     assert rc.n_regimes == 1 and rc.floor == [0.0]
     assert abs(rc.scale[0] / 1.4 - 1) < 0.04, rc.scale
-    # A seeded subset of max_fixes fixes (bounded memory) lands close as well.
-    sub = fit_recalibration(p, e, floors=(0.0,), samples=300, max_fixes=1500)
+    # The Monte Carlo levels (the earlier method) land close, on every fix and on a seeded
+    # subset of max_fixes fixes (bounded memory); the exact fit ignores max_fixes.
+    mc = fit_recalibration(p, e, floors=(0.0,), samples=300, method="monte_carlo")
+    assert abs(mc.scale[0] / rc.scale[0] - 1) < 0.03, (mc, rc)
+    sub = fit_recalibration(p, e, floors=(0.0,), samples=300, max_fixes=1500,
+                            method="monte_carlo")  # fmt: skip
     assert abs(sub.scale[0] / 1.4 - 1) < 0.06 and sub.n_fit == [4000], sub
+    assert fit_recalibration(p, e, floors=(0.0,), max_fixes=1500) == rc
     # Given floor candidates, the map stays (nearly) a pure scale.
     rc2 = fit_recalibration(p[:2000], e[:2000], floors=(0.0, 0.25, 0.5), samples=200)
     assert abs(rc2.scale[0] / 1.4 - 1) < 0.06 and rc2.floor[0] < 0.3, rc2
@@ -323,6 +328,8 @@ def test_bad_input_names_the_argument() -> None:
         fit_recalibration(p[:50], e[:50])
     with pytest.raises(ValueError, match="samples"):
         fit_recalibration(p, e, samples=3)
+    with pytest.raises(ValueError, match="method must be 'exact' or 'monte_carlo'"):
+        fit_recalibration(p, e, method="mc")
     with pytest.raises(ValueError, match="max_fixes"):
         fit_recalibration(p, e, max_fixes=50)
     with pytest.raises(ValueError, match="scale"):
