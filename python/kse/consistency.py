@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import os
+import textwrap
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -359,7 +360,8 @@ def plot_consistency(
             lines = [f"inside 68.3/95.4/99.7 % radii: {inside} % of {_count(row['steps'], 'step')}"]
         else:
             lines = ["no step with an estimate"]
-        top_title = "\n".join([f"{p.label} — {p.condition}", *lines, *clip_top])
+        head = textwrap.wrap(f"{p.label} — {p.condition}", width=60)  # panels side by side
+        top_title = "\n".join([*head, *lines, *clip_top])
         axes[0, j].set_title(top_title, fontsize=9)
         anees = f"{row['anees']:.3g}" if row["nees_steps"] else "–"
         lines = [f"ANEES {anees} over {_count(row['nees_steps'], 'step')}"]
