@@ -380,6 +380,38 @@ def test_config_errors_name_the_key() -> None:
         ExperimentConfig.load(profile="quick", overrides={"levels": [0.0, 1.5]})
 
 
+def test_coverage_spread_resimulates_the_world_with_more_drives(
+    quick_run: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """scripts/coverage_spread.py: the run's world again (its seed and settings: the first val
+    drives are planned as the run's), with 2 val drives per condition; the per-condition
+    statistics are those of the listed drives."""
+    from kse.dataset import Dataset
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    from coverage_spread import spread
+
+    out, _ = quick_run
+    res = spread(out, 2, tmp_path)
+    names = [r["name"] for r in res["drives"]]
+    assert names == [
+        "val_sunny", "val_night", "val_snowy", "val_sunny_2", "val_night_2", "val_snowy_2",
+        "eval_sunny", "eval_night", "eval_snowy",
+    ]  # fmt: skip
+    old, new = Dataset.open(out / "dataset"), Dataset.open(tmp_path / "dataset")
+    for name in ("val_sunny", "eval_night"):
+        np.testing.assert_array_equal(old.load(name).gt_xy, new.load(name).gt_xy)
+    for c, stat in res["conditions"].items():
+        v = np.array([r["coverage"] for r in res["drives"] if r["condition"] == c][:2])
+        np.testing.assert_allclose(stat["mean"], v.mean(axis=0), atol=0.051)
+        np.testing.assert_allclose(stat["sd"], v.std(axis=0, ddof=1), atol=0.051)
+        assert stat["min"] == v.min(axis=0).tolist() and stat["max"] == v.max(axis=0).tolist()
+    for r in res["drives"]:
+        assert 0 <= r["coverage"][0] <= r["coverage"][1] <= r["coverage"][2] <= 100
+    with pytest.raises(ValueError, match="drives: must be >= 2"):
+        spread(out, 1, tmp_path)
+
+
 def test_regime_scale_walk_finds_the_grid_minimum() -> None:
     """_walk_scale on losses with a known minimum: the grid point nearest it (log scale), a
     minimum beyond the grid stops at its end, few evaluations; the result is the lowest seen."""

@@ -305,3 +305,5 @@ def test_second_world_config_is_the_default_with_the_documented_changes() -> Non
         "traversals.speed_mps.highway",
     }, changed
     assert fa["seed"] == 3 and fa["traversals.stops_per_km"] == 3.0
+    # the demo profile holds three val drives per condition (docs/simulator.md)
+    assert fb["traversals.val_conditions"] == ["sunny", "night", "snowy"] * 3
