@@ -292,11 +292,11 @@ class _Levels:
         self.e, self.p, self.w = e, p, w
 
     def __call__(self, c: float, tau: float) -> np.ndarray:
-        from kse.evaluation import _mixture_logpdf
-
         q = transform_params(self.p, c, tau)
         if self.method == "exact":
             return np.asarray(_core.hpd_level_batch(q, self.e))
+        from kse.evaluation import _mixture_logpdf
+
         sx, sy, rho = q[..., 1], q[..., 2], q[..., 3]
         take = np.take_along_axis
         sxc, syc, rc = (take(v, self.comp, axis=1) for v in (sx, sy, rho))

@@ -51,7 +51,7 @@ def _filtered_loss(
     filter tc on the drives fit_q from 68.3 / 95.4 / 99.7 %; ``sigma(q)``: run_track's per-fix
     error_sigma for drive q (None: the share model of tc, or white errors)."""
     import kse
-    from kse.metrics import track_metrics
+    from kse.metrics import CREDIBILITY_LEVELS, track_metrics
 
     cells = []
     for q in fit_q:
@@ -61,7 +61,7 @@ def _filtered_loss(
             error_sigma=None if sigma is None else sigma(q),
         )  # fmt: skip
         cells.append(track_metrics(res)["credibility_exact"])
-    return float(np.mean((np.array(cells) - np.array([68.3, 95.4, 99.7])) ** 2))
+    return float(np.mean((np.array(cells) - 100 * np.array(CREDIBILITY_LEVELS)) ** 2))
 
 
 def _regime_loss(
@@ -77,12 +77,14 @@ def _regime_loss(
     return _filtered_loss(key, tc, fit_q, mixtures, lambda q: (scale * base)[regimes[q.tr.name]])
 
 
-def _regime_spec(k: int) -> dict[str, Any]:
-    """The filter the per-regime scale is fitted with: the model's own recommended filter (the
-    GSF with the mixture chi2 gate at 1 % for a mixture, the SPF with chi2 at 1 % for K = 1)."""
-    if k > 1:
-        return {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
-    return {"filter": "spf", "gating": "chi2", "level": 0.01}
+def _own_filter(net: KseNetModel, c: dict[str, Any], cfg: ExperimentConfig, model: str) -> Any:
+    """The TrackConfig the per-regime scale is fitted and the error model chosen with: the
+    model's own recommended filter (the GSF with the mixture chi2 gate at 1 % for a mixture, the
+    SPF with chi2 at 1 % for K = 1) with fix-error model ``model`` ("regime" | "correlated")."""
+    spec = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
+    if net.k == 1:
+        spec = {"filter": "spf", "gating": "chi2", "level": 0.01}
+    return _track_config({**spec, "mixture": net.key, "error_model": model}, cfg, {net.key: c})
 
 
 def _fit_regime(
@@ -100,8 +102,7 @@ def _fit_regime(
     regimes = {q.tr.name: net.regimes(q) for q in fit_q}
     segs = [(q.tr.t, q.err, mixtures(q, net.key), regimes[q.tr.name]) for q in fit_q]
     base = estimate_regime_sigma(segs, tau, 1 if rc is None else rc.n_regimes)
-    spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "regime"}
-    tc = _track_config(spec, cfg, {net.key: c})
+    tc = _own_filter(net, c, cfg, "regime")
     loss = functools.partial(_regime_loss, key=net.key, base=base, regimes=regimes, tc=tc,
                              fit_q=fit_q, mixtures=mixtures)  # fmt: skip
     k_best, fit = _walk_scale(loss)
@@ -124,10 +125,9 @@ def _choose_error_model(
     """Which fix-error model the recommended configuration uses with model net, chosen on the
     same held-out drives as the sizes: the share model (``"correlated"``) or the per-regime one
     (``"regime"``), whichever puts the filtered exact credibility of the model's own filter
-    (_regime_spec) nearer 68.3 / 95.4 / 99.7 % (_filtered_loss; a tie keeps the share model, the
+    (_own_filter) nearer 68.3 / 95.4 / 99.7 % (_filtered_loss; a tie keeps the share model, the
     simpler one). Adds share_loss, regime_loss and error_model to c."""
-    spec = {**_regime_spec(net.k), "mixture": net.key, "error_model": "correlated"}
-    share_loss = _filtered_loss(net.key, _track_config(spec, cfg, {net.key: c}), fit_q, mixtures)
+    share_loss = _filtered_loss(net.key, _own_filter(net, c, cfg, "correlated"), fit_q, mixtures)
     regime_loss = min(f["loss"] for f in c["regime_fit"])
     choice = "regime" if regime_loss < share_loss else "correlated"
     c.update(share_loss=share_loss, regime_loss=regime_loss, error_model=choice)
@@ -150,7 +150,7 @@ def _regime_error_sigma(
     val drives (never the evaluation drives): sigma_r from the errors' autocovariance
     (kse.error_correlation.estimate_regime_sigma, with the model's tau), times one scale
     RATIO**k (_walk_scale), the one whose filtered exact credibility on the same drives (the
-    model's own filter, _regime_spec) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense
+    model's own filter, _own_filter) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense
     (a local minimum on the grid, walking from 1); then the error model of the recommended row
     (_choose_error_model). Adds regime_sigma (the scaled sizes), regime_scale, regime_fit,
     share_loss, regime_loss and error_model to corr[key]; written with it to
