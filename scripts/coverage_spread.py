@@ -55,7 +55,8 @@ def spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
             dk, mask, _ = dkpm_for_traversal(tr, model.len, sizes)
             err = tr.error_car()
             ok = np.all(np.isfinite(err), axis=1)
-            par = np.asarray(model.predict(dk, mask), np.float64)[ok]
+            refs = tr.fix_references(ds.references())
+            par = np.asarray(model.predict(dk, mask, references=refs), np.float64)[ok]
             level = np.asarray(hpd_level_batch(par, err[ok]))
             cov = [round(100.0 * float(np.mean(level <= lv)), 1) for lv in LEVELS]
             rows.append(

@@ -8,15 +8,24 @@ the mis-calibration differs per condition. The recalibration maps every componen
 
     R' = c_r^2 R + tau_r^2 I        (weights unchanged)
 
-where r is the *regime* of the fix: the nearest of a few centroids in a space of input statistics
-that the model sees at run time (log(1 + n_valid), mean match score, share of matches whose two
-classes agree; no condition label). The regimes are found by k-means on the fitting data; each
-regime gets its floor tau_r (an isotropic floor in metres: what no input shows) and scale c_r
-(``floor_per_regime=False``: one floor for all, fitted with one global scale), all so that the
-exact 2-D HPD coverage of the fitting fixes at ``levels`` (default 68.3 / 95.4 / 99.7 %) is as
-close as possible to the nominal one (least squares; the estimator of
-``kse.evaluation.hpd_level``). A regime with fewer than ``min_fixes``
-fitting fixes is not formed; without inputs there is one regime.
+where r is the *regime* of the fix, chosen one of two ways (``by``):
+
+- ``"reference"``: the reference traversal (mapping session) whose image gave the fix, known to
+  the front end at run time. Each reference with at least ``min_fixes`` fitting fixes is a
+  regime; the last regime, named ``"*"``, is fitted on all fitting fixes and takes the fixes of
+  any other reference. A reference's GPS labels carry their own drift, and the query conditions
+  that match it differ, so this is what the floor follows best (docs/kse-net.md, "Regimes").
+- ``"inputs"``: the nearest of a few centroids in a space of input statistics that the model
+  sees at run time (log(1 + n_valid), mean match score, share of matches whose two classes
+  agree; no condition label), found by k-means on the fitting data.
+
+``fit_recalibration`` takes the references when the fitting fixes come from at least two with
+``min_fixes`` fixes each (``by="auto"``), else the inputs. Each regime gets its floor tau_r (an
+isotropic floor in metres: what no input shows) and scale c_r (``floor_per_regime=False``: one
+floor for all, fitted with one global scale), all so that the exact 2-D HPD coverage of the
+fitting fixes at ``levels`` (default 68.3 / 95.4 / 99.7 %) is as close as possible to the
+nominal one (least squares; the estimator of ``kse.evaluation.hpd_level``). A regime with fewer
+than ``min_fixes`` fitting fixes is not formed; without inputs or references there is one.
 """
 
 from __future__ import annotations
@@ -33,14 +42,19 @@ from kse import _core
 from kse.metrics import CREDIBILITY_LEVELS as LEVELS
 
 FORMAT = "kse-recalibration"
-VERSION = 1
+VERSION = 2  # 2: regimes by reference traversal (``by``, ``references``)
 FEATURES = ("log1p_n_valid", "mean_score", "class_agreement")
 MIN_FIXES = 100  # default fewest fitting fixes per regime (and in all)
+OTHER_REFERENCES = "*"  # the regime of references without their own (by="reference")
+BY = ("inputs", "reference")
+POOLED_MAX_FIXES = 3000  # the "*" regime's fit reads a seeded subset of at most this many fixes
 
 __all__ = [
     "FEATURES",
     "MIN_FIXES",
+    "OTHER_REFERENCES",
     "Recalibration",
+    "cross_validate",
     "fit_model_recalibration",
     "fit_recalibration",
     "input_features",
@@ -97,12 +111,27 @@ def transform_params(params: np.ndarray, scale: Any, floor: Any) -> np.ndarray:
     return p
 
 
+def _check_references(references: Any, n: int) -> np.ndarray:
+    """(n,) str array of reference names from one name or a sequence of n names."""
+    if isinstance(references, str):
+        return np.full(n, references, dtype=object)
+    r = np.asarray(references, dtype=object)
+    if r.shape != (n,) or not all(isinstance(v, str) for v in r):
+        raise ValueError(
+            f"references must be one name or {n} reference traversal names (one per fix), "
+            f"got shape {r.shape}"
+        )
+    return r
+
+
 @dataclass
 class Recalibration:
     """Per-regime covariance map R' = scale^2 R + floor^2 I (see the module doc).
 
-    ``centroids`` live in the standardised feature space ((f - feature_mean) / feature_std);
-    with one regime they may be empty and no inputs are needed."""
+    ``by="inputs"``: ``centroids`` live in the standardised feature space ((f - feature_mean) /
+    feature_std); with one regime they may be empty and no inputs are needed.
+    ``by="reference"``: ``references`` names the regimes, the last one ``"*"`` (every other
+    reference); the fixes' reference names are needed, not their inputs."""
 
     scale: list[float]
     floor: list[float]  # metres
@@ -113,6 +142,8 @@ class Recalibration:
     levels: list[float] = field(default_factory=lambda: list(LEVELS))
     method: str = "coverage"
     features: list[str] = field(default_factory=lambda: list(FEATURES))
+    by: str = "inputs"
+    references: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self.scale = [float(v) for v in self.scale]
@@ -123,6 +154,7 @@ class Recalibration:
         self.n_fit = [int(v) for v in self.n_fit]
         self.levels = [float(v) for v in self.levels]
         self.features = [str(v) for v in self.features]
+        self.references = [str(v) for v in self.references]
         r = len(self.scale)
         if r < 1:
             raise ValueError("scale must hold one value per regime (at least one)")
@@ -132,7 +164,22 @@ class Recalibration:
             raise ValueError(f"scale must be finite and > 0, got {self.scale}")
         if not all(math.isfinite(v) and v >= 0 for v in self.floor):
             raise ValueError(f"floor must be finite and >= 0, got {self.floor}")
-        if r > 1:
+        if self.by not in BY:
+            raise ValueError(f"by must be one of {list(BY)}, got {self.by!r}")
+        if self.by == "reference":
+            refs = self.references
+            if len(refs) != r or not refs or refs[-1] != OTHER_REFERENCES:
+                raise ValueError(
+                    f"references must name the {r} regimes, the last one "
+                    f"{OTHER_REFERENCES!r}, got {refs}"
+                )
+            if len(set(refs)) != r or OTHER_REFERENCES in refs[:-1]:
+                raise ValueError(f"references must be distinct names, got {refs}")
+            if self.centroids:
+                raise ValueError('centroids must be empty with by="reference"')
+        elif self.references:
+            raise ValueError('references are only for by="reference"')
+        elif r > 1:
             nf = len(self.features)
             if len(self.centroids) != r or any(len(c) != nf for c in self.centroids):
                 raise ValueError(f"centroids must be {r} vectors of {nf} features")
@@ -153,39 +200,67 @@ class Recalibration:
     def n_regimes(self) -> int:
         return len(self.scale)
 
-    def regimes(self, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """Regime index (N,) of each D_kpm (all 0 with one regime)."""
-        f = input_features(dkpm, mask)
+    def regimes(
+        self,
+        dkpm: np.ndarray | None = None,
+        mask: np.ndarray | None = None,
+        references: Any = None,
+        n: int | None = None,
+    ) -> np.ndarray:
+        """Regime index (N,) of each fix (all 0 with one regime): from its D_kpm (N, Len, 7) and
+        mask (N, Len) with ``by="inputs"``, from ``references`` (one reference traversal name per
+        fix, or one for all; a name without its own regime maps to ``"*"``) with
+        ``by="reference"``. ``n``: the number of fixes when neither is given (one regime)."""
+        if self.by == "reference":
+            if references is None:
+                raise ValueError(
+                    f"references are needed: this recalibration's {self.n_regimes} regimes are "
+                    f"the fixes' reference traversals ({self.references})"
+                )
+            size = n if n is not None else (None if dkpm is None else np.shape(dkpm)[0])
+            if size is None:
+                size = 1 if isinstance(references, str) else len(references)
+            names = _check_references(references, size)
+            index = {name: j for j, name in enumerate(self.references[:-1])}
+            other = self.n_regimes - 1
+            return np.array([index.get(v, other) for v in names], dtype=np.int64)
         if self.n_regimes == 1:
-            return np.zeros(f.shape[0], dtype=np.int64)
-        z = (f - np.asarray(self.feature_mean)) / np.asarray(self.feature_std)
-        c = np.asarray(self.centroids)
-        return np.argmin(((z[:, None, :] - c[None]) ** 2).sum(axis=-1), axis=1)
-
-    def _fix_regimes(
-        self, p: np.ndarray, dkpm: np.ndarray | None, mask: np.ndarray | None
-    ) -> np.ndarray | None:
-        """The regime of every row of p (None with one regime: no inputs needed)."""
-        if self.n_regimes == 1:
-            return None
+            size = n if n is not None else (None if dkpm is None else np.shape(dkpm)[0])
+            if size is None:
+                raise ValueError("give dkpm (or n): the number of fixes")
+            return np.zeros(size, dtype=np.int64)
         if dkpm is None or mask is None:
             raise ValueError(
                 f"dkpm and mask are needed: this recalibration has {self.n_regimes} regimes "
                 "chosen from the inputs"
             )
-        _check_inputs(dkpm, mask, p.shape[0])
-        return self.regimes(dkpm, mask)
+        f = input_features(dkpm, mask)
+        z = (f - np.asarray(self.feature_mean)) / np.asarray(self.feature_std)
+        c = np.asarray(self.centroids)
+        return np.argmin(((z[:, None, :] - c[None]) ** 2).sum(axis=-1), axis=1)
+
+    def _fix_regimes(
+        self, p: np.ndarray, dkpm: np.ndarray | None, mask: np.ndarray | None, references: Any
+    ) -> np.ndarray | None:
+        """The regime of every row of p (None with one regime: no inputs needed)."""
+        if self.n_regimes == 1:
+            return None
+        if self.by == "inputs" and dkpm is not None and mask is not None:
+            _check_inputs(dkpm, mask, p.shape[0])
+        return self.regimes(dkpm, mask, references, n=p.shape[0])
 
     def apply(
         self,
         params: np.ndarray,
         dkpm: np.ndarray | None = None,
         mask: np.ndarray | None = None,
+        references: Any = None,
     ) -> np.ndarray:
-        """Recalibrated mixtures (N, K, 4) float64; the weights are kept. dkpm (N, Len, 7) and
-        mask (N, Len) are needed when there is more than one regime."""
+        """Recalibrated mixtures (N, K, 4) float64; the weights are kept. With more than one
+        regime: dkpm (N, Len, 7) and mask (N, Len) for ``by="inputs"``, references (each fix's
+        reference traversal name, or one for all) for ``by="reference"``."""
         p = _check_params(params)
-        r = self._fix_regimes(p, dkpm, mask)
+        r = self._fix_regimes(p, dkpm, mask, references)
         if r is None:
             return transform_params(p, self.scale[0], self.floor[0])
         return transform_params(p, np.asarray(self.scale)[r], np.asarray(self.floor)[r])
@@ -195,13 +270,14 @@ class Recalibration:
         params: np.ndarray,
         dkpm: np.ndarray | None = None,
         mask: np.ndarray | None = None,
+        references: Any = None,
     ) -> tuple[np.ndarray, np.ndarray]:
         """``apply`` in its two parts: the mixtures scaled only, scale^2 R (N, K, 4), and each
         fix's floor (N,) m, so that apply = scale^2 R + floor^2 I. The floor is the part of the
         error that no input shows; kse.run_track can take it as the time-correlated part
         (``error_sigma``) and the scaled mixture as the white part (docs/filters.md)."""
         p = _check_params(params)
-        r = self._fix_regimes(p, dkpm, mask)
+        r = self._fix_regimes(p, dkpm, mask, references)
         if r is None:
             r = np.zeros(p.shape[0], dtype=np.int64)
         return transform_params(p, np.asarray(self.scale)[r], 0.0), np.asarray(self.floor)[r]
@@ -363,12 +439,69 @@ def _check_fit_sizes(min_fixes: int, samples: int, max_fixes: int, method: str) 
         raise ValueError(f"max_fixes must be >= min_fixes = {min_fixes}, got {max_fixes}")
 
 
+def _input_regimes(
+    dkpm: np.ndarray, mask: np.ndarray, k: int, min_fixes: int
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """k-means regimes of the fitting inputs (fewer until every one holds min_fixes fixes):
+    (assignment (N,), the Recalibration fields centroids / feature_mean / feature_std)."""
+    f = input_features(dkpm, mask)
+    mu, sd = f.mean(axis=0), f.std(axis=0)
+    sd = np.where(sd > 1e-9, sd, 1.0)
+    z = (f - mu) / sd
+    assign = np.zeros(len(z), dtype=np.int64)
+    while k > 1:
+        centroids, assign = _kmeans(z, k)
+        if np.bincount(assign, minlength=k).min() >= min_fixes:
+            break
+        k -= 1
+    if k == 1:
+        return np.zeros(len(z), dtype=np.int64), {}
+    fields = {"centroids": [list(c) for c in centroids], "feature_mean": list(mu),
+              "feature_std": list(sd)}  # fmt: skip
+    return assign, fields
+
+
+def _reference_regimes(names: np.ndarray, min_fixes: int) -> list[str]:
+    """The references with at least min_fixes fitting fixes (sorted), then "*"."""
+    refs, counts = np.unique(names.astype(str), return_counts=True)
+    own = [str(r) for r, c in zip(refs, counts, strict=True) if c >= min_fixes and r != "*"]
+    return own + [OTHER_REFERENCES]
+
+
+def _choose_by(by: str, references: Any, n: int, k: int | None, min_fixes: int) -> list[str]:
+    """The reference regimes when fit_recalibration uses them ([] for the inputs' regimes)."""
+    if by not in ("auto", *BY):
+        raise ValueError(f"by must be 'auto', 'inputs' or 'reference', got {by!r}")
+    if by == "inputs" or k == 1 or (by == "auto" and references is None):
+        return []
+    if references is None:
+        raise ValueError('by="reference" needs references (each fix\'s reference traversal)')
+    own = _reference_regimes(_check_references(references, n), min_fixes)
+    if by == "auto" and len(own) < 3:  # fewer than two references with their own regime
+        return []
+    return own
+
+
+def _fit_one(
+    lv_args: tuple[Any, ...], lv: np.ndarray, fl: list[float], typical: float,
+    tau_c: tuple[float, float] | None,
+) -> tuple[float, float]:  # fmt: skip
+    """(floor, scale) of one regime: its own floor and scale, or its scale under the common
+    floor tau_c[0] (floor_per_regime=False)."""
+    levels_of = _Levels(*lv_args)
+    if tau_c is None:
+        return _fit_floor(levels_of, lv, fl, typical)
+    return tau_c[0], _fit_scale(levels_of, lv, tau_c[0])[0]
+
+
 def fit_recalibration(
     params: np.ndarray,
     errors: np.ndarray,
     dkpm: np.ndarray | None = None,
     mask: np.ndarray | None = None,
     *,
+    references: Any = None,
+    by: str = "auto",
     regimes: int | None = None,
     levels: Sequence[float] = LEVELS,
     min_fixes: int = MIN_FIXES,
@@ -380,15 +513,20 @@ def fit_recalibration(
     method: str = "exact",
 ) -> Recalibration:
     """Fit a Recalibration on held-out fixes: predicted mixtures params (N, K, 4), their
-    car-frame errors (N, 2) and, for regimes chosen from the inputs, their dkpm (N, Len, 7) and
-    mask (N, Len). ``regimes``: number of k-means regimes (default 3 with inputs, 1 without);
+    car-frame errors (N, 2); for regimes by reference each fix's reference traversal name
+    (``references``, (N,) str), for regimes from the inputs their dkpm (N, Len, 7) and mask
+    (N, Len). ``by``: ``"auto"`` (the references when at least two hold ``min_fixes`` fixes,
+    else the inputs), ``"reference"`` or ``"inputs"``; ``regimes``: number of k-means regimes
+    (default 3 with inputs, 1 without; 1 also means no reference regimes);
     ``floors``: candidate floors tau in units of the typical predicted sigma (the median of the
     dominant component's sqrt(sigma_x sigma_y)); ``floor_per_regime``: each regime fits its own
     floor with its scale (else one floor for all, fitted with one global scale);
     ``method``: the fit's HPD levels, ``"exact"`` (kse.hpd_level_batch's quadrature on every
     fix, the level the evaluation reports; the default) or ``"monte_carlo"`` (``samples`` draws
     per fix with ``seed``, on a seeded subset of at most ``max_fixes`` fixes per fit and regime;
-    the only method before this release). Never fit on the data you evaluate on."""
+    the only method before this release). The ``"*"`` regime of the reference regimes is fitted
+    on a seeded subset of at most POOLED_MAX_FIXES of all fixes. Never fit on the data you
+    evaluate on."""
     p = _check_params(params)
     e = np.asarray(errors, np.float64)
     if e.shape != (p.shape[0], 2):
@@ -407,57 +545,110 @@ def fit_recalibration(
     have_inputs = dkpm is not None or mask is not None
     if have_inputs and (dkpm is None or mask is None):
         raise ValueError("give both dkpm and mask (or neither)")
+    if regimes is not None and regimes < 1:
+        raise ValueError(f"regimes must be >= 1, got {regimes}")
+    refs = _choose_by(by, references, p.shape[0], regimes, min_fixes)
     k = regimes if regimes is not None else (3 if have_inputs else 1)
-    if k < 1:
-        raise ValueError(f"regimes must be >= 1, got {k}")
-    if k > 1 and not have_inputs:
+    if not refs and k > 1 and not have_inputs:
         raise ValueError("regimes > 1 need dkpm and mask (the regimes are chosen from them)")
 
     common: dict[str, Any] = {"levels": list(lv)}
-    assign = np.zeros(p.shape[0], dtype=np.int64)
-    centroids = np.zeros((1, len(FEATURES)))
-    if k > 1:
+    rows: list[np.ndarray] = [np.arange(p.shape[0])]
+    if refs:
+        names = _check_references(references, p.shape[0])
+        rows = [np.flatnonzero(names == r) for r in refs[:-1]]
+        rng = np.random.default_rng(seed)
+        pooled = np.arange(p.shape[0])
+        if len(pooled) > POOLED_MAX_FIXES:
+            pooled = np.sort(rng.choice(len(pooled), size=POOLED_MAX_FIXES, replace=False))
+        rows.append(pooled)
+        common.update(by="reference", references=refs)
+    elif k > 1:
         assert dkpm is not None and mask is not None
         _check_inputs(dkpm, mask, p.shape[0])
-        f = input_features(dkpm, mask)
-        mu, sd = f.mean(axis=0), f.std(axis=0)
-        sd = np.where(sd > 1e-9, sd, 1.0)
-        z = (f - mu) / sd
-        # Fewer regimes until every one holds min_fixes fitting fixes.
-        while k > 1:
-            centroids, assign = _kmeans(z, k)
-            if np.bincount(assign, minlength=k).min() >= min_fixes:
-                break
-            k -= 1
-        if k > 1:
-            common.update(feature_mean=list(mu), feature_std=list(sd))
+        assign, fields = _input_regimes(dkpm, mask, k, min_fixes)
+        common.update(fields)
+        if fields:
+            rows = [np.flatnonzero(assign == j) for j in range(len(fields["centroids"]))]
     # The floor (what no input shows: label noise, lane offsets) and the scale, per regime
     # (floor_per_regime; fitted on whole held-out drives, docs/kse-net.md) or one floor for all
     # fixes, fitted with one global scale, with a scale per regime under it.
     typical = _typical_sigma(p)
+    sizes = (samples, seed, max_fixes, method)
     # (the global fit is only needed with one regime or one floor for all: it is most of the
     # cost of a fit, a full grid of floors over every fitting fix)
-    tau, c = 0.0, 1.0
-    if k == 1 or not floor_per_regime:
-        tau, c = _fit_floor(_Levels(e, p, samples, seed, max_fixes, method), lv, fl, typical)
-    scales, taus, counts = [c], [tau], [p.shape[0]]
-    if k > 1:
-        scales, taus, counts = [], [], []
-        for j in range(k):
-            sel = assign == j
-            levels_j = _Levels(e[sel], p[sel], samples, seed, max_fixes, method)
-            tau_j, c_j = (
-                _fit_floor(levels_j, lv, fl, typical)
-                if floor_per_regime
-                else (tau, _fit_scale(levels_j, lv, tau)[0])
+    tau_c = None
+    if len(rows) == 1 or not floor_per_regime:
+        tau_c = _fit_floor(_Levels(e, p, *sizes), lv, fl, typical)
+    if len(rows) == 1:
+        assert tau_c is not None
+        return Recalibration(scale=[tau_c[1]], floor=[tau_c[0]], n_fit=[p.shape[0]],
+                             method="coverage", **common)  # fmt: skip
+    fits = [_fit_one((e[i], p[i], *sizes), lv, fl, typical, tau_c) for i in rows]
+    counts = [len(i) for i in rows]
+    if refs:
+        counts[-1] = p.shape[0]  # "*": fitted on (a subset of) all fixes
+    return Recalibration(scale=[c for _, c in fits], floor=[t for t, _ in fits], n_fit=counts,
+                         method="coverage", **common)  # fmt: skip
+
+
+def cross_validate(
+    params: np.ndarray,
+    errors: np.ndarray,
+    folds: Any,
+    conditions: Any,
+    dkpm: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    *,
+    references: Any = None,
+    by: Sequence[str] = ("inputs", "reference"),
+    levels: Sequence[float] = LEVELS,
+    **fit_kw: Any,
+) -> dict[str, dict[str, list[float]]]:
+    """Which regimes suit a data set, on held-out data only: for every fold f of ``folds`` (N,)
+    (e.g. the drive of each fix, so that a fold is whole drives), fit_recalibration with each
+    choice of ``by`` on the other folds and read the exact HPD level of fold f's fixes. Returns
+    {by: {condition: coverage (%) at each level}}, the held-out fixes of every fold pooled per
+    ``conditions`` (N,) label (reporting only: nothing is fitted on it). Keyword arguments go to
+    fit_recalibration (the same for every choice)."""
+    p = _check_params(params)
+    e = np.asarray(errors, np.float64)
+    fold = np.asarray(folds)
+    cond = np.asarray(conditions).astype(str)
+    n = p.shape[0]
+    if e.shape != (n, 2) or fold.shape != (n,) or cond.shape != (n,):
+        raise ValueError(
+            f"errors (N, 2), folds (N,) and conditions (N,) must match params' N = {n}"
+        )
+    keys = np.unique(fold)
+    if keys.size < 2:
+        raise ValueError(f"folds: need at least two folds, got {keys.size}")
+    refs = None if references is None else _check_references(references, n)
+    lv = np.asarray(levels, np.float64)
+    out: dict[str, dict[str, list[float]]] = {}
+    for choice in by:
+        level = np.empty(n)
+        for f in keys:
+            fit, held = fold != f, fold == f
+            sub = [None if a is None else a[fit] for a in (dkpm, mask, refs)]
+            rc = fit_recalibration(
+                p[fit],
+                e[fit],
+                sub[0],
+                sub[1],
+                references=sub[2],
+                by=choice,
+                levels=tuple(lv.tolist()),
+                **fit_kw,
             )
-            scales.append(c_j)
-            taus.append(tau_j)
-            counts.append(int(sel.sum()))
-    cents = [list(c) for c in centroids] if k > 1 else []
-    return Recalibration(
-        scale=scales, floor=taus, centroids=cents, n_fit=counts, method="coverage", **common
-    )
+            out_ = [None if a is None else a[held] for a in (dkpm, mask, refs)]
+            q = rc.apply(p[held], out_[0], out_[1], out_[2])
+            level[held] = np.asarray(_core.hpd_level_batch(q, e[held]))
+        out[choice] = {
+            c: [100.0 * float(np.mean(level[cond == c] <= v)) for v in lv]
+            for c in dict.fromkeys(cond.tolist())
+        }
+    return out
 
 
 def raw_params(model: Any, dkpm: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -480,5 +671,6 @@ def fit_model_recalibration(
     model: Any, dkpm: np.ndarray, mask: np.ndarray, errors: np.ndarray, **kw: Any
 ) -> Recalibration:
     """fit_recalibration on a model's own predictions for held-out D_kpm (N, Len, 7), mask
-    (N, Len) with known errors (N, 2); keyword arguments go to fit_recalibration."""
+    (N, Len) with known errors (N, 2); keyword arguments (``references``, ...) go to
+    fit_recalibration."""
     return fit_recalibration(raw_params(model, dkpm, mask), errors, dkpm, mask, **kw)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -104,6 +104,20 @@ class Traversal:
         if self.image_sizes is not None:
             return np.asarray(self.image_sizes, np.int32).reshape(-1, 2)
         return np.tile(np.asarray(self.image_size, np.int32), (len(self), 1))
+
+    def fix_references(self, names: Sequence[str]) -> np.ndarray:
+        """(N,) str (object) array: the name of the reference traversal whose frame gave each
+        fix, from ``names`` (Dataset.references()); "" where there is no fix."""
+        if self.ref_traversal is None:
+            raise ValueError(f"traversal {self.name!r}: not a query traversal (no ref_traversal)")
+        ref = np.asarray(self.ref_traversal, np.int64)
+        if ref.size and ref.max() >= len(names):
+            raise ValueError(
+                f"traversal {self.name!r}: ref_traversal {int(ref.max())} but names has "
+                f"{len(names)} references"
+            )
+        table = np.array([str(v) for v in names] + [""], dtype=object)
+        return table[np.where(ref >= 0, ref, len(names))]
 
     def error_car(self) -> np.ndarray:
         """e = r_gt - r_hat (eq. 1) in the query's car frame (x lateral right, y forward),

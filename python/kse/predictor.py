@@ -213,10 +213,18 @@ class Predictor:
         self.module = self.module.to(self.device)
         return self
 
-    def predict(self, dkpm: np.ndarray, mask: np.ndarray, calibrated: bool = True) -> np.ndarray:
+    def predict(
+        self,
+        dkpm: np.ndarray,
+        mask: np.ndarray,
+        calibrated: bool = True,
+        references: Any = None,
+    ) -> np.ndarray:
         """dkpm (B, Len, 7) or (Len, 7), mask (B, Len) or (Len,) -> (B, K, 4) or (K, 4).
         With a stored recalibration the output is recalibrated unless ``calibrated=False``
-        (the raw network output); without one both give the raw output."""
+        (the raw network output); without one both give the raw output. A recalibration with
+        regimes by reference (kse.calibration) needs ``references``: the name of the reference
+        traversal that gave each fix (B,), or one name for all."""
         x = np.asarray(dkpm, np.float32)
         m = np.asarray(mask, bool)
         single = x.ndim == 2
@@ -236,7 +244,7 @@ class Predictor:
         # mixture API's 1e-9 rule holds for what the predictor hands out.
         res[..., 0] /= res[..., 0].sum(axis=-1, keepdims=True)
         if calibrated and self.recalibration is not None:
-            res = self.recalibration.apply(res, x, m)
+            res = self.recalibration.apply(res, x, m, references)
         return res[0] if single else res
 
     def predict_matches(
@@ -247,14 +255,16 @@ class Predictor:
         image_size_q: Sequence[int],
         image_size_r: Sequence[int],
         calibrated: bool = True,
+        reference: str | None = None,
         **classes_or_labels: Any,
     ) -> np.ndarray:
         """(K, 4) from the raw matches of one pair: builds D_kpm with the C++ builder
-        (pass class_q / class_r or labels_q / labels_r, as for kse.build_dkpm)."""
+        (pass class_q / class_r or labels_q / labels_r, as for kse.build_dkpm); ``reference``:
+        the reference traversal of the pair's reference image (see predict)."""
         rows, mask, _ = build_dkpm(
             kp_q, kp_r, scores, image_size_q, image_size_r, len=self.len, **classes_or_labels
         )
-        return self.predict(rows, mask, calibrated=calibrated)
+        return self.predict(rows, mask, calibrated=calibrated, references=reference)
 
 
 def load_model(path: str | os.PathLike[str], device: str = "cpu") -> Predictor:

@@ -116,6 +116,7 @@ class TrainData:
     dkpm: np.ndarray
     mask: np.ndarray
     err: np.ndarray
+    references: np.ndarray | None = None  # (N,) str: each fix's reference traversal (optional)
 
     def __post_init__(self) -> None:
         self.dkpm = np.ascontiguousarray(self.dkpm, np.float32)
@@ -130,12 +131,17 @@ class TrainData:
             raise ValueError(f"err must have shape ({n}, 2), got {self.err.shape}")
         if not np.all(np.isfinite(self.err)):
             raise ValueError("err must be finite (drop frames without a fix)")
+        if self.references is not None:
+            self.references = np.asarray(self.references, dtype=object)
+            if self.references.shape != (n,):
+                raise ValueError(f"references must have shape ({n},), got {self.references.shape}")
 
     def __len__(self) -> int:
         return int(self.dkpm.shape[0])
 
     def subset(self, idx: np.ndarray) -> TrainData:
-        return TrainData(self.dkpm[idx], self.mask[idx], self.err[idx])
+        refs = None if self.references is None else self.references[idx]
+        return TrainData(self.dkpm[idx], self.mask[idx], self.err[idx], refs)
 
 
 @dataclass
@@ -161,13 +167,15 @@ def load_training_data(
             rows, mask, _ = dkpm_for_traversal(tr, len, ref_sizes or None)
             err = tr.error_car()
             ok = np.all(np.isfinite(err), axis=1)
-            parts.append(TrainData(rows[ok], mask[ok], err[ok]))
+            refs = tr.fix_references(ds.references())
+            parts.append(TrainData(rows[ok], mask[ok], err[ok], refs[ok]))
     if not parts:
         raise ValueError(f"{root}: no query traversals in splits {list(splits)}")
     return TrainData(
         np.concatenate([p.dkpm for p in parts]),
         np.concatenate([p.mask for p in parts]),
         np.concatenate([p.err for p in parts]),
+        np.concatenate([p.references for p in parts if p.references is not None]),
     )
 
 

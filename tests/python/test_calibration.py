@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Post-hoc recalibration (kse.calibration): recovery of a known mis-scaling, regimes from the
-inputs, export -> load round trip, old files unchanged, bad input."""
+inputs and by reference traversal, export -> load round trip, old files unchanged, bad input."""
 
 from __future__ import annotations
 
@@ -15,6 +15,7 @@ import torch
 
 from kse.calibration import (
     Recalibration,
+    cross_validate,
     fit_recalibration,
     input_features,
     raw_params,
@@ -137,6 +138,103 @@ def test_regimes_from_the_inputs_recover_opposite_mis_scalings() -> None:
     np.testing.assert_allclose(out[~many2, :, 2] / p2[~many2, :, 2], rc.scale[r[~many][0]])
 
 
+def test_regimes_by_reference_recover_each_references_mis_scaling() -> None:
+    """Fixes from three references, each truth wider than predicted by its own factor; the
+    fourth reference has too few fixes for a regime of its own, so it falls in "*" (fitted on
+    all fixes), as does a reference never seen in the fit."""
+    rng = np.random.default_rng(21)
+    n = 6000
+    names = rng.choice(["ref_a", "ref_b", "ref_c"], size=n).astype(object)
+    names[:60] = "ref_tiny"
+    factor = {"ref_a": 1.6, "ref_b": 0.7, "ref_c": 1.0, "ref_tiny": 1.0}
+    p = toy_mixtures(n, rng)
+    e = draw_errors(p, np.array([factor[v] for v in names]), rng)
+    rc = fit_recalibration(p, e, references=names, floors=(0.0,))
+    assert rc.by == "reference" and rc.references == ["ref_a", "ref_b", "ref_c", "*"]
+    for j, ref in enumerate(rc.references[:3]):
+        assert abs(rc.scale[j] / factor[ref] - 1) < 0.05, (ref, rc.scale)
+        assert rc.n_fit[j] == int(np.sum(names == ref))
+    # "*": one global map over (a seeded subset of) all fixes, between the extremes.
+    one = fit_recalibration(p, e, floors=(0.0,))
+    assert abs(rc.scale[3] / one.scale[0] - 1) < 0.05 and rc.n_fit[3] == n, (rc, one)
+    r = rc.regimes(references=["ref_b", "ref_tiny", "elsewhere", "ref_a"])
+    np.testing.assert_array_equal(r, [1, 3, 3, 0])
+    q = toy_mixtures(4, rng)
+    out = rc.apply(q, references=["ref_b", "ref_tiny", "elsewhere", "ref_a"])
+    np.testing.assert_allclose(out[:, :, 1], q[:, :, 1] * np.asarray(rc.scale)[r][:, None])
+    np.testing.assert_allclose(rc.apply(q, references="ref_a")[..., 2], rc.scale[0] * q[..., 2])
+    back = Recalibration.from_json(rc.to_json())
+    assert back == rc
+    # The inputs are not needed (nor read) with regimes by reference; the references are.
+    with pytest.raises(ValueError, match="references are needed"):
+        rc.apply(q)
+    with pytest.raises(ValueError, match="references must be one name or 4"):
+        rc.apply(q, references=["ref_a"])
+
+
+def test_auto_takes_the_references_only_when_two_hold_enough_fixes() -> None:
+    rng = np.random.default_rng(22)
+    n = 1200
+    p = toy_mixtures(n, rng)
+    x, m = toy_inputs(n, rng, rng.uniform(size=n) < 0.5)
+    e = draw_errors(p, 1.2, rng)
+    one_ref = np.full(n, "ref_a", dtype=object)
+    one_ref[:50] = "ref_b"  # < min_fixes: no regime of its own
+    rc = fit_recalibration(p, e, x, m, references=one_ref, regimes=2, floors=(0.0,))
+    assert rc.by == "inputs" and rc.n_regimes == 2  # one reference: the inputs' regimes
+    rc = fit_recalibration(p, e, x, m, references=one_ref, by="reference", floors=(0.0,))
+    assert rc.by == "reference" and rc.references == ["ref_a", "*"]
+    two = np.where(np.arange(n) < n // 2, "ref_a", "ref_b").astype(object)
+    rc = fit_recalibration(p, e, x, m, references=two, floors=(0.0,))
+    assert rc.by == "reference" and rc.references == ["ref_a", "ref_b", "*"]
+    rc = fit_recalibration(p, e, x, m, references=two, by="inputs", regimes=2, floors=(0.0,))
+    assert rc.by == "inputs"
+    rc = fit_recalibration(p, e, references=two, regimes=1, floors=(0.0,))
+    assert rc.by == "inputs" and rc.n_regimes == 1  # regimes=1: one global map
+    with pytest.raises(ValueError, match='by="reference" needs references'):
+        fit_recalibration(p, e, by="reference")
+    with pytest.raises(ValueError, match="by must be"):
+        fit_recalibration(p, e, by="condition")
+
+
+def test_cross_validation_tells_the_regime_choices_apart() -> None:
+    """Three references whose truths are 1.6 / 0.7 / 1.0 x wider than predicted and inputs that
+    do not show which: held out by fold, regimes by reference are within 3 points of 68.3 % for
+    every reference; the inputs' regimes are not (an independent check: chi2_2 at K = 1)."""
+    rng = np.random.default_rng(23)
+    n = 4500
+    names = np.repeat(["ref_a", "ref_b", "ref_c"], n // 3).astype(object)
+    factor = np.select([names == "ref_a", names == "ref_b"], [1.6, 0.7], 1.0)
+    p = toy_mixtures(n, rng, k=1)
+    e = draw_errors(p, factor, rng)
+    x, m = toy_inputs(n, rng, rng.uniform(size=n) < 0.5)
+    folds = np.tile(np.repeat([0, 1, 2], 50), n // 150)  # blocks of 50 fixes, three folds
+    res = cross_validate(p, e, folds, names, x, m, references=names, floors=(0.0,))
+    assert set(res) == {"inputs", "reference"}
+    for ref in ("ref_a", "ref_b", "ref_c"):
+        assert abs(res["reference"][ref][0] - 68.3) < 3.0, res
+    assert res["inputs"]["ref_a"][0] < 58 and res["inputs"]["ref_b"][0] > 80, res
+    # the oracle: one held-out fold by hand, its coverage from the Mahalanobis distance
+    fit = folds != 0
+    rc = fit_recalibration(p[fit], e[fit], references=names[fit], floors=(0.0,))
+    held = ~fit & (names == "ref_b")
+    d2 = d2_single(rc.apply(p[held], references=names[held]), e[held])
+    assert 0.6 < np.mean(d2 <= CHI2_2[0.683]) < 0.77
+    with pytest.raises(ValueError, match="folds: need at least two folds"):
+        cross_validate(p, e, np.zeros(n), names, references=names)
+    with pytest.raises(ValueError, match="must match"):
+        cross_validate(p, e, folds[:10], names, references=names)
+
+
+def test_version_1_files_read_as_regimes_from_the_inputs() -> None:
+    old = {"format": "kse-recalibration", "version": 1, "scale": [1.1, 0.9], "floor": [0.1, 0.2],
+           "centroids": [[0, 0, 0], [1, 1, 1]], "feature_mean": [0, 0, 0],
+           "feature_std": [1, 1, 1]}  # fmt: skip
+    rc = Recalibration.from_dict(old)
+    assert rc.by == "inputs" and rc.references == []
+    assert json.loads(rc.to_json())["version"] == 2
+
+
 def test_too_small_regimes_are_not_formed() -> None:
     rng = np.random.default_rng(14)
     n = 150
@@ -242,6 +340,17 @@ def test_export_load_round_trip_applies_the_recalibration(tmp_path: Path) -> Non
     pred2 = load_model(export_model(model, tmp_path / "two.pt", recalibration=reg))
     assert pred2.recalibration == reg
     np.testing.assert_allclose(pred2.predict(x, m), reg.apply(raw, x, m), rtol=1e-5)
+    # Regimes by reference too: predict takes each fix's reference traversal name.
+    refs = np.where(many, "ref_a", "ref_b").astype(object)
+    byref = Recalibration(scale=[1.5, 0.7, 1.0], floor=[0.0, 0.2, 0.1], by="reference",
+                          references=["ref_a", "ref_b", "*"])  # fmt: skip
+    pred3 = load_model(export_model(model, tmp_path / "three.pt", recalibration=byref))
+    assert pred3.recalibration == byref
+    np.testing.assert_allclose(
+        pred3.predict(x, m, references=refs), byref.apply(raw, references=refs), rtol=1e-5
+    )
+    with pytest.raises(ValueError, match="references are needed"):
+        pred3.predict(x, m)
 
 
 def test_files_without_recalibration_load_unchanged(tmp_path: Path) -> None:
@@ -351,6 +460,17 @@ def test_bad_input_names_the_argument() -> None:
         two.apply(p)
     with pytest.raises(ValueError, match="params"):
         two.apply(p[:, :, :2], x, m)
+    for refs in (["ref_a", "ref_b"], ["ref_a", "*", "*"], ["*", "ref_a", "x"]):
+        with pytest.raises(ValueError, match="references"):
+            Recalibration(scale=[1.0] * len(refs), floor=[0.0] * len(refs), by="reference",
+                          references=refs)  # fmt: skip
+    with pytest.raises(ValueError, match="by must be one of"):
+        Recalibration(scale=[1.0], floor=[0.0], by="condition")
+    with pytest.raises(ValueError, match='references are only for by="reference"'):
+        Recalibration(scale=[1.0], floor=[0.0], references=["*"])
+    with pytest.raises(ValueError, match="centroids must be empty"):
+        Recalibration(scale=[1.0, 1.0], floor=[0.0, 0.0], by="reference",
+                      references=["a", "*"], centroids=[[0, 0, 0], [1, 1, 1]])  # fmt: skip
     not_a_recalibration: Any = {"scale": [1.0]}
     with pytest.raises(ValueError, match="recalibration"):
         export_model(small_model(), "never-written.pt", recalibration=not_a_recalibration)

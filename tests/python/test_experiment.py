@@ -282,7 +282,10 @@ def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
         for k in (1, 3):
             info = state["done"][f"train_k{k}"]
             rc = Recalibration.from_dict(info["recalibration"])
-            assert sum(rc.n_fit) == n_val
+            # regimes by reference: one per reference traversal (each with its val fixes), then
+            # "*", fitted on all of them
+            assert rc.by == "reference" and rc.references == [*sorted(ds.references()), "*"]
+            assert sum(rc.n_fit[:-1]) == n_val and rc.n_fit[-1] == n_val
             pred = load_model(out / "models" / f"k{k}" / "kse_net.pt")
             assert pred.recalibration == rc
             key = f"eval_sunny/k{k}"
@@ -290,9 +293,11 @@ def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
             # the raw predictions are those of the best validation epoch's weights
             best = load_model(export_checkpoint(out / "models" / f"k{k}" / "best.pt", tmp / "b.pt"))
             sizes = [ds.load(name).frame_sizes() for name in ds.references()]
-            rows, mask, _ = dkpm_for_traversal(ds.load("eval_sunny"), pred.len, sizes)
+            tr = ds.load("eval_sunny")
+            rows, mask, _ = dkpm_for_traversal(tr, pred.len, sizes)
             np.testing.assert_allclose(best.predict(rows, mask), z[key + "/raw"], rtol=1e-6)
-            np.testing.assert_allclose(pred.predict(rows, mask), z[key], rtol=1e-6)
+            refs = tr.fix_references(ds.references())
+            np.testing.assert_allclose(pred.predict(rows, mask, references=refs), z[key], rtol=1e-6)
 
 
 def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]) -> None:

@@ -220,13 +220,13 @@ def test_index_resumes_after_interruption(drive: dict[str, Any], tmp_path: Path)
     assert not (tmp_path / "a" / ".partial").exists()
 
 
-def _tiny_kse_net(path: Path) -> Path:
+def _tiny_kse_net(path: Path, recalibration: Any = None) -> Path:
     from kse.model import KseNet, ModelConfig
     from kse.predictor import export_model
 
     torch.manual_seed(0)
     cfg = ModelConfig(k=2, len=64, point_widths=(8, 16), head_widths=(8,))
-    return export_model(KseNet(cfg), path)
+    return export_model(KseNet(cfg), path, recalibration=recalibration)
 
 
 def _check_interchange(loc: Path, bag: Path) -> None:
@@ -337,6 +337,22 @@ def test_localize_called_directly(drive: dict[str, Any], tmp_path: Path) -> None
     with pytest.raises(ValueError, match=r"regime_sigma: must hold one size per regime .*\(1\)"):
         localize(idx, model, paths, root, t, cfg_r, gps, labels=labels, top_n=TOP_N,
                  progress=False, regime_sigma=[1.5, 2.0])  # fmt: skip
+    # A recalibration with regimes by reference: each fix's regime is the traversal of its
+    # reference image (all ref_sunny here), a frame without a fix falls in "*".
+    from kse.calibration import Recalibration
+
+    byref = Recalibration(scale=[1.7, 0.8], floor=[0.3, 0.0], by="reference",
+                          references=["ref_sunny", "*"])  # fmt: skip
+    model2 = load_model(_tiny_kse_net(tmp_path / "byref.pt", byref))
+    loc2 = localize(idx, model2, paths, root, t, cfg_r, gps, labels=labels, top_n=TOP_N,
+                    progress=False, regime_sigma=[2.5, 0.5])  # fmt: skip
+    has2 = np.all(np.isfinite(loc2.results.fix_xy), axis=1)
+    refs = np.where(has2, "ref_sunny", "").astype(object)
+    np.testing.assert_allclose(loc2.mixtures, byref.apply(loc.mixtures, references=refs),
+                               rtol=1e-5)  # fmt: skip
+    want2 = kse.run_track(t, loc2.results.fix_xy, loc2.mixtures, cfg_r, gps,
+                          error_sigma=np.where(has2, 2.5, 1.0))  # fmt: skip
+    np.testing.assert_array_equal(loc2.states, want2.states)
 
 
 def test_extractor_registry_serves_cli_and_index() -> None:

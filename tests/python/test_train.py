@@ -200,6 +200,14 @@ def test_dataset_loading_uses_error_car_and_the_cpp_builder(tmp_path: Path) -> N
     order = np.argsort(-tr.matches(i)["scores"], kind="stable")[:LEN]
     np.testing.assert_array_equal(data.dkpm[10, : order.size, 4], tr.matches(i)["scores"][order])
     assert data.mask[10].sum() == min(LEN, order.size)
+    # each fix's reference traversal name, for regimes by reference (kse.calibration)
+    assert data.references is not None and set(data.references) == {"ref"}
+    assert data.subset(np.arange(5)).references.tolist() == ["ref"] * 5
+    tr.ref_traversal = np.where(np.arange(len(tr)) % 3 == 0, -1, 0).astype(np.int32)
+    names = tr.fix_references(["ref"])
+    assert names.tolist() == ["" if i % 3 == 0 else "ref" for i in range(len(tr))]
+    with pytest.raises(ValueError, match="ref_traversal 0 but names has 0 references"):
+        tr.fix_references([])
 
 
 def test_cli_train_and_export(tmp_path: Path) -> None:

@@ -75,6 +75,13 @@ def register_export(subparsers: Any) -> None:
         default=3,
         help="recalibration regimes chosen from the inputs (default 3; 1 = one global map)",
     )
+    p.add_argument(
+        "--regimes-by",
+        choices=("auto", "reference", "inputs"),
+        default="auto",
+        help="what the recalibration's regimes follow: the reference traversal of each fix, "
+        "the inputs' statistics, or auto (references when two or more hold enough fixes)",
+    )
     p.add_argument("--seed", type=int, default=0, help="Monte Carlo seed of the fit")
     p.set_defaults(func=_export)
 
@@ -133,11 +140,13 @@ def _export(args: argparse.Namespace) -> int:
         splits = [s for s in args.calibrate_splits.split(",") if s]
         data = load_training_data(args.calibrate_on, model.len, splits)
         recal = fit_model_recalibration(
-            model, data.dkpm, data.mask, data.err, regimes=args.regimes, seed=args.seed
-        )
+            model, data.dkpm, data.mask, data.err, references=data.references,
+            by=args.regimes_by, regimes=args.regimes, seed=args.seed,
+        )  # fmt: skip
+        named = f" ({recal.references})" if recal.by == "reference" else ""
         print(
             f"recalibration on {len(data)} fixes of {args.calibrate_on} ({','.join(splits)}): "
-            f"scale {[round(v, 3) for v in recal.scale]}, floor "
+            f"regimes by {recal.by}{named}, scale {[round(v, 3) for v in recal.scale]}, floor "
             f"{[round(v, 3) for v in recal.floor]} m, fixes per regime {recal.n_fit}"
         )
     if args.format == "onnx":

@@ -102,6 +102,7 @@ class _Query:
     mask: np.ndarray  # (N, Len)
     err: np.ndarray  # (N, 2) car-frame error, NaN where there is no fix
     n_kpm: np.ndarray  # (N,)
+    refs: np.ndarray  # (N,) str: the fix's reference traversal, "" where there is no fix
 
 
 def _prepare(
@@ -113,7 +114,8 @@ def _prepare(
     out = []
     for tr in ds.queries(split=split):
         rows, mask, n_kpm = dkpm_for_traversal(tr, length, ref_sizes or None)
-        out.append(_Query(tr, rows, mask, tr.error_car(), np.asarray(n_kpm)))
+        names = tr.fix_references([r.name for r in refs])
+        out.append(_Query(tr, rows, mask, tr.error_car(), np.asarray(n_kpm), names))
     if not out and required:
         raise ValueError(f"{ds.root}: the dataset has no {split!r} query traversals")
     return out
@@ -250,7 +252,8 @@ class KseNetModel:
         dkpm = np.concatenate([q.dkpm[i] for q, i in parts])
         mask = np.concatenate([q.mask[i] for q, i in parts])
         err = np.concatenate([q.err[i] for q, i in parts])
-        rc = fit_model_recalibration(model, dkpm, mask, err, seed=self.cfg.seed)
+        refs = np.concatenate([q.refs[i] for q, i in parts])
+        rc = fit_model_recalibration(model, dkpm, mask, err, references=refs, seed=self.cfg.seed)
         _log(f"K={self.k}: recalibrated on {n} held-out val fixes: {rc}")
         return rc
 
@@ -323,7 +326,7 @@ class KseNetModel:
         rc = self.recalibration()
         if rc is None:
             return np.zeros(len(q.tr), dtype=np.int64)
-        return np.asarray(rc.regimes(q.dkpm, q.mask))
+        return np.asarray(rc.regimes(q.dkpm, q.mask, q.refs))
 
     def raw_params(self, q: _Query) -> np.ndarray:
         """The network's output before the recalibration (= params without one)."""
@@ -344,7 +347,7 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
         for net in nets:
             pred = load_model(net.path, device=net.cfg.device)
             for q in queries:
-                arrays[f"{q.tr.name}/{net.key}"] = pred.predict(q.dkpm, q.mask)
+                arrays[f"{q.tr.name}/{net.key}"] = pred.predict(q.dkpm, q.mask, references=q.refs)
                 if pred.recalibration is not None:
                     raw = pred.predict(q.dkpm, q.mask, calibrated=False)
                     arrays[f"{q.tr.name}/{net.key}/raw"] = raw

@@ -197,10 +197,18 @@ def _dkpm(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, An
     )
 
 
+def fix_references(index: ReferenceIndex, res: QueryResults) -> np.ndarray:
+    """(N,) the name of the reference traversal whose image gave each fix ("" for none): what a
+    recalibration with regimes by reference (kse.calibration) reads."""
+    names = np.array([str(t["name"]) for t in index.refs.traversals] + [""], dtype=object)
+    trav = np.asarray(index.refs.traversal, np.int64)[np.clip(res.ref, 0, None)]
+    return names[np.where(np.asarray(res.ref) >= 0, trav, len(names) - 1)]
+
+
 def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, np.ndarray]:
     """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures) of query results."""
     rows, mask, n_kpm = _dkpm(index, res, model)
-    return n_kpm, model.predict(rows, mask)  # (N, K, 4) car frame
+    return n_kpm, model.predict(rows, mask, references=fix_references(index, res))
 
 
 def regime_error_sigma(
@@ -209,11 +217,13 @@ def regime_error_sigma(
     mask: np.ndarray,
     fix_xy: np.ndarray,
     regime_sigma: Sequence[float],
+    references: Any = None,
 ) -> np.ndarray:
     """(N,) size of each fix's time-correlated error part: regime_sigma (the experiment's
     per-regime sizes, error_correlation.json) at the fix's recalibration regime, read from its
-    D_kpm rows / mask (one regime for a model without a recalibration); 1 m where there is no
-    fix (not used)."""
+    D_kpm rows / mask or its reference traversal name (``references``, as the recalibration
+    needs; one regime for a model without a recalibration); 1 m where there is no fix (not
+    used)."""
     rc = getattr(model, "recalibration", None)
     n_reg = 1 if rc is None else rc.n_regimes
     if len(regime_sigma) != n_reg:
@@ -221,7 +231,11 @@ def regime_error_sigma(
             f"regime_sigma: must hold one size per regime of the model's recalibration "
             f"({n_reg}), got {len(regime_sigma)}"
         )
-    reg = np.zeros(len(fix_xy), np.int64) if rc is None else np.asarray(rc.regimes(rows, mask))
+    reg = (
+        np.zeros(len(fix_xy), np.int64)
+        if rc is None
+        else np.asarray(rc.regimes(rows, mask, references, n=len(fix_xy)))
+    )
     sig = np.asarray(regime_sigma, np.float64)[reg]
     return np.where(np.all(np.isfinite(fix_xy), axis=1), sig, 1.0)
 
@@ -275,7 +289,7 @@ def localize(
     )  # fmt: skip
     kw["min_inliers"] = min_inliers
     rows, mask, n_kpm = _dkpm(index, res, model)
-    mix = model.predict(rows, mask)  # (N, K, 4) car frame
+    mix = model.predict(rows, mask, references=fix_references(index, res))  # (N, K, 4) car frame
     if track_config is None:
         track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
     cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
@@ -286,7 +300,9 @@ def localize(
         cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
     sigma = None
     if regime_sigma is not None:
-        sigma = regime_error_sigma(model, rows, mask, res.fix_xy, regime_sigma)
+        sigma = regime_error_sigma(
+            model, rows, mask, res.fix_xy, regime_sigma, fix_references(index, res)
+        )
     track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
 
