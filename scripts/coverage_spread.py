@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-LEVELS = (0.683, 0.954, 0.997)
+from kse.metrics import CREDIBILITY_LEVELS as LEVELS
 
 
 def spread(out: Path, drives: int, work: Path) -> dict[str, Any]:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-LEVELS = (0.683, 0.954, 0.997)
+from kse.metrics import CREDIBILITY_LEVELS as LEVELS
 
 
 def regime_cv(out: Path) -> dict[str, Any]:

@@ -211,21 +211,21 @@ class Recalibration:
         mask (N, Len) with ``by="inputs"``, from ``references`` (one reference traversal name per
         fix, or one for all; a name without its own regime maps to ``"*"``) with
         ``by="reference"``. ``n``: the number of fixes when neither is given (one regime)."""
+        size = n if n is not None else (None if dkpm is None else np.shape(dkpm)[0])
         if self.by == "reference":
             if references is None:
                 raise ValueError(
                     f"references are needed: this recalibration's {self.n_regimes} regimes are "
                     f"the fixes' reference traversals ({self.references})"
                 )
-            size = n if n is not None else (None if dkpm is None else np.shape(dkpm)[0])
             if size is None:
                 size = 1 if isinstance(references, str) else len(references)
-            names = _check_references(references, size)
+            names, inverse = np.unique(_check_references(references, size).astype(str),
+                                       return_inverse=True)  # fmt: skip
             index = {name: j for j, name in enumerate(self.references[:-1])}
             other = self.n_regimes - 1
-            return np.array([index.get(v, other) for v in names], dtype=np.int64)
+            return np.array([index.get(v, other) for v in names], dtype=np.int64)[inverse]
         if self.n_regimes == 1:
-            size = n if n is not None else (None if dkpm is None else np.shape(dkpm)[0])
             if size is None:
                 raise ValueError("give dkpm (or n): the number of fixes")
             return np.zeros(size, dtype=np.int64)
@@ -461,25 +461,24 @@ def _input_regimes(
     return assign, fields
 
 
-def _reference_regimes(names: np.ndarray, min_fixes: int) -> list[str]:
-    """The references with at least min_fixes fitting fixes (sorted), then "*"."""
-    refs, counts = np.unique(names.astype(str), return_counts=True)
-    own = [str(r) for r, c in zip(refs, counts, strict=True) if c >= min_fixes and r != "*"]
-    return own + [OTHER_REFERENCES]
-
-
-def _choose_by(by: str, references: Any, n: int, k: int | None, min_fixes: int) -> list[str]:
-    """The reference regimes when fit_recalibration uses them ([] for the inputs' regimes)."""
+def _choose_by(
+    by: str, references: Any, n: int, k: int | None, min_fixes: int
+) -> tuple[list[str], np.ndarray]:
+    """The reference regimes when fit_recalibration uses them (the references with at least
+    min_fixes fitting fixes, sorted, then "*"; [] for the inputs' regimes) and each fix's
+    reference name (empty when not used)."""
     if by not in ("auto", *BY):
         raise ValueError(f"by must be 'auto', 'inputs' or 'reference', got {by!r}")
     if by == "inputs" or k == 1 or (by == "auto" and references is None):
-        return []
+        return [], np.empty(0, dtype=object)
     if references is None:
         raise ValueError('by="reference" needs references (each fix\'s reference traversal)')
-    own = _reference_regimes(_check_references(references, n), min_fixes)
-    if by == "auto" and len(own) < 3:  # fewer than two references with their own regime
-        return []
-    return own
+    names = _check_references(references, n)
+    refs, counts = np.unique(names.astype(str), return_counts=True)
+    own = [str(r) for r, c in zip(refs, counts, strict=True) if c >= min_fixes and r != "*"]
+    if by == "auto" and len(own) < 2:
+        return [], np.empty(0, dtype=object)
+    return [*own, OTHER_REFERENCES], names
 
 
 def _fit_one(
@@ -547,7 +546,7 @@ def fit_recalibration(
         raise ValueError("give both dkpm and mask (or neither)")
     if regimes is not None and regimes < 1:
         raise ValueError(f"regimes must be >= 1, got {regimes}")
-    refs = _choose_by(by, references, p.shape[0], regimes, min_fixes)
+    refs, names = _choose_by(by, references, p.shape[0], regimes, min_fixes)
     k = regimes if regimes is not None else (3 if have_inputs else 1)
     if not refs and k > 1 and not have_inputs:
         raise ValueError("regimes > 1 need dkpm and mask (the regimes are chosen from them)")
@@ -555,7 +554,6 @@ def fit_recalibration(
     common: dict[str, Any] = {"levels": list(lv)}
     rows: list[np.ndarray] = [np.arange(p.shape[0])]
     if refs:
-        names = _check_references(references, p.shape[0])
         rows = [np.flatnonzero(names == r) for r in refs[:-1]]
         rng = np.random.default_rng(seed)
         pooled = np.arange(p.shape[0])

@@ -289,7 +289,8 @@ def localize(
     )  # fmt: skip
     kw["min_inliers"] = min_inliers
     rows, mask, n_kpm = _dkpm(index, res, model)
-    mix = model.predict(rows, mask, references=fix_references(index, res))  # (N, K, 4) car frame
+    refs = fix_references(index, res)
+    mix = model.predict(rows, mask, references=refs)  # (N, K, 4) car frame
     if track_config is None:
         track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
     cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
@@ -297,12 +298,11 @@ def localize(
         res, rows, mask, n_kpm, mix = _apply_prior(
             index, model, paths, Path(root), t, res, mix, cfg, kw
         )
+        refs = fix_references(index, res)
         cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
     sigma = None
     if regime_sigma is not None:
-        sigma = regime_error_sigma(
-            model, rows, mask, res.fix_xy, regime_sigma, fix_references(index, res)
-        )
+        sigma = regime_error_sigma(model, rows, mask, res.fix_xy, regime_sigma, refs)
     track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
 
