@@ -6,14 +6,22 @@ Errors: a user error (a bad argument or file: ValueError, json errors, kse.Numer
 FileNotFoundError / PermissionError / IsADirectoryError and any OSError naming a path) prints
 one line ``kse COMMAND: error: ...`` on stderr and exits with 2; ``--debug`` (before or after
 the sub-command) prints the traceback first. Anything else is a bug: traceback, exit 1.
+
+Warnings: each distinct warning (category and message) is printed once per run, as one line
+``kse COMMAND: warning: ...`` on stderr when the command ends (after its progress bars, before
+an error line); the warning filters in force (``python -W``, ``PYTHONWARNINGS``) still apply.
+``--debug`` keeps Python's own form (file, line and source), printed as the warnings come.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import sys
 import traceback
+import warnings
+from collections.abc import Iterator
 from typing import NoReturn
 
 # name -> (module, one-line help)
@@ -27,10 +35,11 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "index": ("kse.commands.frontend", "build the reference index from an image folder"),
     "match": ("kse.commands.frontend", "localise query images: fixes + D_kpm dataset"),
     "localize": ("kse.commands.frontend", "images + KSE-Net -> fixes, mixtures, filtered track"),
+    "doctor": ("kse.commands.doctor", "print versions, thread settings and optional extras"),
 }
 
 EXIT_USER_ERROR = 2
-DEBUG_HELP = "on an error, show the Python traceback (for bug reports)"
+DEBUG_HELP = "on an error, show the Python traceback; warnings in Python's form (bug reports)"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -43,6 +52,7 @@ class _Parser(argparse.ArgumentParser):
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser = _Parser(prog="kse", description=__doc__.splitlines()[0])
     parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
+    parser.add_argument("--version", action="store_true", help="print kse's version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         if only is not None and name == only:
@@ -72,9 +82,34 @@ def _user_error(exc: BaseException) -> str | None:
     return None
 
 
+@contextlib.contextmanager
+def _warnings_as_lines(command: str, debug: bool) -> Iterator[None]:
+    """Collect the warnings of the command; print each distinct one (category and message)
+    once, as one line, when it ends (module doc). ``debug``: leave warnings as Python shows
+    them."""
+    if debug:
+        yield
+        return
+    with warnings.catch_warnings(record=True) as caught:
+        try:
+            yield
+        finally:
+            seen: set[tuple[type, str]] = set()
+            for w in caught:
+                text = " ".join(str(w.message).split())
+                if (w.category, text) not in seen:
+                    seen.add((w.category, text))
+                    print(f"kse {command}: warning: {text}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     command = next((a for a in argv if not a.startswith("-")), None)
+    if command is None and "--version" in argv:
+        from kse.commands.doctor import version_line
+
+        print(version_line())
+        return 0
     if command not in COMMANDS:
         build_parser().print_help()
         rest = [a for a in argv if a != "--debug"]
@@ -84,7 +119,8 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:  # --help, or a usage error (one line, exit 2)
         return exc.code if isinstance(exc.code, int) else EXIT_USER_ERROR
     try:
-        return int(args.func(args) or 0)
+        with _warnings_as_lines(command, args.debug):
+            return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print(f"kse {command}: interrupted", file=sys.stderr)
         return 130
