@@ -1,5 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Validation of dataset manifests and traversal files (issue 11): every bad file is a
+"""Validation of dataset manifests and traversal files (issue 11), and of the image manifest
+CSV's optional gps_sigma column (issue 27): every bad file is a
 ValueError naming the file and the field, never a KeyError / TypeError / OSError traceback."""
 
 from __future__ import annotations
@@ -110,3 +111,71 @@ def test_traversal_file_rule_and_attribute_errors_name_the_file(ds_dir: Path) ->
         f.attrs["image_size"] = np.array([1, 2, 3], np.int32)
     with pytest.raises(ValueError, match=r"ds/q_val\.h5: attribute 'image_size': must be"):
         Dataset.open(ds_dir).load("q_val")
+
+
+# -- the image manifest CSV's optional gps_sigma column (kse.frontend.manifest) ----------------
+
+
+def test_image_manifest_gps_sigma_column_round_trips(tmp_path: Path) -> None:
+    """gps_sigma: metres per image, an empty cell unknown (NaN), rows sorted by time with it;
+    write_manifest writes it back (empty where NaN); a manifest without it reads as before."""
+    from kse.frontend.manifest import read_manifest, write_manifest
+
+    src = tmp_path / "drive.csv"
+    src.write_text(
+        "path,timestamp,x,y,heading,gps_sigma\n"
+        "b.jpg,2.0,1.0,0.0,0.0,\n"
+        "a.jpg,1.0,0.0,0.0,0.0,2.5\n"
+        "c.jpg,3.0,2.0,0.0,0.0,0.75\n"
+    )
+    (tr,) = read_manifest(src).traversals
+    assert tr.paths == ["a.jpg", "b.jpg", "c.jpg"]
+    assert tr.gps_sigma is not None
+    np.testing.assert_array_equal(tr.gps_sigma, [2.5, np.nan, 0.75])
+    out = tmp_path / "again.csv"
+    write_manifest(out, [tr])
+    assert out.read_text().splitlines()[0].endswith(",gps_sigma")
+    assert out.read_text().splitlines()[2].endswith(",")  # b.jpg: unknown
+    (back,) = read_manifest(out).traversals
+    np.testing.assert_array_equal(back.gps_sigma, [2.5, np.nan, 0.75])
+    old = tmp_path / "old.csv"
+    old.write_text("path,timestamp,x,y\na.jpg,1.0,0.0,0.0\nb.jpg,2.0,1.0,0.0\n")
+    (o,) = read_manifest(old).traversals
+    assert o.gps_sigma is None
+    write_manifest(tmp_path / "old2.csv", [o])
+    assert "gps_sigma" not in (tmp_path / "old2.csv").read_text()
+
+
+@pytest.mark.parametrize(
+    ("cell", "message"),
+    [
+        ("-1", r"drive.csv:3: column 5 'GPS_Sigma': must be metres > 0 \(or empty: unknown\), "
+               r"got -1.0"),
+        ("0", r"drive.csv:3: column 5 'GPS_Sigma': must be metres > 0"),
+        ("inf", r"drive.csv:3: column 5 'GPS_Sigma': must be finite, got 'inf'"),
+        ("two", r"drive.csv:3: column 5 'GPS_Sigma': must be a number, got 'two'"),
+    ],
+)  # fmt: skip
+def test_image_manifest_bad_gps_sigma_names_file_line_and_column(
+    tmp_path: Path, cell: str, message: str
+) -> None:
+    from kse.frontend.manifest import read_manifest
+
+    src = tmp_path / "drive.csv"
+    src.write_text(f"path,timestamp,x,y,GPS_Sigma\na.jpg,1,0,0,1\nb.jpg,2,1,0,{cell}\n")
+    with pytest.raises(ValueError, match=message):
+        read_manifest(src)
+
+
+def test_write_manifest_checks_gps_sigma(tmp_path: Path) -> None:
+    from kse.frontend.manifest import ManifestTraversal, write_manifest
+
+    tr = ManifestTraversal("d", "unknown", None, ["a.jpg", "b.jpg"], np.array([0.0, 1.0]),
+                           np.zeros((2, 2)), np.zeros(2), "manifest", np.array([1.0]))  # fmt: skip
+    with pytest.raises(ValueError, match=r"traversal 'd': gps_sigma must have one value per "
+                       r"image \(2,\), got shape \(1,\)"):  # fmt: skip
+        write_manifest(tmp_path / "m.csv", [tr])
+    tr.gps_sigma = np.array([1.0, -2.0])
+    with pytest.raises(ValueError, match=r"gps_sigma of b.jpg must be metres > 0 or NaN"):
+        write_manifest(tmp_path / "m.csv", [tr])
+    assert not (tmp_path / "m.csv").exists()

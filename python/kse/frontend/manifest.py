@@ -15,6 +15,9 @@ heading         no          radians CCW from east; or ``heading_deg`` (degrees C
 traversal       no          traversal id (default: the CSV file's stem)
 condition       no          free text, e.g. sunny / night / snowy (default ``unknown``)
 role            no          ``reference`` or ``query`` (default: decided by the command)
+gps_sigma       no          metres > 0: the stated accuracy of the image's GPS position, the
+                            standard deviation of each horizontal coordinate; an empty cell
+                            is unknown
 ==============  ==========  ================================================================
 
 Without a heading column the heading comes from the direction of travel of the GPS track
@@ -54,6 +57,9 @@ class ManifestTraversal:
     xy: np.ndarray  # (N, 2) float64 metres, x east, y north
     heading: np.ndarray  # (N,) float64 radians CCW from east
     heading_source: str  # "manifest" | "track"
+    # (N,) float64 metres: each image's stated GPS accuracy (1-sigma per horizontal coordinate),
+    # NaN where unknown; None when the source states none at all
+    gps_sigma: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.paths)
@@ -80,7 +86,7 @@ class Manifest:
 
 _KEYS = (
     "path", "timestamp", "lat", "lon", "x", "y", "heading", "heading_deg", "bearing_deg",
-    "traversal", "condition", "role",
+    "traversal", "condition", "role", "gps_sigma",
 )  # fmt: skip
 _Rows = list[tuple[int, list[str]]]  # (line number, cells) of one traversal, in file order
 
@@ -167,6 +173,23 @@ def _heading_column(items: _Rows, tab: _Table) -> np.ndarray | None:
     return None
 
 
+def _gps_sigma_column(items: _Rows, tab: _Table) -> np.ndarray | None:
+    """Stated GPS accuracies (metres > 0; an empty cell: NaN, unknown), else None."""
+    if not tab.has("gps_sigma"):
+        return None
+    out = np.full(len(items), np.nan)
+    for i, (ln, r) in enumerate(items):
+        if not tab.text(r, "gps_sigma"):
+            continue
+        v = tab.number(r, ln, "gps_sigma")
+        if not v > 0:
+            raise ValueError(
+                f"{tab.at(ln, 'gps_sigma')}: must be metres > 0 (or empty: unknown), got {v!r}"
+            )
+        out[i] = v
+    return out
+
+
 def _group_rows(body: list[list[str]], tab: _Table, stem: str) -> dict[str, _Rows]:
     """Traversal id -> its (line number, row) pairs, in file order."""
     groups: dict[str, _Rows] = {}
@@ -213,6 +236,7 @@ def _traversal(
         )
     xy = _positions(items, tab, frame, name)[order]
     heading = _heading_column(items, tab)
+    sigma = _gps_sigma_column(items, tab)
     for i in order:
         if not tab.text(items[i][1], "path"):
             raise ValueError(f"{tab.at(lines[i], 'path')}: empty image path")
@@ -231,7 +255,17 @@ def _traversal(
         source = "manifest"
     conds = {tab.text(items[i][1], "condition") for i in order} if tab.has("condition") else set()
     cond = conds.pop() if len(conds) == 1 else ("unknown" if not conds else "mixed")
-    return ManifestTraversal(name, cond or "unknown", role, paths, t[order], xy, h, source)
+    return ManifestTraversal(
+        name,
+        cond or "unknown",
+        role,
+        paths,
+        t[order],
+        xy,
+        h,
+        source,
+        gps_sigma=None if sigma is None else sigma[order],
+    )
 
 
 def read_manifest(
@@ -286,17 +320,23 @@ def write_manifest(
     traversals: list[ManifestTraversal],
     frame: LocalFrame | None = None,
 ) -> None:
-    """Write traversals as a manifest CSV (lat/lon when a frame is given, else x/y)."""
+    """Write traversals as a manifest CSV (lat/lon when a frame is given, else x/y), with a
+    ``gps_sigma`` column (empty cells where unknown) when any traversal states accuracies."""
     from kse._io import atomic_write
 
+    for tr in traversals:
+        _check_gps_sigma(tr, str(csv_path))
     with atomic_write(csv_path, "w", newline="") as fh:
         w = csv.writer(fh)
         pos = ["lat", "lon"] if frame is not None else ["x", "y"]
         with_role = all(tr.role is not None for tr in traversals)
+        with_sigma = any(tr.gps_sigma is not None for tr in traversals)
         cols = ["path", "timestamp", *pos, "heading", "traversal", "condition"]
-        w.writerow([*cols, "role"] if with_role else cols)
+        cols += ["role"] if with_role else []
+        w.writerow([*cols, "gps_sigma"] if with_sigma else cols)
         for tr in traversals:
             p = frame.to_latlon(tr.xy) if frame is not None else tr.xy
+            sig = tr.gps_sigma if tr.gps_sigma is not None else np.full(len(tr), np.nan)
             for i in range(len(tr)):
                 w.writerow(
                     [
@@ -308,5 +348,28 @@ def write_manifest(
                         tr.name,
                         tr.condition,
                         *([tr.role] if with_role else []),
+                        *([_sigma_cell(sig[i])] if with_sigma else []),
                     ]
                 )
+
+
+def _check_gps_sigma(tr: ManifestTraversal, where: str) -> None:
+    if tr.gps_sigma is None:
+        return
+    sig = np.asarray(tr.gps_sigma, np.float64)
+    if sig.shape != (len(tr),):
+        raise ValueError(
+            f"{where}: traversal {tr.name!r}: gps_sigma must have one value per image "
+            f"({len(tr)},), got shape {sig.shape}"
+        )
+    bad = ~(np.isnan(sig) | (np.isfinite(sig) & (sig > 0)))
+    if np.any(bad):
+        k = int(np.flatnonzero(bad)[0])
+        raise ValueError(
+            f"{where}: traversal {tr.name!r}: gps_sigma of {tr.paths[k]} must be metres > 0 or "
+            f"NaN (unknown), got {float(sig[k])!r}"
+        )
+
+
+def _sigma_cell(v: float) -> str:
+    return repr(float(v)) if np.isfinite(v) else ""
