@@ -10,22 +10,40 @@ Per photo (``PIL.Image.getexif()``):
   ``SubSecTimeOriginal`` (fraction digits) and, when present, ``OffsetTimeOriginal``
   (``+HH:MM``, making it UTC); without an offset the local time is taken as UTC (differences
   within a drive are right; a daylight-saving change inside it is not). Without
-  ``DateTimeOriginal``: ``GPSDateStamp`` + ``GPSTimeStamp`` (UTC). Neither: **no time**;
+  ``DateTimeOriginal``: ``GPSDateStamp`` + ``GPSTimeStamp`` (UTC). Without either: Mapillary's
+  ``MAPCaptureTime`` (below). None of them: **no time**;
 - **heading**: ``GPSImgDirection`` (degrees clockwise from north) when its reference
-  ``GPSImgDirectionRef`` is 'T' (true north) or absent, for every photo of a traversal; else
-  the direction of travel of the GPS track (a magnetic direction, 'M', would need the
-  declination, which kse does not model).
+  ``GPSImgDirectionRef`` is 'T' (true north) or absent, else Mapillary's
+  ``MAPCompassHeading.TrueHeading``, for every photo of a traversal; else the direction of
+  travel of the GPS track (a magnetic direction, 'M' or ``MagneticHeading``, would need the
+  declination, which kse does not model);
+- **GPS accuracy** (``gps_sigma``, metres): ``GPSHPositioningError`` (GPS IFD tag 31), else
+  Mapillary's ``MAPGPSAccuracyMeters``; taken as the standard deviation of each horizontal
+  coordinate (neither standard names the statistic). A stated value that is not a finite number
+  > 0 is a ValueError naming the photo; a 0/0 rational (EXIF's "unknown") is not stated.
 
-Photos without GPS or time are **left out and listed** (:class:`ExifGpsWarning`), never placed
-by guessing; a traversal none of whose photos has both is a ValueError listing them. The photos
-directly in the folder form one traversal named after it; each sub-folder holding photos is a
-traversal of its own (named by its path, ``/`` as ``_``). Roles are not set: ``kse index`` takes
-them as references, ``kse match`` / ``kse localize`` as queries.
+**Mapillary** (mapillary_tools) writes a JSON object into ``ImageDescription`` (IFD0 0x010E):
+``MAPCaptureTime`` ``"YYYY_MM_DD_HH_MM_SS_mmm"`` (UTC, milliseconds), ``MAPCompassHeading``
+``{"TrueHeading": deg, "MagneticHeading": deg}`` and ``MAPGPSAccuracyMeters``. A description
+that is not a JSON object is an ordinary caption and ignored; a Mapillary field that is used
+and malformed is a ValueError naming the photo, the field and its format.
+
+**Traversals.** The photos directly in the folder form one traversal named after it; each
+sub-folder holding photos is a traversal of its own (named by its path, ``/`` as ``_``). Photos
+without GPS are **left out and listed** (:class:`ExifGpsWarning`), never placed by guessing.
+When every photo of a traversal that has GPS also has a time, the photos are in time order.
+When none has a time, the **file order** (sorted by name, as ``kse localize --images`` takes a
+folder) at ``fps`` frames per second stands in for time, and an :class:`ExifTimeWarning` says
+so: references need no time, queries get their time steps from ``fps``. When only some have a
+time, those without are left out and listed (their place in time is unknown). A traversal
+without a photo with GPS is a ValueError listing the photos. Roles are not set: ``kse index``
+takes them as references, ``kse match`` / ``kse localize`` as queries.
 """
 
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import warnings
 from dataclasses import dataclass
@@ -38,17 +56,32 @@ from kse.frontend.geodesy import LocalFrame
 from kse.frontend.groups import Group, assemble
 from kse.frontend.manifest import Manifest
 
-__all__ = ["EXIF_SUFFIXES", "ExifGpsWarning", "PhotoTags", "read_exif", "read_exif_folder"]
+__all__ = [
+    "DEFAULT_FPS",
+    "EXIF_SUFFIXES",
+    "ExifGpsWarning",
+    "ExifTimeWarning",
+    "PhotoTags",
+    "read_exif",
+    "read_exif_folder",
+]
 
 EXIF_SUFFIXES = (".jpg", ".jpeg", ".tif", ".tiff", ".png", ".webp")
+DEFAULT_FPS = 10.0  # the frame rate of photos without times, as kse localize's --fps default
 GPS_IFD, EXIF_IFD = 0x8825, 0x8769
 _LAT_REF, _LAT, _LON_REF, _LON, _TIME, _STATUS = 1, 2, 3, 4, 7, 9
-_DIR_REF, _DIR, _DATE = 16, 17, 29
+_DIR_REF, _DIR, _DATE, _H_ERROR = 16, 17, 29, 31
+_IMAGE_DESCRIPTION = 0x010E
 _DATETIME_ORIGINAL, _OFFSET_ORIGINAL, _SUBSEC_ORIGINAL = 0x9003, 0x9011, 0x9291
+_MAP_TIME_FORMAT = "YYYY_MM_DD_HH_MM_SS_mmm (UTC)"
 
 
 class ExifGpsWarning(UserWarning):
-    """Photos left out of a traversal: no GPS position or no time in their EXIF."""
+    """Photos left out of a traversal: no GPS position, or no time among photos with times."""
+
+
+class ExifTimeWarning(UserWarning):
+    """A traversal whose photos have no capture time: the file order at ``fps`` stands in."""
 
 
 @dataclass
@@ -58,8 +91,11 @@ class PhotoTags:
     lat: float | None
     lon: float | None
     t: float | None  # seconds since the Unix epoch (UTC, see the module doc)
-    bearing_deg: float | None  # GPSImgDirection, true north, clockwise
-    time_source: str  # "DateTimeOriginal" | "GPS" | "none"
+    bearing_deg: float | None  # true north, clockwise: GPSImgDirection or MAPCompassHeading
+    time_source: str  # "DateTimeOriginal" | "GPS" | "Mapillary" | "none"
+    gps_sigma: float | None = None  # metres: GPSHPositioningError or MAPGPSAccuracyMeters
+    bearing_source: str = "none"  # "GPSImgDirection" | "Mapillary" | "none"
+    sigma_source: str = "none"  # "GPSHPositioningError" | "Mapillary" | "none"
 
 
 def _text(v: Any) -> str:
@@ -124,8 +160,110 @@ def _gps_time(gps: Any) -> float | None:
     return d.timestamp() + 3600.0 * h + 60.0 * m + s
 
 
+def _gps_h_error(gps: Any, path: Any) -> float | None:
+    """GPSHPositioningError in metres; None when absent or 0/0 (EXIF's unknown)."""
+    if _H_ERROR not in gps:
+        return None
+    raw = gps.get(_H_ERROR)
+    try:
+        v = float(raw[0] if isinstance(raw, (tuple, list)) and len(raw) == 1 else raw)
+    except (TypeError, ValueError, ZeroDivisionError):
+        v = float("inf")  # not a number: reported below
+    if np.isnan(v):
+        return None
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(
+            f"{path}: EXIF GPSHPositioningError: must be a finite number of metres > 0, got {raw!r}"
+        )
+    return v
+
+
+# -- Mapillary's ImageDescription JSON ---------------------------------------------------------
+
+
+def _mapillary(exif: Any) -> dict[str, Any]:
+    """The Mapillary fields of ImageDescription ({} for a caption or no description)."""
+    text = _text(exif.get(_IMAGE_DESCRIPTION, ""))
+    if not text.startswith("{"):
+        return {}
+    try:
+        d = json.loads(text)
+    except (ValueError, RecursionError):  # a caption that starts with "{", a nesting bomb
+        return {}
+    if not isinstance(d, dict):
+        return {}
+    return {k: v for k, v in d.items() if isinstance(k, str) and k.startswith("MAP")}
+
+
+def _number(v: Any) -> float | None:
+    """A finite JSON number (not a bool), else None."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return None
+    try:
+        x = float(v)
+    except OverflowError:  # an integer beyond float range
+        return None
+    return x if np.isfinite(x) else None
+
+
+def _map_time(mp: dict[str, Any], path: Any) -> float | None:
+    if "MAPCaptureTime" not in mp:
+        return None
+    v = mp["MAPCaptureTime"]
+    parts = v.split("_") if isinstance(v, str) else []
+    ok = len(parts) in (6, 7) and all(p.isdigit() for p in parts)
+    ok = ok and [len(p) for p in parts[:6]] == [4, 2, 2, 2, 2, 2]
+    ok = ok and (len(parts) == 6 or len(parts[6]) == 3)
+    d = None
+    if ok:
+        try:
+            y, mo, da, h, mi, se = (int(p) for p in parts[:6])
+            d = _dt.datetime(y, mo, da, h, mi, se, tzinfo=_dt.UTC)
+        except ValueError:  # a month 13, a 31 April, ...
+            d = None
+    if d is None:
+        raise ValueError(
+            f"{path}: ImageDescription MAPCaptureTime: must be {_MAP_TIME_FORMAT}, got {v!r}"
+        )
+    ms = int(parts[6]) if len(parts) == 7 else 0
+    return d.timestamp() + ms / 1000.0
+
+
+def _map_bearing(mp: dict[str, Any], path: Any) -> float | None:
+    if "MAPCompassHeading" not in mp:
+        return None
+    v = mp["MAPCompassHeading"]
+    if not isinstance(v, dict):
+        raise ValueError(
+            f"{path}: ImageDescription MAPCompassHeading: must be an object "
+            f'{{"TrueHeading": degrees, "MagneticHeading": degrees}}, got {v!r}'
+        )
+    if "TrueHeading" not in v:
+        return None  # only a magnetic heading: kse models no declination
+    b = _number(v["TrueHeading"])
+    if b is None:
+        raise ValueError(
+            f"{path}: ImageDescription MAPCompassHeading.TrueHeading: must be a finite number "
+            f"of degrees clockwise from true north, got {v['TrueHeading']!r}"
+        )
+    return b
+
+
+def _map_accuracy(mp: dict[str, Any], path: Any) -> float | None:
+    if "MAPGPSAccuracyMeters" not in mp:
+        return None
+    v = mp["MAPGPSAccuracyMeters"]
+    x = _number(v)
+    if x is None or not x > 0:
+        raise ValueError(
+            f"{path}: ImageDescription MAPGPSAccuracyMeters: must be a finite number of "
+            f"metres > 0, got {v!r}"
+        )
+    return x
+
+
 def read_exif(path: str | os.PathLike[str]) -> PhotoTags:
-    """The GPS position, time and image direction of one photo (module doc)."""
+    """The GPS position, time, image direction and GPS accuracy of one photo (module doc)."""
     try:
         from PIL import Image, UnidentifiedImageError
     except ImportError:  # pragma: no cover - matplotlib brings Pillow along
@@ -138,14 +276,34 @@ def read_exif(path: str | os.PathLike[str]) -> PhotoTags:
     except (UnidentifiedImageError, OSError) as exc:
         raise ValueError(f"{path}: not an image Pillow can read ({exc})") from None
     gps, sub = exif.get_ifd(GPS_IFD), exif.get_ifd(EXIF_IFD)
+    mp = _mapillary(exif)
     lat, lon = _gps_position(gps)
     t, source = _original_time(sub), "DateTimeOriginal"
     if t is None:
         t, source = _gps_time(gps), "GPS"
-    bearing = None
+    if t is None:
+        t, source = _map_time(mp, path), "Mapillary"
+    bearing, b_source = None, "GPSImgDirection"
     if _text(gps.get(_DIR_REF, "T")).upper() == "T":
         bearing = _dms(gps.get(_DIR)) if _DIR in gps else None
-    return PhotoTags(lat, lon, t, bearing, source if t is not None else "none")
+    if bearing is None:
+        bearing, b_source = _map_bearing(mp, path), "Mapillary"
+    sigma, s_source = _gps_h_error(gps, path), "GPSHPositioningError"
+    if sigma is None:
+        sigma, s_source = _map_accuracy(mp, path), "Mapillary"
+    return PhotoTags(
+        lat,
+        lon,
+        t,
+        bearing,
+        source if t is not None else "none",
+        gps_sigma=sigma,
+        bearing_source=b_source if bearing is not None else "none",
+        sigma_source=s_source if sigma is not None else "none",
+    )
+
+
+# -- a folder ----------------------------------------------------------------------------------
 
 
 def _listing(names: list[str], limit: int = 10) -> str:
@@ -153,18 +311,22 @@ def _listing(names: list[str], limit: int = 10) -> str:
     return ", ".join(names[:limit]) + more
 
 
-def _group(folder: Path, root: Path, files: list[Path]) -> Group:
-    """One traversal of the photos in ``files`` (all directly in ``folder``)."""
+def _group(folder: Path, root: Path, files: list[Path], fps: float) -> tuple[Group, np.ndarray]:
+    """One traversal of the photos in ``files`` (all directly in ``folder``, in name order) and
+    the GPS accuracy of its photos (NaN: not stated), in the group's order."""
     rel = [str(f.relative_to(root)) for f in files]
     tags = [read_exif(f) for f in files]
     no_gps = [r for r, g in zip(rel, tags, strict=True) if g.lat is None]
-    no_time = [r for r, g in zip(rel, tags, strict=True) if g.lat is not None and g.t is None]
-    keep = [i for i, g in enumerate(tags) if g.lat is not None and g.t is not None]
-    if not keep:
+    with_gps = [i for i, g in enumerate(tags) if g.lat is not None]
+    if not with_gps:
         raise ValueError(
-            f"{folder}: no photo has both an EXIF GPS position and a time (no GPS: "
-            f"{_listing(no_gps) or 'none'}; no time: {_listing(no_time) or 'none'})"
+            f"{folder}: no photo has an EXIF GPS position (GPSLatitude, GPSLongitude): "
+            f"{_listing(no_gps)}"
         )
+    timed = [i for i in with_gps if tags[i].t is not None]
+    by_order = not timed  # no times at all: the file order stands in
+    keep = with_gps if by_order else timed
+    no_time = [] if by_order else [rel[i] for i in with_gps if tags[i].t is None]
     if no_gps or no_time:
         warnings.warn(
             f"{folder}: {len(no_gps) + len(no_time)} of {len(files)} photos left out: "
@@ -172,11 +334,22 @@ def _group(folder: Path, root: Path, files: list[Path]) -> Group:
                 s
                 for s in (
                     f"no EXIF GPS: {_listing(no_gps)}" if no_gps else "",
-                    f"no EXIF time: {_listing(no_time)}" if no_time else "",
+                    f"no time (while {len(timed)} photos have one): {_listing(no_time)}"
+                    if no_time
+                    else "",
                 )
                 if s
             ),
             ExifGpsWarning,
+            stacklevel=3,
+        )
+    if by_order:
+        warnings.warn(
+            f"{folder}: no capture time in any of its {len(keep)} photos with GPS (EXIF "
+            "DateTimeOriginal, GPSDateStamp/GPSTimeStamp, Mapillary MAPCaptureTime): the file "
+            f"order (by name) at {fps:g} fps stands in for time -- references need none; for "
+            "queries give the frame rate (kse localize --fps)",
+            ExifTimeWarning,
             stacklevel=3,
         )
     ks = [tags[i] for i in keep]
@@ -184,21 +357,33 @@ def _group(folder: Path, root: Path, files: list[Path]) -> Group:
     heading = None
     if all(b is not None for b in bearings):
         heading = np.deg2rad(90.0 - np.array(bearings, np.float64))
+    t = np.arange(len(ks)) / fps if by_order else np.array([g.t for g in ks], np.float64)
     name = folder.name if folder == root else str(folder.relative_to(root)).replace(os.sep, "_")
-    return Group(
+    group = Group(
         name=name,
         role=None,
         condition="unknown",
         paths=[rel[i] for i in keep],
         lat=np.array([g.lat for g in ks], np.float64),
         lon=np.array([g.lon for g in ks], np.float64),
-        t=np.array([g.t for g in ks], np.float64),
+        t=t,
         heading=heading,
     )
+    sigma = np.array([np.nan if g.gps_sigma is None else g.gps_sigma for g in ks], np.float64)
+    return group, sigma
 
 
-def read_exif_folder(path: str | os.PathLike[str], frame: LocalFrame | None = None) -> Manifest:
-    """The photos under ``path`` as traversals (module doc); the image root is ``path``."""
+def read_exif_folder(
+    path: str | os.PathLike[str],
+    frame: LocalFrame | None = None,
+    *,
+    fps: float | None = None,
+) -> Manifest:
+    """The photos under ``path`` as traversals (module doc); the image root is ``path``.
+    ``fps``: the frame rate that the file order of photos without times stands in with
+    (default :data:`DEFAULT_FPS`). A traversal's ``gps_sigma`` holds its photos' stated GPS
+    accuracies (NaN where not stated), or is None when none of its photos states one."""
+    rate = _rate(DEFAULT_FPS if fps is None else fps)
     root = Path(path)
     if not root.is_dir():
         raise FileNotFoundError(f"photo folder not found: {root}")
@@ -208,5 +393,22 @@ def read_exif_folder(path: str | os.PathLike[str], frame: LocalFrame | None = No
             by_folder.setdefault(f.parent, []).append(f)
     if not by_folder:
         raise ValueError(f"{root}: no photos ({', '.join(EXIF_SUFFIXES)})")
-    groups = [_group(d, root, files) for d, files in sorted(by_folder.items())]
-    return assemble(groups, root, str(root), frame, {"layout": "exif"})
+    made = []
+    for d, files in sorted(by_folder.items()):  # a loop: the warnings point at the caller
+        made.append(_group(d, root, files, rate))
+    m = assemble([g for g, _ in made], root, str(root), frame, {"layout": "exif"})
+    for (g, sigma), tr in zip(made, m.traversals, strict=True):
+        at = dict(zip(g.paths, sigma, strict=True))  # assemble sorted by time: follow the paths
+        s = np.array([at[p] for p in tr.paths], np.float64)
+        tr.gps_sigma = None if np.all(np.isnan(s)) else s
+    return m
+
+
+def _rate(fps: Any) -> float:
+    try:
+        f = float(fps)
+    except (TypeError, ValueError):
+        f = float("nan")
+    if isinstance(fps, bool) or not 0.0 < f < float("inf"):
+        raise ValueError(f"fps: must be a finite number of frames per second > 0, got {fps!r}")
+    return f

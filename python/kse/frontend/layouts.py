@@ -13,7 +13,8 @@ them as they are:
 - ``dbstruct``: the ``dbStruct`` ``.mat`` files of NetVLAD's Pittsburgh 30k/250k and Tokyo 24/7
   (``whichSet, dbImageFns, utmDb, qImageFns, utmQ, numImages, numQueries, posDistThr,
   posDistSqThr, nonTrivPosDistSqThr``); the UTM zone is not in the file (``utm_zone``);
-- ``exif``: a folder of photos with EXIF GPS (:mod:`kse.frontend.exif`);
+- ``exif``: a folder of photos with EXIF GPS (:mod:`kse.frontend.exif`), times optional (the
+  file order at ``fps`` stands in), with each photo's stated GPS accuracy as ``gps_sigma``;
 - ``csv``: the kse manifest (:func:`~kse.frontend.manifest.read_manifest`).
 
 Database images become ``reference`` traversals, query images ``query`` traversals. UTM
@@ -592,9 +593,13 @@ def read_layout(
     frame: LocalFrame | None = None,
     utm_zone: str | None = None,
     split: str | None = None,
+    *,
+    fps: float | None = None,
 ) -> Manifest:
     """Any supported input as a Manifest (module doc). ``images`` is the image root of the
-    ``csv`` and ``dbstruct`` layouts; the folder layouts hold their images themselves."""
+    ``csv`` and ``dbstruct`` layouts; the folder layouts hold their images themselves. ``fps``:
+    the frame rate at which the file order stands in for the time of ``exif`` photos without
+    capture times (default ``kse.frontend.exif.DEFAULT_FPS``); the other layouts ignore it."""
     if layout not in LAYOUTS:
         raise ValueError(f"--layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
     kind = detect_layout(path) if layout == "auto" else layout
@@ -612,4 +617,4 @@ def read_layout(
         return read_sls(path, utm_zone, frame)
     from kse.frontend.exif import read_exif_folder
 
-    return read_exif_folder(path, frame)
+    return read_exif_folder(path, frame, fps=fps)
