@@ -3,7 +3,9 @@
 ``rosbags`` (pure Python, no ROS install; ``pip install 'kse[ros]'``). docs/frontend.md, Outputs.
 
 Bag: rosbag2 format version 8, sqlite3 storage, CDR messages of the ROS 2 Humble type store
-(NavSatFix and PoseWithCovarianceStamped are the same in every ROS 2 release since Foxy).
+(NavSatFix and PoseWithCovarianceStamped are the same in every ROS 2 release since Foxy). The
+folder ``DIR`` holds ``metadata.yaml`` and ``DIR_0.db3`` (its basename, as ``ros2 bag record``
+names the first file), written into a hidden sibling folder and renamed into place.
 
 ``/kse/fix`` (``sensor_msgs/msg/NavSatFix``), one per frame with a time stamp t (header.stamp,
 also the bag time): latitude/longitude of the fix (WGS84 degrees), altitude NaN (no altitude:
@@ -34,7 +36,14 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["FIX_TOPIC", "POSE_TOPIC", "UNKNOWN_VARIANCE", "pose_covariance", "write_rosbag"]
+__all__ = [
+    "FIX_TOPIC",
+    "POSE_TOPIC",
+    "UNKNOWN_VARIANCE",
+    "pose_covariance",
+    "storage_name",
+    "write_rosbag",
+]
 
 FIX_TOPIC = "/kse/fix"
 POSE_TOPIC = "/kse/pose"
@@ -120,15 +129,29 @@ def _check(
         raise ValueError(f"fix_latlon: must have shape ({n}, 2), got {fix_latlon.shape}")
 
 
-def _target(path: Path) -> Path:
-    """Refuse to replace a folder that is not a bag; the temporary sibling to write into."""
+def storage_name(path: str | os.PathLike[str]) -> str:
+    """The name of the bag's sqlite3 file, as ``ros2 bag record -o DIR`` names its first split:
+    ``<DIR's basename>_0.db3``."""
+    return f"{Path(os.path.abspath(path)).name}_0.db3"
+
+
+def _target(path: Path) -> tuple[Path, Path]:
+    """Refuse to replace a folder that is not a bag. Returns (a temporary sibling folder, the
+    bag folder to write inside it): rosbags names the storage file after the folder it writes,
+    so that folder is named ``<basename>_0`` (storage_name) and moved into place as ``path``;
+    the bag's files carry their final names from the start (metadata.yaml and the metadata
+    inside the .db3 list the same name)."""
     if path.exists() and (not path.is_dir() or not (path / "metadata.yaml").is_file()):
         if not path.is_dir() or any(path.iterdir()):
             raise ValueError(f"--rosbag {path}: exists and is not a ROS 2 bag: give a new folder")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    final = Path(os.path.abspath(path))
+    if not final.name:
+        raise ValueError(f"--rosbag {path}: give a folder to write the bag into, not /")
+    tmp = final.with_name(f".{final.name}.tmp-{os.getpid()}")
     if tmp.exists():
         shutil.rmtree(tmp)
-    return tmp
+    tmp.mkdir(parents=True)
+    return tmp, tmp / Path(storage_name(final)).stem
 
 
 def write_rosbag(
@@ -144,7 +167,8 @@ def write_rosbag(
     """Write the bag folder ``path`` (module doc): /kse/pose from the filter (t (N,), states
     (N, 5), covs (N, 5, 5), initialized (N,)), and /kse/fix where ``fix_latlon`` (N, 2; NaN rows:
     no fix) and ``fix_covs_enu`` (N, 2, 2) are given. Written into a temporary sibling folder
-    and renamed into place (an existing bag there is replaced)."""
+    and renamed into place (an existing bag there is replaced); the storage file is
+    ``path/<basename>_0.db3`` (storage_name), as ``ros2 bag record`` names it."""
     writer_cls, ts = _rosbags()
     tt, s, p = (np.asarray(a, np.float64) for a in (t, states, covs))
     ll = None if fix_latlon is None else np.asarray(fix_latlon, np.float64)
@@ -152,10 +176,10 @@ def write_rosbag(
     ok, rej = np.asarray(initialized, bool), np.asarray(rejected, bool)
     fc = None if fix_covs_enu is None else np.asarray(fix_covs_enu, np.float64)
     path = Path(path)
-    tmp = _target(path)
+    tmp, bag = _target(path)
     pose_t = "geometry_msgs/msg/PoseWithCovarianceStamped"
     try:
-        with writer_cls(tmp, version=BAG_VERSION) as w:
+        with writer_cls(bag, version=BAG_VERSION) as w:
             c_pose = w.add_connection(POSE_TOPIC, pose_t, typestore=ts)
             c_fix = None
             if ll is not None and fc is not None:
@@ -170,7 +194,7 @@ def write_rosbag(
                     w.write(c_pose, ns, ts.serialize_cdr(_pose_msg(ts, tt[i], s[i], p[i]), pose_t))
         if path.exists():
             shutil.rmtree(path)
-        os.replace(tmp, path)
+        os.replace(bag, path)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp)
