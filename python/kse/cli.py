@@ -39,7 +39,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 EXIT_USER_ERROR = 2
-DEBUG_HELP = "on an error, show the Python traceback; warnings in Python's form (bug reports)"
+DEBUG_HELP = "Python's tracebacks and warnings, as they are (bug reports)"
 
 
 class _Parser(argparse.ArgumentParser):

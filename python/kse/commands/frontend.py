@@ -17,6 +17,7 @@ import argparse
 import contextlib
 import json
 import shutil
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -54,41 +55,77 @@ def _labels(args: argparse.Namespace) -> Any:
     return make_label_source(args.segmenter, args.labels, device=args.device)
 
 
-def _add_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--segmenter", default=None, help="TorchScript segmenter (19 Cityscapes logits)")
-    p.add_argument("--labels", default=None, help="folder of trainId PNGs mirroring the images")
-    p.add_argument("--device", default="cpu", help="torch device for learned models")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-
-
-def _add_jobs(p: argparse.ArgumentParser) -> None:
+def _add_labels(p: Any) -> None:
     p.add_argument(
-        "--jobs", type=int, default=None,
-        help="frames processed at once (default: the usable cores; results do not depend on it)",
+        "--segmenter", metavar="PT", default=None,
+        help="TorchScript segmenter for keypoint classes",
     )  # fmt: skip
+    p.add_argument(
+        "--labels", metavar="DIR", default=None, help="or trainId PNGs mirroring the images"
+    )
 
 
-def _add_layout(p: argparse.ArgumentParser) -> None:
+def _add_performance(p: argparse.ArgumentParser, restart: bool = False) -> None:
+    g = p.add_argument_group("performance")
+    g.add_argument(
+        "--jobs", type=int, metavar="N", default=None,
+        help="frames at once (default: all usable cores)",
+    )  # fmt: skip
+    g.add_argument("--device", default="cpu", help="torch device of learned models")
+    g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    if restart:
+        g.add_argument("--restart", action="store_true", help="ignore partial results")
+
+
+def _add_layout(p: argparse.ArgumentParser, fps: bool = False) -> None:
+    from kse.frontend.exif import DEFAULT_FPS
     from kse.frontend.layouts import LAYOUTS
 
-    g = p.add_argument_group("dataset layouts (docs/frontend.md, Dataset layouts)")
+    g = p.add_argument_group("dataset layouts of --manifest (docs/frontend.md)")
     g.add_argument(
-        "--layout", choices=LAYOUTS, default="auto",
-        help="what --manifest is: a kse csv, a VPR benchmark folder (vpr), Mapillary SLS (sls), "
-        "a NetVLAD dbStruct .mat (dbstruct), a folder of photos with EXIF GPS (exif); "
-        "auto: detected (a .csv file is a kse manifest)",
+        "--layout", choices=LAYOUTS, metavar="NAME", default="auto",
+        help=" | ".join(x for x in LAYOUTS if x != "auto"),
     )  # fmt: skip
-    g.add_argument("--utm-zone", default=None, help="e.g. 17T (Pittsburgh), 54S (Tokyo)")
-    g.add_argument("--vpr-split", default=None, help="images/<split> of a VPR folder (test)")
+    g.add_argument("--utm-zone", metavar="ZONE", default=None, help="e.g. 17T, 54S (dbstruct)")
+    g.add_argument("--vpr-split", metavar="NAME", default=None, help="images/<split> of vpr")
+    if fps:
+        g.add_argument("--fps", type=float, default=DEFAULT_FPS,
+                       help="frame rate of photos without capture times")  # fmt: skip
+
+
+def _add_images(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--images", metavar="DIR", default=None,
+        help=f"folder of EXIF-geotagged photos{what}; or the --manifest's image root",
+    )  # fmt: skip
+    p.add_argument(
+        "--manifest", metavar="PATH", default=None,
+        help="CSV of paths, times, positions; or a dataset",
+    )  # fmt: skip
+
+
+BACKENDS = ["auto", "numpy", "faiss", "faiss-ivf"]
+NEED_IMAGES = "give --images DIR (a folder of EXIF-geotagged photos) or --manifest CSV"
 
 
 def _read_input(args: argparse.Namespace, frame: Any) -> Any:
-    """The --manifest of any layout as a kse Manifest."""
+    """The images as a kse Manifest: --manifest of any layout (--images: its image root), or
+    --images alone, a folder of EXIF-geotagged photos (the exif layout), in every command."""
     from kse.frontend.layouts import read_layout
 
+    src, images, layout = args.manifest, args.images, args.layout
+    if src is None:
+        if images is None:
+            raise ValueError(f"{NEED_IMAGES} (or a dataset folder, see --layout)")
+        if layout not in ("auto", "exif"):
+            raise ValueError(
+                f"--layout {layout} reads --manifest: give --manifest PATH (--images alone is "
+                "a folder of EXIF-geotagged photos)"
+            )
+        src, images, layout = images, None, "exif"
     return read_layout(
-        args.manifest, args.layout, args.images, frame=frame, utm_zone=args.utm_zone,
-        split=args.vpr_split,
+        src, layout, images, frame=frame, utm_zone=args.utm_zone, split=args.vpr_split,
+        fps=getattr(args, "fps", None),
     )  # fmt: skip
 
 
@@ -97,18 +134,22 @@ def _add_verify(p: argparse.ArgumentParser) -> None:
     from kse.frontend.verify import METHODS, VerifyConfig
 
     d = VerifyConfig()
-    g = p.add_argument_group("geometric verification of each candidate pair (USAC)")
-    g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
-    g.add_argument("--verify-threshold", type=float, default=d.threshold, help="inlier px")
-    g.add_argument("--verify-confidence", type=float, default=d.confidence)
-    g.add_argument("--verify-iterations", type=int, default=d.max_iterations)
-    g.add_argument("--verify-min-matches", type=int, default=d.min_matches)
-    g.add_argument("--verify-seed", type=int, default=d.seed, help="USAC random state")
+    g = p.add_argument_group("verification of each candidate pair (USAC)")
     g.add_argument(
-        "--min-inliers", type=int, default=None,
-        help=f"no fix below this many verified inliers (default {DEFAULT_MIN_INLIERS}; "
-        "0 with --verify none)",
+        "--min-inliers", type=int, metavar="N", default=None,
+        help=f"fewer verified inliers: no fix (default {DEFAULT_MIN_INLIERS}; 0 with "
+        "--verify none)",
     )  # fmt: skip
+    g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
+    g.add_argument("--verify-threshold", type=float, metavar="PX", default=d.threshold,
+                   help="inlier distance")  # fmt: skip
+    g.add_argument("--verify-confidence", type=float, metavar="P", default=d.confidence,
+                   help="USAC confidence")  # fmt: skip
+    g.add_argument("--verify-iterations", type=int, metavar="N", default=d.max_iterations,
+                   help="USAC iterations at most")  # fmt: skip
+    g.add_argument("--verify-min-matches", type=int, metavar="N", default=d.min_matches,
+                   help="fewest raw matches to verify")  # fmt: skip
+    g.add_argument("--verify-seed", type=int, metavar="N", default=d.seed, help="USAC seed")
 
 
 def _verify(args: argparse.Namespace) -> Any:
@@ -127,33 +168,39 @@ def _verify(args: argparse.Namespace) -> Any:
 # -- kse index ---------------------------------------------------------------------------------
 
 
-def register_index(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "index",
-        help="build the reference index from an image folder",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument(
-        "--manifest", required=True, help="CSV of the reference images (or a dataset: --layout)"
-    )
-    p.add_argument("--images", default=None, help="image root (default: the CSV's folder)")
-    p.add_argument("--out", required=True, help="index folder to write")
-    p.add_argument("--origin", default=None, help="LAT,LON[,H] of the local frame")
-    p.add_argument("--features", default="sift", help="sift | xfeat | torchscript:MODEL.pt")
-    p.add_argument("--max-keypoints", type=int, default=2000)
-    p.add_argument("--clusters", type=int, default=64, help="VLAD codebook size")
-    p.add_argument("--pca", type=int, default=256, help="VLAD PCA dimension (0: none)")
-    p.add_argument("--global-descriptors", default=None, help="hloc global-descriptor h5")
-    p.add_argument("--seed", type=int, default=0)
-    _add_layout(p)
-    p.add_argument(
-        "--backend", default="exact", choices=["exact", "faiss-ivf"],
-        help="faiss-ivf: also build an IVF index for large maps (needs faiss-cpu)",
+def _parser(subparsers: Any, name: str, usage: str, description: str) -> Any:
+    from kse.commands._help import HelpFormatter
+
+    return subparsers.add_parser(
+        name, help=description.split(";")[0], usage=f"%(prog)s {usage} [options]",
+        description=f"{description} (docs/frontend.md)", formatter_class=HelpFormatter,
     )  # fmt: skip
-    p.add_argument("--nprobe", type=int, default=32, help="IVF cells a query visits")
-    _add_jobs(p)
-    _add_common(p)
+
+
+def register_index(subparsers: Any) -> None:
+    p = _parser(
+        subparsers, "index", "(--images DIR | --manifest PATH) --out DIR",
+        "build the reference index from an image folder; local features + VLAD",
+    )  # fmt: skip
+    _add_images(p, "")
+    p.add_argument("--out", metavar="DIR", required=True, help="index folder to write")
+    p.add_argument("--origin", metavar="LAT,LON[,H]", default=None, help="of the local frame")
+    p.add_argument("--features", default="sift", help="sift | xfeat | torchscript:MODEL.pt")
+    p.add_argument("--max-keypoints", type=int, metavar="N", default=2000, help="per image")
+    _add_labels(p)
+    g = p.add_argument_group("global descriptors (retrieval)")
+    g.add_argument("--clusters", type=int, metavar="N", default=64, help="VLAD codebook size")
+    g.add_argument("--pca", type=int, metavar="N", default=256, help="VLAD PCA dim (0: none)")
+    g.add_argument("--seed", type=int, default=0, help="of the codebook and the IVF")
+    g.add_argument("--global-descriptors", metavar="H5", default=None,
+                   help="hloc global descriptors instead of VLAD")  # fmt: skip
+    g.add_argument(
+        "--backend", default="exact", choices=["exact", "faiss-ivf"],
+        help="exact | faiss-ivf (large maps; faiss-cpu)",
+    )  # fmt: skip
+    g.add_argument("--nprobe", type=int, metavar="N", default=32, help="IVF cells a query visits")
+    _add_layout(p)
+    _add_performance(p)
     p.set_defaults(func=_run_index)
 
 
@@ -186,35 +233,35 @@ def _run_index(args: argparse.Namespace) -> int:
 
 
 def register_match(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "match",
-        help="localise query images: fixes + D_kpm dataset",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--index", default=None, help="index folder from kse index")
-    p.add_argument(
-        "--manifest", required=True, help="CSV of the query images (or a dataset: --layout)"
-    )
-    p.add_argument("--images", default=None, help="image root (default: the CSV's folder)")
-    p.add_argument("--out", required=True, help="dataset folder to write (or extend)")
-    p.add_argument("--split", default="eval", choices=["train", "val", "eval"])
-    p.add_argument("--top-n", type=int, default=10, help="retrieval candidates per query")
-    p.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
-    p.add_argument("--global-descriptors", default=None, help="hloc global h5 of the queries")
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
-    p.add_argument("--restart", action="store_true", help="ignore partial results")
-    p.add_argument("--export-hloc", default=None, help="also write hloc files to this folder")
-    g = p.add_argument_group("from hloc outputs (instead of --index)")
-    g.add_argument("--hloc-features", default=None, help="features.h5 of the queries")
-    g.add_argument("--hloc-ref-features", default=None, help="of the references (default: same)")
-    g.add_argument("--hloc-matches", default=None, help="matches.h5")
-    g.add_argument("--hloc-pairs", default=None, help="pairs .txt (query reference)")
-    g.add_argument("--references", default=None, help="CSV of the reference images")
-    _add_layout(p)
+    p = _parser(
+        subparsers, "match", "--index DIR (--images DIR | --manifest PATH) --out DIR",
+        "localise query images: fixes + D_kpm dataset; for kse train / kse experiment",
+    )  # fmt: skip
+    p.add_argument("--index", metavar="DIR", default=None, help="index folder from kse index")
+    _add_images(p, "")
+    p.add_argument("--out", metavar="DIR", required=True, help="dataset folder (or extend one)")
+    p.add_argument("--split", default="eval", choices=["train", "val", "eval"],
+                   help="of the query traversals")  # fmt: skip
+    p.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
+    _add_labels(p)
+    g = p.add_argument_group("retrieval and matching")
+    g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
+    g.add_argument("--global-descriptors", metavar="H5", default=None,
+                   help="hloc global descriptors of the queries")  # fmt: skip
+    g.add_argument("--backend", default="auto", choices=BACKENDS, metavar="NAME",
+                   help=" | ".join(BACKENDS))  # fmt: skip
     _add_verify(p)
-    _add_jobs(p)
-    _add_common(p)
+    _add_layout(p, fps=True)
+    g = p.add_argument_group("outputs")
+    g.add_argument("--export-hloc", metavar="DIR", default=None, help="also hloc files there")
+    g = p.add_argument_group("from hloc outputs (instead of --index)")
+    g.add_argument("--hloc-features", metavar="H5", default=None, help="of the queries")
+    g.add_argument("--hloc-ref-features", metavar="H5", default=None,
+                   help="of the references (default: --hloc-features)")  # fmt: skip
+    g.add_argument("--hloc-matches", metavar="H5", default=None, help="matches.h5")
+    g.add_argument("--hloc-pairs", metavar="TXT", default=None, help="query reference pairs")
+    g.add_argument("--references", metavar="CSV", default=None, help="the reference images")
+    _add_performance(p, restart=True)
     p.set_defaults(func=_run_match)
 
 
@@ -243,6 +290,13 @@ def _run_match(args: argparse.Namespace) -> int:
     trs = []
     summary: dict[str, Any] = {}
     for q in query_traversals(m):
+        keypoints: list[int] = []  # per query image processed (not those of a checkpoint)
+
+        def on_query(rel: str, fq: Any, row: int, mm: Any, kp: list[int] = keypoints) -> None:
+            kp.append(len(fq))
+            if exporter is not None:
+                exporter.add(rel, fq, row, mm)
+
         g = None
         if args.global_descriptors:
             _, g = read_global_descriptors(args.global_descriptors, q.paths)
@@ -259,7 +313,7 @@ def _run_match(args: argparse.Namespace) -> int:
             global_descriptors=g,
             checkpoint=ck,
             progress=not args.no_progress,
-            on_query=exporter.add if exporter is not None else None,
+            on_query=on_query,
             verify=verify,
             min_inliers=args.min_inliers,
             jobs=args.jobs,
@@ -267,13 +321,7 @@ def _run_match(args: argparse.Namespace) -> int:
         attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers}
         tr = to_traversal(idx.refs, q, res, split=args.split, attrs=attrs)
         trs.append(tr)
-        print(
-            f"kse match: {q.name}: {len(tr)} queries, median n_kpm "
-            f"{float(np.median(tr.n_kpm)) if len(tr) else 0:.0f}, median |fix - GPS| "
-            f"{_median_fix_error(tr)}, no fix {int(np.sum(res.ref < 0))}"
-        )
-        summary[q.name] = _match_summary(idx, q, res, tr)
-        print(f"kse match: {q.name}: {summary[q.name].pop('recall_line')}")
+        summary[q.name] = _report_traversal(idx, q, res, tr, verify, args.min_inliers, keypoints)
     _write_match_summary(out, summary)
     write_dataset(out, idx.refs, trs, meta={"index": str(Path(args.index).resolve())})
     if (out / ".partial").is_dir() and not any((out / ".partial").iterdir()):
@@ -283,6 +331,40 @@ def _run_match(args: argparse.Namespace) -> int:
         print(f"kse match: hloc files in {args.export_hloc}")
     print(f"kse match: dataset {out}")
     return 0
+
+
+def _report_traversal(
+    idx: Any, q: Any, res: Any, tr: Any, verify: Any, min_inliers: int | None, kp: list[int]
+) -> dict[str, Any]:
+    """Print a query traversal's lines (stdout; why there is no fix on stderr) and return its
+    match_summary.json entry."""
+    from kse.commands._nofix import no_fix_diagnosis
+
+    no_fix = int(np.sum(res.ref < 0))
+    if no_fix < len(tr):
+        print(
+            f"kse match: {q.name}: {len(tr)} queries, median n_kpm "
+            f"{float(np.median(tr.n_kpm)):.0f}, median |fix - GPS| "
+            f"{_median_fix_error(tr)}, no fix {no_fix}"
+        )
+    else:
+        print(f"kse match: {q.name}: {len(tr)} queries, no fix for any")
+    entry = _match_summary(idx, q, res, tr)
+    print(f"kse match: {q.name}: {entry.pop('recall_line')}")
+    diag = no_fix_diagnosis(idx, res, _min_inliers(min_inliers, verify), verify.enabled, kp)
+    if diag is not None:
+        print(f"kse match: {q.name}: {diag['line']}", file=sys.stderr)
+    entry["no_fix_diagnosis"] = diag
+    return entry
+
+
+def _min_inliers(given: int | None, verify: Any) -> int:
+    """The --min-inliers in force (its default depends on --verify)."""
+    from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
+
+    if given is not None:
+        return int(given)
+    return DEFAULT_MIN_INLIERS if verify.enabled else 0
 
 
 def _match_summary(idx: Any, q: Any, res: Any, tr: Any) -> dict[str, Any]:
@@ -373,7 +455,7 @@ def _run_match_hloc(args: argparse.Namespace) -> int:
     ]
     if missing:
         raise ValueError(f"from hloc outputs, also give {', '.join(missing)}")
-    refs_m = read_manifest(args.references, args.images)
+    refs_m = read_manifest(args.references, args.images if args.manifest is not None else None)
     qm = _read_input(args, refs_m.frame)
     check_same_frame(refs_m.frame, qm)
     ref_travs = refs_m.select("reference")
@@ -416,51 +498,51 @@ def _table_from_hloc(ref_travs: list[Any], features: str) -> Any:
 
 
 def register_localize(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "localize",
-        help="images + KSE-Net -> fixes, mixtures, filtered track",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("--index", required=True, help="index folder from kse index")
-    p.add_argument("--model", required=True, help="TorchScript KSE-Net (kse export)")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--images", default=None, help="query image folder (or the manifest's root)")
-    p.add_argument(
-        "--manifest", default=None, help="CSV of the queries (time stamps, GPS; or --layout)"
-    )
-    p.add_argument("--fps", type=float, default=10.0, help="frame rate without a manifest")
-    p.add_argument("--top-n", type=int, default=10)
-    p.add_argument("--ratio", type=float, default=0.8)
-    p.add_argument("--backend", default="auto", choices=["auto", "numpy", "faiss", "faiss-ivf"])
     from kse import _core
 
-    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="gsf")
-    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="gm")
+    p = _parser(
+        subparsers, "localize", "--index DIR --model PT (--images DIR | --manifest PATH) --out DIR",
+        "images + KSE-Net -> fixes, mixtures, filtered track; CSV, TUM, GeoJSON, PNG",
+    )  # fmt: skip
+    p.add_argument("--index", metavar="DIR", required=True, help="index folder from kse index")
+    p.add_argument("--model", metavar="PT", required=True, help="TorchScript KSE-Net (kse export)")
+    _add_images(p, " (GPS optional)")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
+    p.add_argument("--filter", choices=filters, metavar="NAME", default="gsf",
+                   help=" | ".join(filters))  # fmt: skip
+    p.add_argument("--gating", choices=gates, metavar="NAME", default="gm",
+                   help=" | ".join(gates))  # fmt: skip
     p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
-    p.add_argument("--every", type=int, default=5, help="an ellipse every N steps in the plot")
-    p.add_argument("--rosbag", default=None, help="also write a ROS 2 bag folder (kse[ros])")
-    p.add_argument("--restart", action="store_true", help="ignore partial results")
-    p.add_argument(
-        "--prior", action="store_true",
-        help="skip candidates outside the filter's 99.7%% prediction region",
-    )  # fmt: skip
-    p.add_argument(
-        "--heading-sigma", type=float, default=None,
-        help="spread (rad) of the manifest heading the filter starts from (default 0.1)",
-    )  # fmt: skip
-    _add_layout(p)
+    _add_labels(p)
+    g = p.add_argument_group("retrieval and matching")
+    g.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
+    g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
+    g.add_argument("--backend", default="auto", choices=BACKENDS, metavar="NAME",
+                   help=" | ".join(BACKENDS))  # fmt: skip
+    g.add_argument("--prior", action="store_true",
+                   help="only candidates in the filter's 99.7%% region")  # fmt: skip
     _add_verify(p)
-    _add_jobs(p)
-    add_error_args(p)
-    _add_common(p)
+    _add_layout(p)
+    g = p.add_argument_group("tracking")
+    g.add_argument("--fps", type=float, default=10.0, help="frame rate of photos without times")
+    g.add_argument(
+        "--heading-sigma", type=float, metavar="RAD", default=None,
+        help="spread of the manifest's first heading (default 0.1)",
+    )  # fmt: skip
+    add_error_args(p, g)
+    g = p.add_argument_group("outputs")
+    g.add_argument("--every", type=int, metavar="N", default=5, help="an ellipse every N steps")
+    g.add_argument("--rosbag", metavar="DIR", default=None, help="also a ROS 2 bag (kse[ros])")
+    _add_performance(p, restart=True)
     p.set_defaults(func=_run_localize)
 
 
 def _run_localize(args: argparse.Namespace) -> int:
     import kse
+    from kse.commands._nofix import no_fix_diagnosis
     from kse.frontend.index import ReferenceIndex
-    from kse.frontend.localize import localize, read_query_images, write_outputs
+    from kse.frontend.localize import NoFixError, localize, read_query_images, write_outputs
     from kse.frontend.matching import MnnRatioMatcher
     from kse.predictor import load_model
 
@@ -474,13 +556,22 @@ def _run_localize(args: argparse.Namespace) -> int:
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:
         extra["heading_sigma"] = args.heading_sigma
-    loc = localize(
-        idx, model, q.paths, q.root, q.t, cfg, q.gps,
-        matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
-        checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
-        verify=_verify(args), min_inliers=args.min_inliers, jobs=args.jobs, heading=q.heading,
-        prior=args.prior, regime_sigma=regime, **extra,
-    )  # fmt: skip
+    verify = _verify(args)
+    min_inliers = _min_inliers(args.min_inliers, verify)
+    try:
+        loc = localize(
+            idx, model, q.paths, q.root, q.t, cfg, q.gps,
+            matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
+            checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
+            verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
+            prior=args.prior, regime_sigma=regime, **extra,
+        )  # fmt: skip
+    except NoFixError as exc:  # say why, as the error line
+        diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled)
+        raise ValueError(diag["line"] if diag is not None else str(exc)) from None
+    diag = no_fix_diagnosis(idx, loc.results, min_inliers, verify.enabled)
+    if diag is not None:
+        print(f"kse localize: {diag['line']}", file=sys.stderr)
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")
     print(f"kse localize: {note}")
@@ -488,27 +579,49 @@ def _run_localize(args: argparse.Namespace) -> int:
         loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
     )
     print(f"kse localize: {json.dumps(summary)} -> {out}")
+    if diag is not None:  # summary.json carries it too
+        from kse._io import write_json_atomic
+
+        write_json_atomic(out / "summary.json", {**summary, "no_fix_diagnosis": diag})
     return 0
 
 
+def _has_exif_gps(folder: str) -> bool:
+    """Whether a photo under ``folder`` carries an EXIF GPS position (the first one found ends
+    the search)."""
+    from kse.frontend.exif import EXIF_SUFFIXES, read_exif
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--images: image folder not found: {root}")
+    return any(
+        f.is_file() and f.suffix.lower() in EXIF_SUFFIXES and read_exif(f).lat is not None
+        for f in sorted(root.rglob("*"))
+    )
+
+
 def _localize_queries(args: argparse.Namespace, idx: Any, read_csv_queries: Any) -> Any:
-    """kse localize's one query traversal: a kse manifest or a plain folder as before
-    (``read_csv_queries``), or any other layout (``--layout``; ``exif`` also from --images)."""
+    """kse localize's one query traversal: --images alone as in kse index / kse match (a folder
+    of EXIF-geotagged photos; one without any GPS: its images in file order at --fps, as
+    ``read_csv_queries`` reads them), a kse manifest (``read_csv_queries``), or any other
+    layout of --manifest."""
     from kse.frontend.layouts import detect_layout
     from kse.frontend.localize import QueryImages, check_same_frame, query_traversals
 
     src = args.manifest
-    if src is None and args.layout == "exif":
-        src, args.images = args.images, None
-    kind = args.layout if args.layout != "auto" or src is None else detect_layout(src)
-    if src is None or kind == "csv":
-        return read_csv_queries(idx, args.images, args.manifest, args.fps)
-    args.manifest, args.layout = src, kind
+    if src is None:
+        if args.images is None:
+            raise ValueError(f"{NEED_IMAGES} (the query images; or a dataset, see --layout)")
+        if args.layout == "auto" and not _has_exif_gps(args.images):
+            return read_csv_queries(idx, args.images, None, args.fps)
+    elif (args.layout if args.layout != "auto" else detect_layout(src)) == "csv":
+        return read_csv_queries(idx, args.images, src, args.fps)
     m = _read_input(args, idx.frame)
     check_same_frame(idx.frame, m)
     qs = query_traversals(m)
     if len(qs) != 1:
-        raise ValueError(f"{src}: kse localize runs one traversal, found {[q.name for q in qs]}")
+        where = src if src is not None else args.images
+        raise ValueError(f"{where}: kse localize runs one traversal, found {[q.name for q in qs]}")
     q = qs[0]
     heading = q.heading if q.heading_source == "manifest" else None
     return QueryImages(list(q.paths), m.root, q.t, q.xy, heading)

@@ -50,17 +50,21 @@ REGIME_KEYS = (
 )  # fmt: skip
 
 
-def add_error_args(p: argparse.ArgumentParser) -> None:
-    """The time-correlated fix-error options shared by `kse track` and `kse localize`."""
-    g = p.add_argument_group("time-correlated fix errors (docs/filters.md)")
+def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
+    """The time-correlated fix-error options shared by `kse track` and `kse localize`, in
+    ``group`` (default: a group of their own)."""
+    g = group or p.add_argument_group("time-correlated fix errors (docs/filters.md)")
     g.add_argument(
         "--error-correlation",
+        metavar="JSON",
         default=None,
-        help="JSON {share, tau} from `kse experiment` (error_correlation.json); "
-        "`kse localize` reads the one beside the model when this is not given",
+        help="{share, tau}: error_correlation.json of kse experiment (kse localize: the "
+        "one beside the model by default)",
     )
-    g.add_argument("--error-share", type=float, default=None, help="correlated share in [0, 1)")
-    g.add_argument("--error-tau", type=float, default=None, help="correlation time, s")
+    g.add_argument(
+        "--error-share", type=float, metavar="S", default=None, help="correlated share in [0, 1)"
+    )
+    g.add_argument("--error-tau", type=float, metavar="SEC", default=None, help="correlation time")
 
 
 def apply_error_args(cfg: Any, args: argparse.Namespace, model: str | None = None) -> str:
@@ -229,24 +233,31 @@ def _write_interchange(args: argparse.Namespace, d: dict[str, Any], res: Any) ->
 
 
 def register_track(subparsers: Any) -> None:
+    from kse.commands._help import HelpFormatter
+
     p = subparsers.add_parser(
-        "track", help="run a filter over fixes and mixtures (CSV)", description=__doc__
-    )
+        "track", help="run a filter over fixes and mixtures (CSV)", description=__doc__,
+        formatter_class=HelpFormatter,
+    )  # fmt: skip
     p.add_argument("input", help="CSV: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y]")
     p.add_argument("output", help="track CSV to write")
     from kse import _core
 
-    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="spf")
-    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="none")
+    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="spf",
+                   help="sigma-point or Gaussian-sum filter")  # fmt: skip
+    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="none",
+                   help="outlier gate of the fixes")  # fmt: skip
     p.add_argument("--level", type=float, default=0.0, help="rejection level 1 - alpha")
 
     noise = _core.CtrvNoise()  # the library's defaults, so CLI and run_track agree
-    p.add_argument("--sigma-accel", type=float, default=noise.sigma_accel, help="m/s^2")
-    p.add_argument("--sigma-yaw-accel", type=float, default=noise.sigma_yaw_accel, help="rad/s^2")
-    p.add_argument("--alpha", type=float, default=0.5)
-    p.add_argument("--beta", type=float, default=2.0)
-    p.add_argument("--kappa", type=float, default=0.0)
-    p.add_argument("--max-components", type=int, default=6)
+    p.add_argument("--sigma-accel", type=float, metavar="A", default=noise.sigma_accel,
+                   help="process noise, m/s^2")  # fmt: skip
+    p.add_argument("--sigma-yaw-accel", type=float, metavar="A", default=noise.sigma_yaw_accel,
+                   help="process noise, rad/s^2")  # fmt: skip
+    p.add_argument("--alpha", type=float, default=0.5, help="sigma-point spread")
+    p.add_argument("--beta", type=float, default=2.0, help="sigma-point prior knowledge")
+    p.add_argument("--kappa", type=float, default=0.0, help="sigma-point scaling")
+    p.add_argument("--max-components", type=int, metavar="N", default=6, help="GSF mixture cap")
     add_error_args(p)
     p.add_argument("--plot", default=None, help="write a PNG of the track with ellipses")
     p.add_argument("--every", type=int, default=10, help="an ellipse every N steps")

@@ -35,6 +35,7 @@ IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp"}
 __all__ = [
     "IMAGE_SUFFIXES",
     "Localization",
+    "NoFixError",
     "QueryImages",
     "check_same_frame",
     "list_images",
@@ -147,6 +148,19 @@ def query_images(
     """(paths, root, t, gps) of one query traversal (read_query_images without the heading)."""
     q = read_query_images(index, images, manifest, fps)
     return q.paths, q.root, q.t, q.gps
+
+
+class NoFixError(ValueError):
+    """No query image got a fix: nothing to track. ``results`` holds the front end's results
+    (kse.frontend.QueryResults), so that a caller can say why (kse localize does)."""
+
+    def __init__(self, results: QueryResults) -> None:
+        super().__init__(
+            f"no fix for any of the {len(results)} query images (every best candidate had "
+            "fewer verified inliers than min_inliers): nothing to track -- is the drive inside "
+            "the index? (lower --min-inliers to accept weaker fixes)"
+        )
+        self.results = results
 
 
 # The manifest heading's spread for the filter's start (rad): a GPS/INS heading is good to a
@@ -287,6 +301,8 @@ def localize(
         index, paths, Path(root), top_n=top_n, checkpoint=ck, progress=progress,
         min_inliers=min_inliers, jobs=jobs, **kw,
     )  # fmt: skip
+    if not res.has_fix.any():
+        raise NoFixError(res)
     kw["min_inliers"] = min_inliers
     rows, mask, n_kpm = _dkpm(index, res, model)
     refs = fix_references(index, res)
