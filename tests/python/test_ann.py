@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from kse.frontend.ann import ANN_FILE, IvfConfig, IvfIndex, build_ivf, open_global_index
-from kse.frontend.retrieval import GlobalIndex, l2_normalize
+from kse.frontend.retrieval import GlobalIndex, l2_normalize, unit_grid
 
 faiss = pytest.importorskip("faiss")
 
@@ -48,12 +48,13 @@ def test_ivf_recall_at_10(codes: str, tmp_path: Path, rng: np.random.Generator) 
         db[rng.choice(10_000, 200, replace=False)] + 0.02 * rng.normal(size=(200, 256))
     )
     got_i, got_s = idx.search(q, 10)
-    sims = np.asarray(q, np.float64) @ db.T.astype(np.float64)  # brute force, the oracle
+    # brute force, the oracle: on the rows as every index rounds them (kse.frontend.exact)
+    sims = unit_grid(q).astype(np.float64) @ unit_grid(db).T.astype(np.float64)
     want = np.argsort(-sims, axis=1, kind="stable")[:, :10]
     recall = np.mean([len(set(a) & set(b)) / 10 for a, b in zip(got_i, want, strict=True)])
     assert recall >= 0.9, recall
     # the similarities are exact for what is returned (re-ranked on the float rows)
-    np.testing.assert_allclose(got_s, np.take_along_axis(sims, got_i, 1), atol=1e-5)
+    np.testing.assert_array_equal(got_s, np.take_along_axis(sims, got_i, 1))
     assert np.all(np.diff(got_s, axis=1) <= 0)
 
 

@@ -252,8 +252,12 @@ def test_match_all_without_match_many(rng: np.random.Generator) -> None:
 
 def test_vlad_encoding_matches_definition(rng: np.random.Generator) -> None:
     centers = rng.normal(size=(5, 8)).astype(np.float32)
-    x = rng.normal(size=(200, 8)).astype(np.float32)
-    got = Vlad(centers).encode_raw(x)
+    x = rng.normal(size=(200, 8)).astype(np.float32) / 4  # rows of norm < 4: put on the grid
+    vlad = Vlad(centers)
+    got = vlad.encode_raw(x)
+    # the oracle on the grid values (kse.frontend.exact): centres and descriptors on 2^-9
+    np.testing.assert_array_equal(vlad.centers, np.round(centers * 512) / 512)
+    centers, x = vlad.centers, np.round(x * 512) / 512
     v = np.zeros((5, 8))
     for row in x.astype(np.float64):
         k = int(np.argmin([np.sum((row - c) ** 2) for c in centers]))
@@ -262,7 +266,8 @@ def test_vlad_encoding_matches_definition(rng: np.random.Generator) -> None:
         nk = np.linalg.norm(v[k])
         v[k] = v[k] / nk if nk > 0 else 0.0
     want = v.ravel() / np.linalg.norm(v.ravel())
-    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(got, want, atol=2.0**-13 + 1e-6)  # rounded to 2^-12 at the end
+    np.testing.assert_array_equal(got * 4096, np.round(got * 4096))
     assert np.all(Vlad(centers).encode_raw(np.zeros((0, 8), np.float32)) == 0)
 
 
@@ -281,7 +286,8 @@ def test_vlad_fit_and_codebook_errors(rng: np.random.Generator) -> None:
     v = Vlad.fit(sets, VladConfig(n_clusters=4, pca_dim=6))
     assert v.centers.shape == (4, 8) and v.dim == 6
     e = v.encode(sets[0])
-    assert e.shape == (6,) and np.isclose(np.linalg.norm(e), 1.0)
+    # unit up to the rounding to 2^-11 (kse.frontend.exact)
+    assert e.shape == (6,) and np.isclose(np.linalg.norm(e), 1.0, rtol=0, atol=2e-3)
     with pytest.raises(ValueError, match="at least n_clusters"):
         Vlad.fit([rng.normal(size=(3, 8))], VladConfig(n_clusters=4))
 
@@ -290,10 +296,19 @@ def test_global_index_numpy_matches_full_sort(rng: np.random.Generator) -> None:
     db = rng.normal(size=(500, 24))
     q = rng.normal(size=(7, 24))
     idx, sims = GlobalIndex(db, backend="numpy").search(q, 9)
-    dbn = db / np.linalg.norm(db, axis=1, keepdims=True)
-    s = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ dbn.T
+
+    # the oracle in float64 on the unit rows rounded to 2^-11 (kse.frontend.exact): the same
+    # similarities exactly; against the unrounded cosines within 1e-3
+    def grid(a: np.ndarray) -> np.ndarray:
+        a = a / np.linalg.norm(a, axis=1, keepdims=True)
+        return np.round(a.astype(np.float32).astype(np.float64) * 2048) / 2048
+
+    s = grid(q) @ grid(db).T
     np.testing.assert_array_equal(idx, np.argsort(-s, axis=1, kind="stable")[:, :9])
-    np.testing.assert_allclose(sims, np.take_along_axis(s, idx, 1), atol=1e-5)
+    np.testing.assert_array_equal(sims, np.take_along_axis(s, idx, 1))
+    dbn = db / np.linalg.norm(db, axis=1, keepdims=True)
+    s0 = (q / np.linalg.norm(q, axis=1, keepdims=True)) @ dbn.T
+    np.testing.assert_allclose(sims, np.take_along_axis(s0, idx, 1), atol=1e-3)
     all_i, _ = GlobalIndex(db[:5], backend="numpy").search(q[0], 50)
     assert all_i.shape == (1, 5)
     with pytest.raises(ValueError, match="queries must have shape"):

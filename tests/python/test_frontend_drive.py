@@ -662,7 +662,8 @@ def test_vlad_pca_capped_by_the_reference_count(drive: dict[str, Any], tmp_path:
     proj = (raw - raw.mean(0)) @ idx.vlad.pca_components.T
     d_raw = np.linalg.norm(raw[:, None] - raw[None], axis=2)
     d_proj = np.linalg.norm(proj[:, None] - proj[None], axis=2)
-    np.testing.assert_allclose(d_proj, d_raw, atol=1e-4)
+    # up to the components' rounding to 2^-10 (kse.frontend.exact): ~1e-3 of distances ~1.4
+    np.testing.assert_allclose(d_proj, d_raw, atol=3e-3)
 
     with pytest.warns(VladPcaWarning, match=r"pca_dim 256 not applied \(no PCA\): only 1 refer"):
         one = build_index(_sub_manifest(m, [_head(ref, 1)]), tmp_path / "i1", ext, None, cfg,

@@ -10,7 +10,8 @@ or, for small maps or on request, ``IndexIVFFlat``. On load the file is memory-m
 (``faiss.read_index(path, faiss.IO_FLAG_MMAP)``: the inverted lists stay on disk and are paged
 in as queries touch them) and ``global.npy`` is opened as a numpy memory map, not read. A query
 visits ``nprobe`` cells, takes the ``rerank`` x n best candidates by their compressed codes and
-re-ranks them exactly by cosine on their float32 rows; a query whose visited cells hold fewer
+re-ranks them exactly by cosine on their float32 rows (on the grid of kse.frontend.exact, as
+GlobalIndex: the same similarities bit for bit); a query whose visited cells hold fewer
 than n candidates is searched exactly. Ties go to the lower index, as in GlobalIndex.
 """
 
@@ -25,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from kse._io import atomic_write
-from kse.frontend.retrieval import GlobalIndex, check_queries, faiss_available
+from kse.frontend.retrieval import GlobalIndex, check_queries, faiss_available, unit_grid
 
 __all__ = ["ANN_FILE", "BACKENDS", "IvfConfig", "IvfIndex", "build_ivf", "open_global_index"]
 
@@ -139,7 +140,7 @@ class IvfIndex:
         for r in range(len(q)):
             c = np.unique(cand[r][cand[r] >= 0])  # sorted: lexsort's ties go to the lower index
             if len(c) >= n:
-                s = np.asarray(self.db[c] @ q[r], np.float32)
+                s = np.asarray(unit_grid(self.db[c]) @ q[r], np.float32)  # exact
             else:  # too few in the visited cells: exact
                 c, s = np.arange(len(self)), self._all(q[r])
             top = np.lexsort((c, -s))[:n]
@@ -149,7 +150,10 @@ class IvfIndex:
     def _all(self, q: np.ndarray) -> np.ndarray:
         step = 1 << 18
         return np.concatenate(
-            [np.asarray(self.db[a : a + step] @ q, np.float32) for a in range(0, len(self), step)]
+            [
+                np.asarray(unit_grid(self.db[a : a + step]) @ q, np.float32)
+                for a in range(0, len(self), step)
+            ]
         )
 
 

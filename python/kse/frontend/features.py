@@ -18,6 +18,7 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
+from kse.frontend.exact import LOCAL_BITS, to_grid
 from kse.frontend.imagefile import image_file_problem
 
 __all__ = [
@@ -121,9 +122,14 @@ class SiftExtractor:
         root_sift: bool = True,
         contrast_threshold: float = 0.04,
         edge_threshold: float = 10.0,
+        grid_bits: int = LOCAL_BITS,
     ) -> None:
         if max_keypoints <= 0:
             raise ValueError(f"max_keypoints must be > 0, got {max_keypoints}")
+        if grid_bits != LOCAL_BITS:  # stored in config(): an index from another grid is refused
+            raise ValueError(
+                f"grid_bits must be {LOCAL_BITS} (kse.frontend.exact), got {grid_bits}"
+            )
         self.max_keypoints = int(max_keypoints)
         self.root_sift = bool(root_sift)
         self.contrast_threshold = float(contrast_threshold)
@@ -141,6 +147,7 @@ class SiftExtractor:
             "root_sift": self.root_sift,
             "contrast_threshold": self.contrast_threshold,
             "edge_threshold": self.edge_threshold,
+            "grid_bits": LOCAL_BITS,
         }
 
     def __repr__(self) -> str:
@@ -162,7 +169,9 @@ class SiftExtractor:
             d = np.sqrt(d)
         else:
             d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-        return Features(pts, resp[keep], d, (w, h))
+        # on the grid 2^-9: every distance between these unit rows is then exact in float32,
+        # whatever the BLAS (kse.frontend.exact); each value moves by at most 2^-10
+        return Features(pts, resp[keep], to_grid(d, LOCAL_BITS), (w, h))
 
 
 class TorchScriptExtractor:

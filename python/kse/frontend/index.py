@@ -38,7 +38,7 @@ from kse.frontend.geodesy import LocalFrame
 from kse.frontend.hloc import read_global_descriptors, write_features
 from kse.frontend.manifest import Manifest, ManifestTraversal
 from kse.frontend.parallel import ThreadExtractors, check_jobs, ordered_map
-from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, l2_normalize
+from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, unit_grid
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
 
 __all__ = ["ReferenceIndex", "ReferenceTable", "build_index", "extract_image"]
@@ -426,7 +426,7 @@ def build_index(
     meta_global: dict[str, Any]
     if global_descriptors is not None:
         _, g = read_global_descriptors(global_descriptors, paths)
-        g = l2_normalize(g)
+        g = unit_grid(g)
         meta_global = {"kind": "user", "source": str(global_descriptors), "dim": int(g.shape[1])}
         vlad = None
     else:

@@ -6,19 +6,40 @@ Score of a match (documented, in [0, 1]): with d1 < d2 the Euclidean distances f
 descriptor to its nearest and second-nearest reference descriptors and r the ratio threshold,
 ``score = 1 - (d1 / d2) / r``. It is 0 at the ratio-test boundary (d1 = r d2, rejected) and 1
 for a match with d1 = 0 that no other descriptor comes close to. Higher is more distinctive.
+
+Determinism: the distances are exact (kse.frontend.exact). Descriptors are taken on the grid
+2^-9 (the built-in SIFT extractor writes them there; others are rounded onto it, at most 2^-10
+per value), where every squared distance of rows with norm up to 4 is computed exactly by any
+BLAS: the matches and scores are then the same bits on any machine, thread count and batch.
+Descriptors with larger norms cannot be made exact on that grid: their products run on a BLAS
+pool pinned to one thread (the same on one machine, with a one-time ExactMatchWarning).
 """
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from kse.frontend.exact import LOCAL_BITS, dists_exact_ok, max_sq_norm, on_grid, to_grid
 from kse.frontend.features import Features
 
-__all__ = ["Matches", "Matcher", "MnnRatioMatcher", "CallableMatcher", "match_all"]
+__all__ = [
+    "Matches",
+    "Matcher",
+    "MnnRatioMatcher",
+    "CallableMatcher",
+    "ExactMatchWarning",
+    "match_all",
+]
+
+
+class ExactMatchWarning(UserWarning):
+    """Descriptors too large for exact distances on the matcher's grid: BLAS pinned instead."""
 
 
 @dataclass
@@ -59,6 +80,24 @@ def match_all(matcher: Matcher, query: Features, references: Sequence[Features])
     if many is not None:
         return list(many(query, references))
     return [matcher.match(query, r) for r in references]
+
+
+def grid_descriptors(f: Features) -> tuple[np.ndarray, float]:
+    """f's descriptors on the grid 2^-LOCAL_BITS (the same array when they are on it already,
+    as the built-in SIFT extractor writes them) and their largest squared row norm; descriptors
+    too large for exact distances on that grid are returned as they are. Kept on f
+    while f.descriptors is the same array, so that a reference matched against many queries
+    is checked once."""
+    d = f.descriptors
+    cached = getattr(f, "_kse_grid", None)
+    if cached is not None and cached[0] is d:
+        return cached[1], cached[2]
+    g = d if on_grid(d, LOCAL_BITS) else to_grid(d, LOCAL_BITS)
+    n = max_sq_norm(g)
+    if g is not d and not dists_exact_ok(n, n, LOCAL_BITS):
+        g = d  # too large to be exact on the grid: rounding would only perturb them
+    f._kse_grid = (d, g, n)  # type: ignore[attr-defined]
+    return g, n
 
 
 def _sq_dists(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -127,22 +166,48 @@ class MnnRatioMatcher:
             raise ValueError(f"ratio must lie in (0, 1], got {ratio}")
         self.ratio = float(ratio)
         self.mutual = bool(mutual)
+        self._warned = False
 
     def config(self) -> dict[str, Any]:
-        return {"name": self.name, "ratio": self.ratio, "mutual": self.mutual}
+        return {
+            "name": self.name,
+            "ratio": self.ratio,
+            "mutual": self.mutual,
+            "grid_bits": LOCAL_BITS,
+        }
 
     def __repr__(self) -> str:
         return f"MnnRatioMatcher(ratio={self.ratio}, mutual={self.mutual})"
 
-    def match(self, query: Features, reference: Features) -> Matches:
-        dq, dr = query.descriptors, reference.descriptors
-        if dq.shape[1] != dr.shape[1]:
-            raise ValueError(
-                f"descriptor sizes differ: query {dq.shape[1]}, reference {dr.shape[1]}"
+    def _pool(self, nq: float, nr: float) -> AbstractContextManager[Any]:
+        """No limit where the distances are exact; else the BLAS pool pinned to one thread."""
+        if dists_exact_ok(nq, nr, LOCAL_BITS):
+            return nullcontext()
+        if not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"matching: descriptor rows of squared norm up to {max(nq, nr):.3g} are too "
+                f"large for exact distances on the grid 2^-{LOCAL_BITS} (at most "
+                f"{2.0 ** (22 - 2 * LOCAL_BITS):g}); normalise them to unit rows for results "
+                "that do not depend on the machine. Their products now run on one BLAS thread.",
+                ExactMatchWarning,
+                stacklevel=3,
             )
-        if len(dq) == 0 or len(dr) < 2:
+        from threadpoolctl import threadpool_limits
+
+        return threadpool_limits(1)
+
+    def match(self, query: Features, reference: Features) -> Matches:
+        if query.descriptors.shape[1] != reference.descriptors.shape[1]:
+            raise ValueError(
+                f"descriptor sizes differ: query {query.descriptors.shape[1]}, "
+                f"reference {reference.descriptors.shape[1]}"
+            )
+        if len(query) == 0 or len(reference) < 2:
             return Matches.empty()
-        d2 = _sq_dists(dq, dr)
+        (dq, nq), (dr, nr) = grid_descriptors(query), grid_descriptors(reference)
+        with self._pool(nq, nr):
+            d2 = _sq_dists(dq, dr)
         two = np.argpartition(d2, 1, axis=1)[:, :2]
         rows = np.arange(len(dq))
         a, b = d2[rows, two[:, 0]], d2[rows, two[:, 1]]
@@ -165,7 +230,7 @@ class MnnRatioMatcher:
         across references, and the two best distances and the mutual check from row and
         column minima instead of a partition and a column argmin (see _select_fast).
         Descriptors that could make a distance NaN or overflow go through ``match``."""
-        dq = query.descriptors
+        dq, nq = grid_descriptors(query)
         na = (dq * dq).sum(1)
         dq_m2 = -2.0 * dq
         fast_q = _fast_select_ok(dq)
@@ -174,16 +239,20 @@ class MnnRatioMatcher:
         buf = np.empty(len(dq) * width, np.float32)
         out = []
         for ref in references:
-            dr = ref.descriptors
-            plain = dq.shape[1] != dr.shape[1] or len(dq) == 0 or len(dr) < 2  # error / empty
-            if plain or not (fast_q and _fast_select_ok(dr)):
+            plain = dq.shape[1] != ref.descriptors.shape[1] or len(dq) == 0 or len(ref) < 2
+            if plain:  # error / empty
+                out.append(self.match(query, ref))
+                continue
+            dr, nr = grid_descriptors(ref)
+            if not (fast_q and _fast_select_ok(dr)):
                 out.append(self.match(query, ref))
                 continue
             shape = (len(dq), len(dr))
-            d2 = _sq_dists_into(
-                dq_m2, na, dr, gram[: dq.shape[0] * shape[1]].reshape(shape),
-                buf[: dq.shape[0] * shape[1]].reshape(shape),
-            )  # fmt: skip
+            with self._pool(nq, nr):
+                d2 = _sq_dists_into(
+                    dq_m2, na, dr, gram[: dq.shape[0] * shape[1]].reshape(shape),
+                    buf[: dq.shape[0] * shape[1]].reshape(shape),
+                )  # fmt: skip
             out.append(self._select_fast(d2))
         return out
 

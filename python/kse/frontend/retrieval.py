@@ -8,6 +8,11 @@ assigned to it, each block L2-normalised, then the whole vector L2-normalised. A
 (fitted on the reference VLADs) reduces it to ``pca_dim`` and is followed by another L2
 normalisation, so that cosine similarity is a dot product. The index searches exactly by cosine,
 with numpy (chunked matrix products) or, where installed, faiss (``IndexFlatIP``).
+
+Every product here is exact in float32 (kse.frontend.exact): the centres lie on the local
+descriptors' grid 2^-9, the raw VLAD and the PCA mean on 2^-12, the PCA components on 2^-10 and
+the global descriptors (unit rows) on 2^-11. Assignments, projections and similarities are then
+the same bits for one image or a batch, at any BLAS thread count and on any machine.
 """
 
 from __future__ import annotations
@@ -19,6 +24,16 @@ from typing import Any
 
 import numpy as np
 
+from kse.frontend.exact import (
+    COMPONENT_BITS,
+    GLOBAL_BITS,
+    LOCAL_BITS,
+    RAW_BITS,
+    max_sq_norm,
+    on_grid,
+    to_grid,
+)
+
 __all__ = [
     "VladConfig",
     "Vlad",
@@ -26,6 +41,7 @@ __all__ = [
     "GlobalIndex",
     "check_queries",
     "l2_normalize",
+    "unit_grid",
     "faiss_available",
 ]
 
@@ -46,12 +62,28 @@ def check_queries(queries: Any, n: int, dim: int, size: int) -> tuple[np.ndarray
         raise ValueError(f"n must be >= 1, got {n}")
     if not np.all(np.isfinite(q)):
         raise ValueError("queries must be finite")
-    return np.ascontiguousarray(l2_normalize(q)), min(int(n), size)
+    return np.ascontiguousarray(unit_grid(q)), min(int(n), size)
 
 
 def l2_normalize(x: np.ndarray, axis: int = -1) -> np.ndarray:
     n = np.linalg.norm(x, axis=axis, keepdims=True)
     return x / np.maximum(n, 1e-12)
+
+
+_UNIT_TOL = 1e-2  # |norm^2 - 1| of a unit row after rounding to 2^-11 is ~3e-4 (sd)
+
+
+def unit_grid(x: np.ndarray) -> np.ndarray:
+    """Rows of x (..., D) L2-normalised and rounded to the grid 2^-GLOBAL_BITS, as float32: the
+    global descriptors every index stores and searches. Rows already so (on the grid, squared
+    norm within 1e-2 of 1) are kept as they are, so that the function is idempotent."""
+    x = np.asarray(x, np.float32)
+    flat = x.reshape(-1, x.shape[-1]) if x.ndim else x.reshape(1, 1)
+    if on_grid(flat, GLOBAL_BITS):
+        n2 = np.einsum("ij,ij->i", flat.astype(np.float64), flat.astype(np.float64))
+        if np.all(np.abs(n2 - 1.0) <= _UNIT_TOL):
+            return x
+    return to_grid(l2_normalize(x), GLOBAL_BITS)
 
 
 @dataclass
@@ -82,10 +114,11 @@ class Vlad:
         pca_components: np.ndarray | None = None,
         config: VladConfig | None = None,
     ) -> None:
-        self.centers = np.ascontiguousarray(centers, np.float32)
-        self.pca_mean = None if pca_mean is None else np.asarray(pca_mean, np.float32)
+        # on their grids (kse.frontend.exact; values already there are unchanged)
+        self.centers = np.ascontiguousarray(to_grid(centers, LOCAL_BITS))
+        self.pca_mean = None if pca_mean is None else to_grid(pca_mean, RAW_BITS)
         self.pca_components = (
-            None if pca_components is None else np.asarray(pca_components, np.float32)
+            None if pca_components is None else to_grid(pca_components, COMPONENT_BITS)
         )
         self.config = config or VladConfig(n_clusters=len(self.centers))
 
@@ -129,6 +162,8 @@ class Vlad:
         k, d = self.centers.shape
         if x.ndim != 2 or (len(x) and x.shape[1] != d):
             raise ValueError(f"descriptors must have shape (N, {d}), got {x.shape}")
+        if not on_grid(x, LOCAL_BITS) and max_sq_norm(x) <= 16.0:
+            x = to_grid(x, LOCAL_BITS)  # unit rows: exact distances to the centres
         v = np.zeros((k, d), np.float32)
         if len(x):
             d2 = (
@@ -139,14 +174,15 @@ class Vlad:
             a = np.argmin(d2, axis=1)
             np.add.at(v, a, x - self.centers[a])
         v = l2_normalize(v, axis=1)  # intra-normalisation; empty blocks stay 0
-        return l2_normalize(v.reshape(-1))
+        return to_grid(l2_normalize(v.reshape(-1)), RAW_BITS)
 
     def project(self, raw: np.ndarray) -> np.ndarray:
         """Apply the PCA (if any) to raw VLADs (..., K*D) and L2-normalise."""
         if self.pca_components is None:
-            return np.asarray(raw, np.float32)
+            return unit_grid(raw)
         assert self.pca_mean is not None
-        return l2_normalize((np.asarray(raw, np.float32) - self.pca_mean) @ self.pca_components.T)
+        x = to_grid(raw, RAW_BITS)  # exact: (x - mean) and its projection (module docstring)
+        return unit_grid((x - self.pca_mean) @ self.pca_components.T)
 
     def encode(self, descriptors: np.ndarray) -> np.ndarray:
         return self.project(self.encode_raw(descriptors))
@@ -206,7 +242,8 @@ class Vlad:
                 VladPcaWarning,
                 stacklevel=2,
             )
-        self.pca_mean, self.pca_components = mean, comps
+        self.pca_mean = to_grid(mean, RAW_BITS)  # on their grids, as in __init__
+        self.pca_components = to_grid(comps, COMPONENT_BITS)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         out = {"centers": self.centers}
@@ -268,7 +305,7 @@ class GlobalIndex:
             raise ValueError(f"descriptors must have shape (N >= 1, D), got {db.shape}")
         if not np.all(np.isfinite(db)):
             raise ValueError("descriptors must be finite")
-        self.db = np.ascontiguousarray(l2_normalize(db))
+        self.db = np.ascontiguousarray(unit_grid(db))
         if backend == "auto":
             backend = "faiss" if faiss_available() else "numpy"
         if backend not in ("numpy", "faiss"):
