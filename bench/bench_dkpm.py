@@ -68,6 +68,14 @@ def run(quick: bool) -> str:
                 class_q=d["class_q"][a:e], class_r=d["class_r"][a:e], len=LEN,
             )  # fmt: skip
 
+    sizes = np.array(SIZE, np.int32)
+
+    def core_only() -> None:  # the binding without the Python wrapper's argument checks
+        kse._core._build_dkpm_batch(
+            d["offsets"], d["kp_q"], d["kp_r"], d["scores"], d["class_q"], d["class_r"], sizes,
+            sizes, LEN,
+        )  # fmt: skip
+
     def numpy_ref() -> None:
         for i in range(b):
             _numpy_one(d, i * N, (i + 1) * N)
@@ -79,6 +87,7 @@ def run(quick: bool) -> str:
     assert np.array_equal(rows[3], _numpy_one(d, 3 * N, 4 * N))
     reps = 3 if quick else 7
     t_batch = _time(cpp_batch, reps) / b
+    t_core = _time(core_only, reps) / b
     t_single = _time(cpp_single, reps) / b
     t_np = _time(numpy_ref, max(2, reps // 2)) / b
     us = 1e6
@@ -92,12 +101,15 @@ def run(quick: bool) -> str:
         "|---|---:|---:|",
         f"| kse.build_dkpm_batch (C++, GIL released, one call) | {t_batch * us:.1f} | "
         f"{t_np / t_batch:.1f}x |",
+        f"| kse._core._build_dkpm_batch (the binding, no Python checks) | {t_core * us:.1f} | "
+        f"{t_np / t_core:.1f}x |",
         f"| kse.build_dkpm (C++, one call per pair) | {t_single * us:.1f} | "
         f"{t_np / t_single:.1f}x |",
         f"| numpy reference | {t_np * us:.1f} | 1.0x |",
         "",
         f"Target D_kpm <= 30 us/pair: {'met' if t_batch * us <= 30 else 'NOT met'} "
-        f"({t_batch * us:.1f} us).",
+        f"({t_batch * us:.1f} us). Target >= 10x numpy for the batch: "
+        f"{'met' if t_np / t_batch >= 10 else 'NOT met'} ({t_np / t_batch:.1f}x).",
         "",
     ]
     return "\n".join(lines)

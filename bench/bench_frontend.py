@@ -81,6 +81,7 @@ def _features_section(quick: bool) -> str:
         q2k, r2k = _full_2000()
         t2k_one = _best(lambda: [mt.match(q2k, r) for r in r2k], reps)
         t2k_many = _best(lambda: mt.match_many(q2k, r2k), reps)
+        t2k_old = _best(lambda: _many_v02(mt, q2k, r2k), reps)
     cv2.setNumThreads(prev)
     for f, r in tops:  # the same matches
         for a, b in zip(mt.match_many(f, r), [mt.match(f, g) for g in r], strict=True):
@@ -100,11 +101,34 @@ def _features_section(quick: bool) -> str:
         f"| 2000 x 2000 synthetic RootSIFT-like, 10 candidates, match one by one (ms/query) | "
         f"{1e3 * t2k_one:.0f} | |",
         f"| the same with match_many (ms/query) | {1e3 * t2k_many:.0f} | |",
+        f"| the same with 0.2's match_many (float32 BLAS off the grid, ms/query) | "
+        f"{1e3 * t2k_old:.0f} | |",
         f"| matches per consecutive pair | {n_kse:.0f} | {n_cv:.0f} |",
         f"| images/s, extract + top-10 matches (match_many) | {1 / (t_ext + 10 * t_many):.2f} | "
         f"{1 / (t_ext + 10 * t_cv):.2f} |",
     ]
     return "\n".join(rows)
+
+
+def _many_v02(mt, query, refs):  # type: ignore[no-untyped-def]
+    """match_many as release 0.2 ran it: the same kernels on the descriptors as given, with no
+    grid (kse.frontend.exact) and so no check of it: the peer of today's exact match_many."""
+    from kse.frontend.matching import _sq_dists_into
+
+    dq = query.descriptors
+    na, dq_m2 = (dq * dq).sum(1), -2.0 * dq
+    width = max(len(r.descriptors) for r in refs)
+    gram = np.empty(len(dq) * width, np.float32)
+    buf = np.empty(len(dq) * width, np.float32)
+    out = []
+    for r in refs:
+        shape = (len(dq), len(r.descriptors))
+        size = shape[0] * shape[1]
+        d2 = _sq_dists_into(
+            dq_m2, na, r.descriptors, gram[:size].reshape(shape), buf[:size].reshape(shape)
+        )
+        out.append(mt._select_fast(d2))
+    return out
 
 
 def _full_2000():  # type: ignore[no-untyped-def]

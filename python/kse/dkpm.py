@@ -74,12 +74,14 @@ def _int_array(a: object, name: str, lo: int, hi: int) -> np.ndarray:
     if arr.min() < lo or arr.max() > hi:
         bad = arr[(arr < lo) | (arr > hi)].flat[0]
         raise ValueError(f"{name}: must hold integers in [{lo}, {hi}], got {bad}")
-    return arr.astype(np.int64)
+    return np.ascontiguousarray(arr.astype(np.int64, copy=False))
 
 
 def _real_array(a: object, name: str) -> np.ndarray:
     """A float32 array of real, finite-in-float32 numbers (complex or out-of-range: ValueError)."""
     arr = np.asarray(a)
+    if arr.dtype == np.float32:  # no copy and no pass: NaN and inf are the C++ checks'
+        return np.ascontiguousarray(arr)
     if np.iscomplexobj(arr) or arr.dtype == object or arr.dtype.kind in "SUV":
         raise ValueError(f"{name}: must hold real numbers, got dtype {arr.dtype}")
     with np.errstate(over="ignore", invalid="ignore"):
