@@ -198,7 +198,7 @@ def _render_photos(photos: Path) -> dict[str, int]:
 
     world = build_world(SimConfig.load(profile="quick"))
     s0, s1 = 60.0, 220.0
-    roles = {"ref_sunny": ("refs", 1, 0), "train_sunny": ("train", 2, 4),
+    roles = {"ref_sunny": ("refs", 2, 0), "train_sunny": ("train", 3, 4),
              "val_sunny": ("val", 1, 4), "eval_sunny": ("new", 4, 4)}  # fmt: skip
     frames = {}
     for name, (_, stride, margin) in roles.items():
