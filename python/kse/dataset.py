@@ -30,6 +30,10 @@ VERSION = 1  # of manifest.json
 # of a traversal file: 2 when it has per-frame image sizes (``image_sizes``), written only then,
 # so that a kse reading version 1 refuses such a file instead of using one size for all frames
 TRAVERSAL_VERSION = 2
+# of the optional retrieval fields (cand_xy's distances ``retrieval_dist``): an HDF5 attribute
+# ``retrieval_version`` of the file that holds them; a kse that knows only version 1 of the
+# traversal file ignores them (they are additive), a newer retrieval version is refused
+RETRIEVAL_VERSION = 1
 CLASS_TABLE = "cityscapes-19"
 ROLES = ("reference", "query")
 SPLITS = ("db", "train", "val", "eval")
@@ -81,6 +85,10 @@ class Traversal:
     # Optional, query traversals: positions (the references' labels, metres) of the global
     # retrieval's top-n candidates in ranked order, NaN where fewer (Recall@N; the simulator's)
     cand_xy: np.ndarray | None = None  # (N, n, 2) float64
+    # Optional, query traversals (retrieval version 1): the Euclidean distances between the
+    # L2-normalised global descriptors of the query and of those candidates, sqrt(2 - 2 cos),
+    # ascending, NaN where fewer (the confidence scores of kse.eval: L2, PA, SUE)
+    retrieval_dist: np.ndarray | None = None  # (N, n) float32
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -171,6 +179,8 @@ class Traversal:
             c = np.asarray(self.cand_xy)
             if c.ndim != 3 or c.shape[0] != n or c.shape[2] != 2 or c.shape[1] < 1:
                 raise ValueError(f"cand_xy must have shape ({n}, n >= 1, 2), got {c.shape}")
+        if self.retrieval_dist is not None:
+            _check_retrieval_dist(self.retrieval_dist, n, self.cand_xy)
         _shape("fix_xy", self.fix_xy, (n, 2))
         _shape("ref_traversal", self.ref_traversal, (n,))
         _shape("ref_index", self.ref_index, (n,))
@@ -194,6 +204,26 @@ def _shape(name: str, a: np.ndarray | None, shape: tuple[int, ...]) -> None:
         raise ValueError(f"{name} must have shape {shape}, got {got}")
 
 
+def _check_retrieval_dist(d: np.ndarray, n: int, cand_xy: np.ndarray | None) -> None:
+    d = np.asarray(d)
+    want = f"({n}, {cand_xy.shape[1]})" if cand_xy is not None else f"({n}, n >= 1)"
+    if d.ndim != 2 or d.shape[0] != n or d.shape[1] < 1:
+        raise ValueError(f"retrieval_dist must have shape {want}, got {d.shape}")
+    if cand_xy is not None and d.shape[1] != np.asarray(cand_xy).shape[1]:
+        raise ValueError(f"retrieval_dist must have shape {want} (as cand_xy), got {d.shape}")
+    ok = d[np.isfinite(d)]
+    if np.any(np.isinf(d)) or np.any(ok < 0):
+        raise ValueError("retrieval_dist must be >= 0 (NaN where there is no candidate)")
+
+
+def retrieval_dist_from_cosine(sim: np.ndarray) -> np.ndarray:
+    """``retrieval_dist`` of cosine similarities of unit descriptors: sqrt(max(0, 2 - 2 cos)),
+    float32, NaN kept (no candidate)."""
+    s = np.asarray(sim, np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(np.maximum(0.0, 2.0 - 2.0 * s)).astype(np.float32)
+
+
 _ARRAYS = {
     "t": np.float64,
     "gt_xy": np.float64,
@@ -212,6 +242,7 @@ _ARRAYS = {
     "n_inliers": np.int64,
     "inlier_ratio": np.float32,
     "cand_xy": np.float64,
+    "retrieval_dist": np.float32,
 }
 
 
@@ -231,6 +262,8 @@ def write_traversal(path: str | os.PathLike[str], tr: Traversal) -> None:
                 "attrs_json": json.dumps(tr.attrs),
             }
         )
+        if tr.retrieval_dist is not None:
+            f.attrs["retrieval_version"] = RETRIEVAL_VERSION
         for key, dtype in _ARRAYS.items():
             a = getattr(tr, key)
             if a is not None:
@@ -261,6 +294,12 @@ def read_traversal(path: str | os.PathLike[str]) -> Traversal:
             raise ValueError(f"{path}: version: must be an integer attribute") from exc
         if version > TRAVERSAL_VERSION:
             raise ValueError(f"{path}: format version {version} is newer than {TRAVERSAL_VERSION}")
+        rv = f.attrs.get("retrieval_version", RETRIEVAL_VERSION)
+        if not np.issubdtype(np.asarray(rv).dtype, np.integer) or not 1 <= rv <= RETRIEVAL_VERSION:
+            raise ValueError(
+                f"{path}: attribute 'retrieval_version': must be an integer in "
+                f"[1, {RETRIEVAL_VERSION}], got {rv!r}"
+            )
         tr = _read_fields(path, f)
     try:
         tr.validate()

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kse.dataset import Dataset, Traversal
+from kse.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 from kse.sim.camera import Camera
 from kse.sim.config import SimConfig
 from kse.sim.retrieval import (
@@ -104,6 +104,7 @@ def simulate(
                 class_q=r.class_q.astype(np.uint8),
                 class_r=r.class_r.astype(np.uint8),
                 cand_xy=db.gps_xy[r.cand_row],
+                retrieval_dist=retrieval_dist_from_cosine(r.cand_sim),
                 attrs={"simulated": True},
             )
         )

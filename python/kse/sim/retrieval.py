@@ -201,6 +201,7 @@ class Retrieval:
     ref_row: np.ndarray  # (N,) row in RefDatabase
     n_candidates_matches: np.ndarray  # (N, n) matches of each top-n candidate
     cand_row: np.ndarray  # (N, n) RefDatabase rows of the top-n candidates, by global similarity
+    cand_sim: np.ndarray  # (N, n) float32 their cosine similarities, descending
     offsets: np.ndarray  # (N+1,)
     kp_q: np.ndarray
     kp_r: np.ndarray
@@ -330,6 +331,7 @@ def retrieve(
     ref_row = np.zeros(n, np.int64)
     ncm = np.zeros((n, top), np.int64)
     cand_row = np.zeros((n, top), np.int64)
+    cand_sim = np.zeros((n, top), np.float32)
     out: dict[str, list[np.ndarray]] = {
         k: [] for k in ("kp_q", "kp_r", "scores", "class_q", "class_r", "landmark_q", "landmark_r")
     }
@@ -348,6 +350,7 @@ def retrieve(
         cnt = m["count"].reshape(b - a, top)
         ncm[a:b] = cnt
         cand_row[a:b] = cand
+        cand_sim[a:b] = csim
         # most matches; ties -> higher global similarity (candidates sorted by it)
         best = np.argmax(cnt, axis=1)
         ref_row[a:b] = cand[np.arange(b - a), best]
@@ -366,6 +369,7 @@ def retrieve(
         ref_row=ref_row,
         n_candidates_matches=ncm,
         cand_row=cand_row,
+        cand_sim=cand_sim,
         offsets=offsets,
         kp_q=cat["kp_q"].reshape(-1, 2),
         kp_r=cat["kp_r"].reshape(-1, 2),
