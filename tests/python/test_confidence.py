@@ -383,3 +383,32 @@ def test_retrieval_fields_round_trip_and_older_files_read(tmp_path: Path) -> Non
         f.attrs["retrieval_version"] = RETRIEVAL_VERSION + 1
     with pytest.raises(ValueError, match="attribute 'retrieval_version': must be an integer"):
         read_traversal(tmp_path / "new.h5")
+
+
+def test_kse_match_writes_the_candidates_positions_and_distances() -> None:
+    """kse.frontend.pipeline: the top-n candidates' index rows and cosines become cand_xy and
+    retrieval_dist (NaN where fewer); results without candidates (hloc's) write neither."""
+    from types import SimpleNamespace
+
+    from kse.frontend.pipeline import QueryResults, _retrieval_fields
+
+    n = 2
+    res = QueryResults(
+        fix_xy=np.zeros((n, 2)), ref=np.zeros(n, np.int64), n_kpm=np.zeros(n, np.int64),
+        similarity=np.ones(n, np.float32), image_size=np.full((n, 2), 8, np.int32),
+        offsets=np.zeros(n + 1, np.int64), kp_q=np.zeros((0, 2), np.float32),
+        kp_r=np.zeros((0, 2), np.float32), scores=np.zeros(0, np.float32),
+        class_q=np.zeros(0, np.uint8), class_r=np.zeros(0, np.uint8),
+        cand_ref=np.array([[2, 0, 1], [1, -1, -1]]),
+        cand_sim=np.array([[0.9, 0.5, 0.1], [0.7, np.nan, np.nan]], np.float32),
+    )  # fmt: skip
+    refs = SimpleNamespace(xy=np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 5.0]]))
+    got = _retrieval_fields(refs, res)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(got["cand_xy"][0], [[0, 5], [0, 0], [10, 0]])
+    assert np.all(np.isnan(got["cand_xy"][1, 1:]))
+    want = np.sqrt(2 - 2 * np.array([[0.9, 0.5, 0.1], [0.7, np.nan, np.nan]], np.float32))
+    np.testing.assert_allclose(got["retrieval_dist"], want, rtol=1e-6)
+    both = QueryResults.concat([res.row(0), res.row(1)])
+    np.testing.assert_array_equal(both.cand_sim, res.cand_sim)
+    res.cand_ref, res.cand_sim = np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32)
+    assert _retrieval_fields(refs, res) == {}  # type: ignore[arg-type]

@@ -28,7 +28,7 @@ import numpy as np
 from tqdm import tqdm
 
 from kse._io import atomic_write, write_json_atomic
-from kse.dataset import Dataset, Traversal
+from kse.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 from kse.frontend.features import Extractor, Features, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
@@ -56,7 +56,7 @@ DEFAULT_MIN_INLIERS = 25
 
 _PER_QUERY = (
     "fix_xy", "ref", "n_kpm", "similarity", "image_size", "n_inliers", "inlier_ratio",
-    "cand_ref", "cand_inliers",
+    "cand_ref", "cand_inliers", "cand_sim",
 )  # fmt: skip
 _PER_MATCH = ("kp_q", "kp_r", "scores", "class_q", "class_r")
 
@@ -67,7 +67,8 @@ class QueryResults:
     the index, -1 for none), n_kpm, the retrieval similarity of that reference, the image size;
     the verified inliers of the best candidate and their share of its raw matches (also kept
     for a query without a fix; -1 and NaN where nothing was verified); the top-n candidates'
-    index rows and verified inliers in retrieval order (-1 padded); and the matches in CSR
+    index rows and verified inliers in retrieval order (-1 padded) and their retrieval cosine
+    similarities (NaN padded); and the matches in CSR
     layout (query i owns rows offsets[i]:offsets[i+1])."""
 
     fix_xy: np.ndarray  # (N, 2) float64, NaN = no fix
@@ -85,6 +86,7 @@ class QueryResults:
     inlier_ratio: np.ndarray = None  # type: ignore[assignment]  # (N,) float32
     cand_ref: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
     cand_inliers: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
+    cand_sim: np.ndarray = None  # type: ignore[assignment]  # (N, n) float32
 
     def __post_init__(self) -> None:
         n = len(self.ref)
@@ -96,6 +98,8 @@ class QueryResults:
             self.cand_ref = np.zeros((n, 0), np.int64)
         if self.cand_inliers is None:
             self.cand_inliers = np.zeros((n, 0), np.int64)
+        if self.cand_sim is None:
+            self.cand_sim = np.zeros((n, 0), np.float32)
 
     def __len__(self) -> int:
         return len(self.ref)
@@ -131,12 +135,13 @@ class QueryResults:
             raise ValueError("no query results")
         width = max(p.cand_ref.shape[1] for p in parts)
 
-        def pad(a: np.ndarray) -> np.ndarray:
-            return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=-1)
+        def pad(a: np.ndarray, fill: float = -1) -> np.ndarray:
+            return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)
 
         per = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_QUERY[:7]}
         for k in ("cand_ref", "cand_inliers"):
             per[k] = np.concatenate([pad(getattr(p, k)) for p in parts])
+        per["cand_sim"] = np.concatenate([pad(p.cand_sim, np.nan) for p in parts])
         n_kpm = per["n_kpm"]
         return cls(
             **per,  # type: ignore[arg-type]
@@ -339,6 +344,7 @@ def _one_query(
     pad = job.top_n - len(counts)
     row.cand_ref = np.pad(cand[0].astype(np.int64), (0, pad), constant_values=-1)[None]
     row.cand_inliers = np.pad(counts, (0, pad), constant_values=-1)[None]
+    row.cand_sim = np.pad(sims[0].astype(np.float32), (0, pad), constant_values=np.nan)[None]
     return row, fq, (j if ok else -1), m
 
 
@@ -444,6 +450,7 @@ def to_traversal(
         images=list(query.paths),
         n_inliers=res.n_inliers,
         inlier_ratio=res.inlier_ratio,
+        **_retrieval_fields(refs, res),
         attrs={
             "source": "kse match",
             "heading_source": query.heading_source,
@@ -451,6 +458,18 @@ def to_traversal(
         },
         image_sizes=sizes if mixed else None,
     )
+
+
+def _retrieval_fields(refs: ReferenceTable, res: QueryResults) -> dict[str, np.ndarray]:
+    """cand_xy and retrieval_dist (docs/dataset-format.md) of the top-n candidates, NaN where
+    fewer; none where the results keep no candidates (hloc's)."""
+    cand = np.asarray(res.cand_ref, np.int64)
+    if cand.shape[1] == 0 or res.cand_sim.shape != cand.shape:
+        return {}
+    ok = cand >= 0
+    xy = np.where(ok[..., None], refs.xy[np.clip(cand, 0, None)], np.nan)
+    sim = np.where(ok, res.cand_sim, np.nan)
+    return {"cand_xy": xy.astype(np.float64), "retrieval_dist": retrieval_dist_from_cosine(sim)}
 
 
 def write_dataset(
