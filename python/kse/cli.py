@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "index": ("kse.commands.frontend", "build the reference index from an image folder"),
     "match": ("kse.commands.frontend", "localise query images: fixes + D_kpm dataset"),
     "localize": ("kse.commands.frontend", "images + KSE-Net -> fixes, mixtures, filtered track"),
+    "evaluate": ("kse.commands.evaluate", "is this fix right? confidence scores' AUC-PR, ECE"),
     "doctor": ("kse.commands.doctor", "print versions, thread settings and optional extras"),
 }
 

@@ -415,14 +415,19 @@ class ConfidenceResult:
     curves: dict[tuple[str, float, str], tuple[np.ndarray, np.ndarray]] = field(repr=False)
 
     def to_json(self) -> dict[str, Any]:
+        """The result as strict JSON (NaN -> null), without the curves."""
         return {
-            "rows": self.rows,
+            "rows": [{k: _finite_or_none(v) for k, v in r.items()} for r in self.rows],
             "goal": self.goal,
             "sue_slope": self.slopes,
             "notes": self.notes,
             "ece_bins": ECE_BINS,
             "sue_k": SUE_K,
         }
+
+
+def _finite_or_none(v: Any) -> Any:
+    return None if isinstance(v, float) and not math.isfinite(v) else v
 
 
 def _neg_trace(params: np.ndarray) -> np.ndarray:
