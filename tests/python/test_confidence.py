@@ -412,3 +412,53 @@ def test_kse_match_writes_the_candidates_positions_and_distances() -> None:
     np.testing.assert_array_equal(both.cand_sim, res.cand_sim)
     res.cand_ref, res.cand_sim = np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32)
     assert _retrieval_fields(refs, res) == {}  # type: ignore[arg-type]
+
+
+def test_kse_evaluate_on_a_tiny_simulated_world(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The simulator writes the retrieval fields; ``kse evaluate`` prints the table and writes
+    the JSON and one PR figure per condition, with an (untrained) exported model."""
+    import json
+
+    import torch
+
+    from kse.cli import main
+    from kse.dataset import Dataset
+    from kse.model import KseNet, ModelConfig
+    from kse.predictor import export_model
+    from kse.sim import SimConfig, simulate
+    from kse.sim.config import DEFAULT_CONFIG
+
+    raw = json.loads(DEFAULT_CONFIG.read_text())
+    raw["profiles"]["tiny"] = {
+        "route": {
+            "length_m": 260.0,
+            "stretch_length_m": {"urban": [90, 100], "residential": [80, 90], "highway": [80, 90]},
+        },
+        "traversals": {
+            "reference_conditions": ["sunny", "night"],
+            "train_conditions": ["sunny"],
+            "eval_conditions": ["night"],
+            "val_conditions": ["night"],
+            "query_spacing_m": {"urban": 2.0, "residential": 2.0, "highway": 4.0},
+        },
+    }
+    ds = simulate(SimConfig.from_dict(raw, profile="tiny", seed=2), tmp_path / "ds", progress=False)
+    tr = next(ds.queries(split="eval"))
+    assert tr.retrieval_dist is not None and tr.cand_xy is not None
+    assert tr.retrieval_dist.shape == tr.cand_xy.shape[:2]
+    assert np.all(np.diff(tr.retrieval_dist, axis=1) >= 0)  # ranked by similarity
+    torch.manual_seed(0)
+    model = KseNet(ModelConfig(k=2, len=32, point_widths=(8, 16), head_widths=(16,))).eval()
+    m = export_model(model, tmp_path / "m.pt")
+    assert main(["evaluate", str(ds.root), "--model", str(m), "--out", str(tmp_path / "o")]) == 0
+    text = capsys.readouterr().out
+    assert "**Fix within 25 m**" in text and "SUE (K=10)" in text and "KSE-Net K=2 mass" in text
+    out = json.loads((tmp_path / "o" / "confidence.json").read_text())
+    assert out["figures"] == ["pr_night.png"] and (tmp_path / "o" / "pr_night.png").is_file()
+    assert {r["score"] for r in out["rows"]} >= {"n_kpm", "L2 (-d1)", "PA (-d1/d2)", "random"}
+    assert Dataset.open(ds.root).manifest["meta"]["generator"] == "kse.sim"
+    assert main(["evaluate", str(ds.root), "--model", str(m), "--split", "train",
+                 "--tau", "-1", "--out", str(tmp_path / "p")]) == 2  # fmt: skip
+    assert "taus: must be finite numbers > 0" in capsys.readouterr().err
