@@ -26,7 +26,36 @@ from kse.experiment.table import (
     recommended_spec,
 )
 
-__all__ = ["plot_fig3"]
+__all__ = ["confidence_section", "plot_fig3"]
+
+
+def confidence_section(
+    eval_q: list[_Query], fit_q: list[_Query], mixtures: Any, cfg: ExperimentConfig, out: Path
+) -> dict[str, Any]:
+    """Beside Table I: is this fix right? AUC-PR, R@100P and ECE of KSE-Net's mass within tau
+    (the largest K first: the primary score) and the baselines per evaluation drive
+    (kse.eval.confidence, docs/confidence.md); SUE's slope fitted on ``fit_q`` (the val
+    drives). Writes confidence.json, confidence.md, pr_<condition>.png; returns the summary."""
+    from kse._io import write_json_atomic
+    from kse.eval.confidence import (
+        ConfidenceInputs,
+        evaluate_confidence,
+        format_confidence_table,
+        plot_pr_curves,
+    )
+
+    ks = sorted(cfg.components, reverse=True)
+    ev = [
+        ConfidenceInputs.from_traversal(q.tr, {f"KSE-Net K={k}": mixtures(q, f"k{k}") for k in ks})
+        for q in eval_q
+    ]
+    res = evaluate_confidence(ev, [ConfidenceInputs.from_traversal(q.tr) for q in fit_q])
+    md = format_confidence_table(res)
+    figures = plot_pr_curves(res, out)
+    write_json_atomic(out / "confidence.json", {**res.to_json(), "figures": figures})
+    write_text_atomic(out / "confidence.md", md)
+    return {"table": "confidence.md", "json": "confidence.json", "figures": figures,
+            "goal": res.goal, "markdown": md}  # fmt: skip
 
 
 def plot_fig3(
@@ -214,6 +243,7 @@ def _report(
     ds: Dataset,
     recall: dict[str, Any] | None = None,
     vapor: dict[str, Any] | None = None,
+    confidence: dict[str, Any] | None = None,
 ) -> str:
     from kse.frontend.recall import format_recall
 
@@ -236,6 +266,14 @@ def _report(
     )
     cfg_json = json.dumps(asdict(cfg), indent=2)
     timings = ", ".join(f"{k} {v:.0f} s" for k, v in state.d["timings"].items())
+    conf = "(not run)\n"
+    if confidence:
+        figs = "".join(f"![{f}]({f})" + chr(10) for f in confidence["figures"])
+        conf = (
+            'Does the score tell a right fix ("within tau") from a wrong one? AUC-PR (average '
+            "precision), recall at 100 % precision and ECE per evaluation drive "
+            "(docs/confidence.md):\n\n" + confidence["markdown"] + "\n" + figs
+        )
     return f"""# kse experiment `{cfg.name}` (seed {cfg.seed})
 
 Dataset: `{ds.root}`. Step timings: {timings}.
@@ -243,6 +281,9 @@ Dataset: `{ds.root}`. Step timings: {timings}.
 ## Table I
 
 {table_md}
+## Is this fix right? Confidence scores
+
+{conf}
 ## Fig. 3: measurement-level calibration
 
 ![Fig. 3](fig3_calibration.png)

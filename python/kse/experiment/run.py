@@ -16,7 +16,13 @@ from kse._io import write_json_atomic, write_text_atomic
 from kse.dataset import Dataset, Traversal
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.regime import regime_sigmas
-from kse.experiment.report import _plot_consistency, _plot_trajectories, _report, plot_fig3
+from kse.experiment.report import (
+    _plot_consistency,
+    _plot_trajectories,
+    _report,
+    confidence_section,
+    plot_fig3,
+)
 from kse.experiment.steps import (
     ConstantCovariance,
     KseNetModel,
@@ -199,6 +205,8 @@ def run_experiment(
     md = format_table(table, conditions, eval_q, const.cov, own)
     write_text_atomic(out / "table1.md", md)
     write_text_atomic(out / "table1.csv", _table_csv(table, conditions))
+    # 6a. beside Table I: the fixes' confidence scores (kse.eval; SUE fitted on the val drives)
+    confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)
 
     # 7. trajectories + report
     kfig = max(cfg.components)
@@ -213,6 +221,7 @@ def run_experiment(
         "error_correlation": corr,
         "recommended_row": _recommended_row(table, corr),
         "vapor": vapor_info,
+        "confidence": {k: v for k, v in confidence.items() if k != "markdown"},
         "figures": {
             "fig3": "fig3_calibration.png",
             "trajectories": traj,
@@ -224,7 +233,8 @@ def run_experiment(
     }
     write_json_atomic(out / "summary.json", summary)
     report = _report(
-        cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"], vapor_info
-    )
+        cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"], vapor_info,
+        confidence,
+    )  # fmt: skip
     write_text_atomic(out / "report.md", report)
     return summary
