@@ -40,10 +40,22 @@ format: setup
 	$(VENV)/bin/ruff check --fix python tests/python bench scripts
 	clang-format -i $$(git ls-files 'cpp/*.h' 'cpp/*.cc' 'tests/*.cc' 'apps/*.cc')
 
-# gtest + consumer project + pytest (build-tree extension) in ctest; then the sanitizer build.
+# gtest + consumer project + pytest (build-tree extension, BLAS/OpenMP threads as the machine
+# sets them) in ctest; the Python tests again at one BLAS/OpenMP thread (a thread-dependent
+# result cannot pass on one machine and fail on the next; PYTEST_ONCE: the slow end-to-end
+# tests whose results are thread-independent by construction run once, in ctest); then the
+# sanitizer build. Every part runs even when an earlier one failed; the last line names each
+# part that failed.
+PYTEST_ONCE ?= not once_per_make_test
 test: build wheel lint
-	cd $(BUILD) && $(CURDIR)/$(VENV)/bin/ctest --output-on-failure -j $(JOBS)
-	$(MAKE) asan
+	@failed=""; \
+	( cd $(BUILD) && $(CURDIR)/$(VENV)/bin/ctest --output-on-failure -j $(JOBS) ) || failed="$$failed ctest"; \
+	echo "== pytest at OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1"; \
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 KSE_BUILD_DIR=$(CURDIR)/$(BUILD) $(DEVPATH) $(PY) -m pytest -q tests/python \
+	  -p no:cacheprovider -m "$(PYTEST_ONCE)" || failed="$$failed pytest-1-thread"; \
+	$(MAKE) --no-print-directory asan || failed="$$failed asan"; \
+	if [ -n "$$failed" ]; then echo "make test: FAILED:$$failed"; exit 1; fi; \
+	echo "make test: ctest, pytest at one thread and the sanitizer build passed"
 
 test-python: build
 	$(DEVPATH) $(PY) -m pytest -q tests/python $(PYTEST_ARGS)

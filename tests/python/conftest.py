@@ -13,3 +13,18 @@ def rng(request: pytest.FixtureRequest) -> np.random.Generator:
     seed = int(os.environ.get("KSE_TEST_SEED", "12345"))
     print(f"[seed {seed}]")
     return np.random.default_rng(seed)
+
+
+# make test runs the Python tests twice: in ctest (threads as the machine sets them) and at one
+# BLAS/OpenMP thread (Makefile, PYTEST_ONCE). These modules run only the first time. Each is a
+# few minutes of end-to-end runs whose assertions compare runs made at one setting with each
+# other (resumed against uninterrupted, the README's commands against their outputs), never
+# against numbers stored from another machine, and whose front-end products are exact
+# (kse.frontend.exact); test_determinism.py checks the thread-independence itself at both.
+ONCE_PER_MAKE_TEST = ("test_experiment.py", "test_readme.py")
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.path.name in ONCE_PER_MAKE_TEST:
+            item.add_marker(pytest.mark.once_per_make_test)
