@@ -87,6 +87,8 @@ const Fields<TrackConfig>& track_config_fields() {
       scalar_field("error_max_sigma", &C::error_max_sigma),
       scalar_field("lost_rejections", &C::lost_rejections),
       scalar_field("max_speed", &C::max_speed),
+      scalar_field("consistent_fixes", &C::consistent_fixes),
+      scalar_field("consistent_span", &C::consistent_span),
   };
   return f;
 }
@@ -118,17 +120,18 @@ void bind_track_config(py::module_& m) {
 /// The Python view of a TrackResult: numpy arrays built once.
 struct PyTrackResult {
   py::object states, covs, has_fix, rejected, initialized, reinit, restarted, coasted, nis, error,
-      level, inside, level_exact, nees;
-  py::object d_err, credibility, credibility_exact, anees;
+      level, inside, level_exact, nees, restarted_consistent;
+  py::object d_err, credibility, credibility_exact, anees, fix_error;
   std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0, n_restarts = 0;
-  double n_r = 0.0;
+  std::int64_t n_consistent_restarts = 0, longest_rejected_run = 0;
+  double n_r = 0.0, track_to_fixes = 0.0, fix_to_fix = 0.0;
   FilterCounters counters;
 };
 
 void ground_truth_fields(const TrackResult& r, PyTrackResult& p) {
   if (!r.has_ground_truth) {
     p.error = p.level = p.inside = p.d_err = p.credibility = py::none();
-    p.level_exact = p.nees = p.credibility_exact = p.anees = py::none();
+    p.level_exact = p.nees = p.credibility_exact = p.anees = p.fix_error = py::none();
     return;
   }
   p.error = to_numpy(r.error);
@@ -140,6 +143,7 @@ void ground_truth_fields(const TrackResult& r, PyTrackResult& p) {
   p.nees = to_numpy(r.nees);
   p.credibility_exact = to_numpy(r.credibility_exact);
   p.anees = py::float_(r.anees);
+  p.fix_error = py::float_(r.fix_error);
 }
 
 PyTrackResult to_python(const TrackResult& r) {
@@ -153,6 +157,11 @@ PyTrackResult to_python(const TrackResult& r) {
   p.coasted = flags_to_numpy(r.coasted);
   p.restarted = flags_to_numpy(r.restarted);
   p.n_restarts = r.n_restarts;
+  p.restarted_consistent = flags_to_numpy(r.restarted_consistent);
+  p.n_consistent_restarts = r.n_consistent_restarts;
+  p.longest_rejected_run = r.longest_rejected_run;
+  p.track_to_fixes = r.track_to_fixes;
+  p.fix_to_fix = r.fix_to_fix;
   p.n_reinit = r.n_reinit;
   p.n_flips = r.n_flips;
   p.nis = to_numpy(r.nis);
@@ -230,6 +239,8 @@ void bind_track_result(py::module_& m) {
       {"reinit", &PyTrackResult::reinit},
       {"coasted", &PyTrackResult::coasted},
       {"restarted", &PyTrackResult::restarted},
+      {"restarted_consistent", &PyTrackResult::restarted_consistent},
+      {"fix_error", &PyTrackResult::fix_error},
       {"level_exact", &PyTrackResult::level_exact},
       {"credibility_exact", &PyTrackResult::credibility_exact},
       {"nees", &PyTrackResult::nees},
@@ -243,12 +254,19 @@ void bind_track_result(py::module_& m) {
   };
   for (const auto& [name, member] : arrays) cls.def_readonly(name, member);
   const std::pair<const char*, std::int64_t PyTrackResult::*> counts[] = {
-      {"n_restarts", &PyTrackResult::n_restarts}, {"n_reinit", &PyTrackResult::n_reinit},
-      {"n_flips", &PyTrackResult::n_flips},       {"n_fixes", &PyTrackResult::n_fixes},
-      {"n_rejected", &PyTrackResult::n_rejected}, {"merges", &PyTrackResult::merges},
+      {"n_restarts", &PyTrackResult::n_restarts},
+      {"n_reinit", &PyTrackResult::n_reinit},
+      {"n_flips", &PyTrackResult::n_flips},
+      {"n_fixes", &PyTrackResult::n_fixes},
+      {"n_rejected", &PyTrackResult::n_rejected},
+      {"merges", &PyTrackResult::merges},
+      {"n_consistent_restarts", &PyTrackResult::n_consistent_restarts},
+      {"longest_rejected_run", &PyTrackResult::longest_rejected_run},
   };
   for (const auto& [name, member] : counts) cls.def_readonly(name, member);
   cls.def_readonly("n_r", &PyTrackResult::n_r);
+  cls.def_readonly("track_to_fixes", &PyTrackResult::track_to_fixes);
+  cls.def_readonly("fix_to_fix", &PyTrackResult::fix_to_fix);
   cls.def_readonly("counters", &PyTrackResult::counters);
   cls.def("__repr__", [](const PyTrackResult& r) {
     std::ostringstream os;

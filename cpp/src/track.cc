@@ -44,6 +44,12 @@ void TrackConfig::check() const {
   KSE_CHECK(lost_rejections >= 0,
             "lost_rejections: must be >= 0 (0 = never restart), got " << lost_rejections);
   KSE_CHECK(max_speed > 0.0, "max_speed: must be > 0 (inf = no bound), got " << max_speed);
+  KSE_CHECK(consistent_fixes == 0 || consistent_fixes >= 3,
+            "consistent_fixes: must be 0 (never) or >= 3 (a line through two fixes always "
+            "fits), got "
+                << consistent_fixes);
+  KSE_CHECK(consistent_span >= 0.0,
+            "consistent_span: must be >= 0 s (inf = never), got " << consistent_span);
   KSE_CHECK(!initial_cov || initial_state, "initial_cov: given without initial_state");
   if (initial_state) KSE_CHECK(initial_state->allFinite(), "initial_state: must be finite");
   if (initial_cov) KSE_CHECK(initial_cov->allFinite(), "initial_cov: must be finite");
@@ -143,6 +149,19 @@ RowsX4 with_correlated_part(const Eigen::Ref<const RowsX4>& mix,
 
 // chi2_2 quantile at 0.999: -2 ln(0.001).
 constexpr double kLostNis = 13.815510557964274;
+// The level of the consistency tests of suspect fixes (their own line fit; the fit against the
+// filter): 99 %.
+constexpr double kConsistentLevel = 0.99;
+
+// The median of v (NaN when empty); v is reordered.
+double median_of(std::vector<double>& v) {
+  if (v.empty()) return std::numeric_limits<double>::quiet_NaN();
+  const std::size_t h = v.size() / 2;
+  std::nth_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(h), v.end());
+  const double hi = v[h];
+  if (v.size() % 2 == 1) return hi;
+  return 0.5 * (hi + *std::max_element(v.begin(), v.begin() + static_cast<std::ptrdiff_t>(h)));
+}
 
 // One run of run_track: the filter behind the seam, the pending (re)start, the result.
 class TrackRun {
@@ -170,6 +189,7 @@ class TrackRun {
     res_.initialized.assign(n_, 0);
     res_.reinit.assign(n_, 0);
     res_.restarted.assign(n_, 0);
+    res_.restarted_consistent.assign(n_, 0);
     res_.coasted.assign(n_, 0);
     res_.nis = Eigen::VectorXd::Constant(n_, std::numeric_limits<double>::quiet_NaN());
     res_.has_ground_truth = gt.rows() == n_;
@@ -236,6 +256,7 @@ class TrackRun {
     }
     if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
     rejections_ = 0;
+    run_.clear();
   }
 
   // Start: the given state at t[0], or the first fix(es).
@@ -319,13 +340,80 @@ class TrackRun {
     // can keep every fix "plausible" while the filter sits far from all of them).
     const bool suspect = reject || !(nis_dom <= kLostNis);
     rejections_ = suspect ? rejections_ + 1 : 0;
-    if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
+    if (suspect) {
+      run_.push_back(i);
+    } else {
+      run_.clear();
+    }
     if (reject) {
       res_.rejected[i] = 1;
       ++res_.n_rejected;
-      return;
+    } else if (c_.canonical_speed && filter_->canonicalize()) {
+      ++res_.n_flips;
     }
-    if (c_.canonical_speed && filter_->canonicalize()) ++res_.n_flips;
+    if (restart_from_consistent_fixes(i)) return;
+    if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
+  }
+
+  // Consistent suspect fixes win: a run of at least consistent_fixes suspects in a row spanning
+  // at least consistent_span, whose fixes of the last consistent_span seconds (at least the last
+  // consistent_fixes) lie on one constant-velocity line within their own noise (residual chi2 below
+  // its 99 % quantile, a speed up to max_speed), and that line's position at t_i outside the
+  // filter's 99 % region (the prediction is what is wrong): the filter restarts at i from the
+  // line. Returns whether it restarted.
+  bool restart_from_consistent_fixes(Eigen::Index i) {
+    const int k = c_.consistent_fixes;
+    if (k <= 0 || static_cast<int>(run_.size()) < k) return false;
+    if (!(t_(i) - t_(run_.front()) >= c_.consistent_span)) return false;
+    // The run's fixes of the last consistent_span seconds, at least its last k.
+    auto first = run_.end() - k;
+    while (first != run_.begin() && t_(i) - t_(*(first - 1)) <= c_.consistent_span) --first;
+    const std::vector<Eigen::Index> win(first, run_.end());
+    const detail::RunFit f = detail::fit_run(inputs(), win, c_);
+    if (!(f.chi2 <= chi2_quantile(kConsistentLevel, f.dof))) return false;
+    if (!(f.start.state(3) <= c_.max_speed) || !f.start.cov.allFinite()) return false;
+    double d2 = 0.0, unused = 0.0;
+    filter_->nis(f.p, f.cpp, f.cpp, d2, unused);
+    if (!(d2 > chi2_quantile(kConsistentLevel, 2))) return false;
+    retired_ += filter_->counters();
+    retired_merges_ += filter_->merges();
+    make_filter(f.start.state, f.start.cov, i);
+    res_.restarted[i] = 1;
+    res_.restarted_consistent[i] = 1;
+    ++res_.n_restarts;
+    ++res_.n_consistent_restarts;
+    return true;
+  }
+
+  // The summary's guard (TrackResult): the longest run of rejected fixes, the track's median
+  // distance from the fixes and the fixes' median distance from their neighbours' interpolation.
+  void guard() {
+    std::int64_t run = 0;
+    std::vector<double> to_track, to_fix, raw;
+    Eigen::Index prev = -1, prev2 = -1;
+    for (Eigen::Index i = 0; i < n_; ++i) {
+      if (!res_.has_fix[i]) continue;
+      run = res_.rejected[i] ? run + 1 : 0;
+      res_.longest_rejected_run = std::max(res_.longest_rejected_run, run);
+      const Vec2 z = fixes_.row(i).transpose();
+      if (res_.initialized[i])
+        to_track.push_back((res_.states.row(i).head<2>().transpose() - z).norm());
+      if (res_.has_ground_truth) raw.push_back((gt_.row(i).transpose() - z).norm());
+      if (prev2 >= 0) {  // the middle fix prev against the interpolation of prev2 and i
+        const double w = (t_(prev) - t_(prev2)) / (t_(i) - t_(prev2));
+        const Vec2 a = fixes_.row(prev2).transpose(), m = fixes_.row(prev).transpose();
+        to_fix.push_back((m - (a + w * (z - a))).norm());
+      }
+      prev2 = prev;
+      prev = i;
+    }
+    res_.track_to_fixes = median_of(to_track);
+    res_.fix_to_fix = median_of(to_fix);
+    if (!raw.empty()) {
+      double sum = 0.0;
+      for (const double r : raw) sum += r;
+      res_.fix_error = sum / static_cast<double>(raw.size());
+    }
   }
 
   void record(Eigen::Index i) {
@@ -366,6 +454,7 @@ class TrackRun {
     res_.counters += filter_->counters();
     res_.merges = retired_merges_ + filter_->merges();
     if (res_.has_ground_truth) detail::summarise(res_, start_);
+    guard();
     return std::move(res_);
   }
 
@@ -385,7 +474,8 @@ class TrackRun {
   detail::Start first_, pending_;
   Eigen::Index start_ = 0, reinit_at_ = -1;  // reinit_at_ >= 0: restart pending (coasting)
   bool update_at_start_ = true, pending_lost_ = false;
-  int rejections_ = 0;  // consecutive rejected fixes
+  int rejections_ = 0;             // consecutive suspect fixes
+  std::vector<Eigen::Index> run_;  // the steps of the current run of suspect fixes
   Mat2 last_b_ = Mat2::Zero();
   StepNoise noise_;
   FilterCounters retired_;  // counters of filters replaced by a restart

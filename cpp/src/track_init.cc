@@ -10,6 +10,7 @@
 
 #include "detail/mat2.h"
 #include "detail/track_internal.h"
+#include "kse/errors.h"
 #include "kse/gmm.h"
 
 namespace kse::detail {
@@ -267,7 +268,7 @@ void start_from_fit(const LineFit& f, double heading0, bool fallback, const Trac
   st.cov = 0.5 * (st.cov + st.cov.transpose()).eval();
 }
 
-// A single fix a: nothing but the prior for heading and speed.
+// A single fix a: nothing but the prior for speed and yaw rate; the heading unknown.
 Start single_fix_start(const TrackInputs& in, Eigen::Index a, const TrackConfig& c) {
   Start st;
   const Vec2 za = in.fixes.row(a).transpose();
@@ -278,13 +279,66 @@ Start single_fix_start(const TrackInputs& in, Eigen::Index a, const TrackConfig&
   st.state << za(0), za(1), 0.0, 0.0, 0.0;
   st.cov.setZero();
   st.cov.topLeftCorner<2, 2>() = na.condensed;
-  st.cov(2, 2) = c.init_sigma_heading * c.init_sigma_heading;
+  // One fix says nothing about the direction of travel: the heading's prior is uninformative
+  // (variance pi^2, as for a line fit without direction), not init_sigma_heading about 0.
+  st.cov(2, 2) = std::max(kPi * kPi, c.init_sigma_heading * c.init_sigma_heading);
   st.cov(3, 3) = c.init_sigma_speed * c.init_sigma_speed;
   st.cov(4, 4) = sy * sy;
   return st;
 }
 
 }  // namespace
+
+RunFit fit_run(const TrackInputs& in, const std::vector<Eigen::Index>& idx, const TrackConfig& c) {
+  KSE_CHECK(idx.size() >= 2, "fit_run: needs at least two fixes, got " << idx.size());
+  const Eigen::Index last = idx.back();
+  const double t_ref = in.t(last);
+  const Vec2 z_ref = in.fixes.row(last).transpose();
+  const Vec2 chord = z_ref - in.fixes.row(idx.front()).transpose();
+  const double heading0 = std::atan2(chord(1), chord(0));
+  // Normal equations of theta = (p - z_ref, vel) with H_j = [I, tau_j I].
+  Eigen::Matrix4d a = Eigen::Matrix4d::Zero();
+  Eigen::Vector4d b = Eigen::Vector4d::Zero();
+  std::vector<Mat2> rinv;
+  double sw = 0.0, swt = 0.0;
+  for (const Eigen::Index j : idx) {
+    StepNoise nj;
+    fill_noise(in.mix, static_cast<int>(j), in.k_count, heading0, 0.0, nj);
+    const Mat2 ri = nj.condensed.inverse();
+    const double tau = in.t(j) - t_ref;
+    const Vec2 z = in.fixes.row(j).transpose() - z_ref;
+    a.topLeftCorner<2, 2>() += ri;
+    a.topRightCorner<2, 2>() += tau * ri;
+    a.bottomRightCorner<2, 2>() += tau * tau * ri;
+    b.head<2>() += ri * z;
+    b.tail<2>() += tau * ri * z;
+    rinv.push_back(ri);
+    sw += ri.trace();
+    swt += ri.trace() * tau;
+  }
+  a.bottomLeftCorner<2, 2>() = a.topRightCorner<2, 2>().transpose();
+  const Eigen::Matrix4d ai = a.inverse();
+  const Eigen::Vector4d th = ai * b;
+  RunFit out;
+  for (std::size_t q = 0; q < idx.size(); ++q) {
+    const double tau = in.t(idx[q]) - t_ref;
+    const Vec2 r = in.fixes.row(idx[q]).transpose() - z_ref - th.head<2>() - tau * th.tail<2>();
+    out.chi2 += r.dot(rinv[q] * r);
+  }
+  out.dof = 2 * static_cast<int>(idx.size()) - 4;
+  LineFit f;
+  f.p = z_ref + th.head<2>();
+  f.vel = th.tail<2>();
+  f.cpp = 0.5 * (ai.topLeftCorner<2, 2>() + ai.topLeftCorner<2, 2>().transpose());
+  f.cpv = ai.topRightCorner<2, 2>();
+  f.cvv = 0.5 * (ai.bottomRightCorner<2, 2>() + ai.bottomRightCorner<2, 2>().transpose());
+  f.t_mean = swt / sw;
+  out.p = f.p;
+  out.cpp = f.cpp;
+  out.start.index = last;
+  start_from_fit(f, heading0, false, c, out.start);
+  return out;
+}
 
 Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c) {
   const auto& t = in.t;

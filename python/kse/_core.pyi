@@ -333,6 +333,8 @@ class TrackConfig(_Bound):
     error_max_sigma: float
     lost_rejections: int
     max_speed: float
+    consistent_fixes: int
+    consistent_span: float
     @property
     def filter(self) -> FilterKind: ...
     @filter.setter
@@ -386,6 +388,8 @@ class TrackConfig(_Bound):
         error_max_sigma: float = ...,
         lost_rejections: int = 10,
         max_speed: float = 60.0,
+        consistent_fixes: int = 3,
+        consistent_span: float = 2.0,
     ) -> None: ...
     def with_overrides(
         self, overrides: _filter_Mapping[str, _filter_Any], *, prefix: str = "track"
@@ -411,6 +415,18 @@ class TrackResult(_Bound):
     def restarted(self) -> _FilterBool: ...
     @property
     def n_restarts(self) -> int: ...
+    @property
+    def restarted_consistent(self) -> _FilterBool: ...
+    @property
+    def n_consistent_restarts(self) -> int: ...
+    @property
+    def longest_rejected_run(self) -> int: ...
+    @property
+    def track_to_fixes(self) -> float: ...
+    @property
+    def fix_to_fix(self) -> float: ...
+    @property
+    def fix_error(self) -> float | None: ...
     @property
     def level_exact(self) -> _FilterF64 | None: ...
     @property

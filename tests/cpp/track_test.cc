@@ -122,6 +122,52 @@ TEST(TrackRun, LongRejectionRunRestartsFromTheFixes) {
   EXPECT_GT(lost.error(lost.error.size() - 1), 1000.0);
 }
 
+TEST(TrackRun, ConsistentRejectedFixesRestartTheFilterAtOnce) {
+  // Sparse fixes (every 3 s, a walker at 1.4 m/s, 1.5 m noise) and a filter told it starts 2 km
+  // away: chi2 gating rejects every fix. With the lost-track counter off, the third rejected
+  // fix completes a consistent run spanning 6 s, and the filter restarts there from the line
+  // through the three; without the consistency trigger the track stays lost.
+  const int n = 20;
+  Drive d;
+  d.t.resize(n);
+  d.fixes.resize(n, 2);
+  d.truth.resize(n, 2);
+  d.mix.resize(n, 4);
+  std::mt19937 gen(4);
+  std::normal_distribution<double> nd(0.0, 1.5);
+  for (int i = 0; i < n; ++i) {
+    d.t(i) = 3.0 * i;
+    d.truth.row(i) << 1.4 * d.t(i), 0.0;
+    d.fixes.row(i) << d.truth(i, 0) + nd(gen), nd(gen);
+    d.mix.row(i) << 1.0, 1.5, 1.5, 0.0;
+  }
+  kse::TrackConfig c;
+  c.gating = kse::GatingMode::kChi2;
+  c.reject_level = 0.01;
+  c.lost_rejections = 0;
+  kse::Vec5 s0;
+  s0 << 2000.0, 0.0, 0.0, 1.4, 0.0;
+  c.initial_state = s0;
+  c.initial_cov = kse::Mat5::Identity();
+  const kse::TrackResult r = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+  EXPECT_EQ(r.n_consistent_restarts, 1);
+  EXPECT_EQ(r.n_restarts, 1);
+  EXPECT_TRUE(r.restarted_consistent[2] && r.restarted[2]);
+  EXPECT_EQ(r.longest_rejected_run, 3);
+  EXPECT_LT(r.error(n - 1), 5.0);
+  c.consistent_fixes = 0;
+  const kse::TrackResult lost = kse::run_track(d.t, d.fixes, d.mix, c, d.truth);
+  EXPECT_EQ(lost.n_restarts, 0);
+  EXPECT_GT(lost.error(n - 1), 1000.0);
+  c.consistent_fixes = 2;  // a line through two fixes always fits: refused by name
+  try {
+    (void)kse::run_track(d.t, d.fixes, d.mix, c);
+    ADD_FAILURE() << "consistent_fixes = 2 accepted";
+  } catch (const kse::InvalidArgument& e) {
+    EXPECT_NE(std::string(e.what()).find("consistent_fixes"), std::string::npos);
+  }
+}
+
 TEST(TrackRun, BadCorrelationSettingsThrow) {
   const Drive d = straight_drive(20, {}, 1);
   kse::TrackConfig c;

@@ -66,6 +66,15 @@ struct TrackConfig {
   /// max_speed; the initialisation rejects fix pairs that imply more than max_speed.
   int lost_rejections = 10;
   double max_speed = 60.0;  ///< m/s, > 0
+  /// Consistent suspect fixes win (docs/filters.md): when at least consistent_fixes suspect
+  /// fixes in a row (rejected, or outside the prediction's 99.9 % region under their dominant
+  /// component) span at least consistent_span seconds and agree with each other (its fixes of
+  /// the last consistent_span seconds, at least the last consistent_fixes: the residual
+  /// chi2 of a constant-velocity line fitted through them, with their own noise, below its
+  /// 99 % quantile) but not with the filter, the filter restarts at once from that line.
+  /// 0 = never; otherwise >= 3 (a line through two fixes always fits).
+  int consistent_fixes = 3;
+  double consistent_span = 2.0;  ///< s, >= 0
   /// Throws InvalidArgument naming the field ("reject_level: must lie in [0, 1), got 1") unless
   /// every rule above holds, including process_noise, sigma_points and gsf (their check()).
   /// run_track calls it first.
@@ -90,7 +99,21 @@ struct TrackResult {
   std::int64_t n_reinit = 0;            ///< restarts after a gap longer than reinit_gap
   std::int64_t n_flips = 0;             ///< canonical (v, theta) flips (GSF: whole-bank flips)
   std::vector<std::uint8_t> restarted;  ///< the filter restarted here after losing the track
-  std::int64_t n_restarts = 0;          ///< restarts after lost_rejections or a speed above max
+  std::int64_t n_restarts = 0;          ///< lost-track restarts, every cause
+  /// The restart at this step came from consistent suspect fixes (consistent_fixes); these are
+  /// also flagged in restarted and counted in n_restarts.
+  std::vector<std::uint8_t> restarted_consistent;
+  std::int64_t n_consistent_restarts = 0;
+  /// The guard of the summary: the longest run of consecutive rejected fixes; the median
+  /// distance of the track from the fixes (steps with a fix, initialised) and the median
+  /// distance of each fix from the time interpolation of its two neighbouring fixes (NaN with
+  /// fewer than three fixes): a track further from the fixes than they are from each other
+  /// does not follow them.
+  std::int64_t longest_rejected_run = 0;
+  double track_to_fixes = std::numeric_limits<double>::quiet_NaN();
+  double fix_to_fix = std::numeric_limits<double>::quiet_NaN();
+  /// With ground truth: mean |gt - fix| over the steps with a fix (the raw fixes' d_err).
+  double fix_error = std::numeric_limits<double>::quiet_NaN();
   // With ground truth (empty otherwise); statistics over initialised steps only:
   bool has_ground_truth = false;
   Eigen::VectorXd error;                                  ///< (N) |gt - estimate|

@@ -58,6 +58,23 @@ struct TrackInputs {
 // average speed the speed at the midpoint (v_a + a dt / 2).
 [[nodiscard]] Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c);
 
+// The constant-velocity line z_j = p + (t_j - t_ref) vel + e_j through the fixes idx (at least
+// two), t_ref the time of the last: generalised least squares with each fix's condensed noise
+// R_j (inertial, rotated with the chord's heading), so the estimate's covariance is exactly the
+// inverse of the normal matrix. chi2 is the residual sum_j r_j^T R_j^-1 r_j with dof = 2 k - 4
+// degrees of freedom (chi2-distributed when the fixes lie on one line with noise R_j); start is
+// the filter's start at idx.back() from that line (as the start from the fixes builds it), p and
+// cpp the fitted position at t_ref and its covariance.
+struct RunFit {
+  Start start;
+  double chi2 = 0.0;
+  int dof = 0;
+  Vec2 p = Vec2::Zero();
+  Mat2 cpp = Mat2::Zero();
+};
+[[nodiscard]] RunFit fit_run(const TrackInputs& in, const std::vector<Eigen::Index>& idx,
+                             const TrackConfig& c);
+
 // Evaluation of step i against the ground truth g: the error, the levels (paper's and exact),
 // the NEES and the credibility flags, into res (est, pc: the reported position and covariance).
 void evaluate_step(TrackResult& res, Eigen::Index i, const Vec2& g, const Vec2& est, const Mat2& pc,
