@@ -10,6 +10,7 @@ import argparse
 import json
 import math
 import os
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -171,8 +172,16 @@ def _run(args: argparse.Namespace) -> int:
     if ce is not None:
         msg += f", exact credibility = {ce[0]:.3f}/{ce[1]:.3f}/{ce[2]:.3f}, ANEES {res.anees:.2f}"
     if res.n_restarts:
-        msg += f", {res.n_restarts} lost-track restarts"
+        msg += f", {res.n_restarts} lost-track restarts ({res.n_consistent_restarts} consistent)"
+    from kse.frontend.localize import track_guard
+
+    guard = track_guard(res)
+    msg += f", rejected {guard['rejected_share']:.0%} (longest run {res.longest_rejected_run})"
+    if res.fix_error is not None:
+        msg += f", raw fixes' error {res.fix_error:.3f} m"
     print(msg)
+    if "warning" in guard:
+        print(f"kse track: warning: {guard['warning']}", file=sys.stderr)
     _write_interchange(args, d, res)
     if args.plot:
         from kse.plotting import plot_track

@@ -12,8 +12,10 @@ into (paths, root, t, gps).
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +45,7 @@ __all__ = [
     "query_images",
     "read_query_images",
     "query_traversals",
+    "track_guard",
     "write_outputs",
 ]
 
@@ -470,5 +473,33 @@ def write_outputs(
     }
     if loc.gps is not None and track.d_err is not None:
         summary["d_err_vs_manifest_gps_m"] = float(track.d_err)
+        summary["fix_error_vs_manifest_gps_m"] = float(track.fix_error)
+    summary.update(track_guard(track))
+    if "warning" in summary:
+        print(f"kse localize: warning: {summary['warning']}", file=sys.stderr)
     write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def track_guard(track: Any) -> dict[str, Any]:
+    """The guard of a kse.run_track result (docs/filters.md, "Consistent suspect fixes win"):
+    the share of rejected fixes, the longest run of rejections, the restarts, the track's median
+    distance from the fixes and the fixes' from each other (a fix against the interpolation of
+    its neighbours), and a ``warning`` when the first exceeds the second."""
+    n = int(track.n_fixes)
+    out: dict[str, Any] = {
+        "rejected_share": float(track.n_rejected) / n if n else 0.0,
+        "longest_rejection_run": int(track.longest_rejected_run),
+        "n_restarts": int(track.n_restarts),
+        "n_consistent_restarts": int(track.n_consistent_restarts),
+    }
+    far, spread = float(track.track_to_fixes), float(track.fix_to_fix)
+    if math.isfinite(far) and math.isfinite(spread):
+        out["track_to_fixes_m"], out["fix_to_fix_m"] = far, spread
+        if far > spread:
+            out["warning"] = (
+                f"the filtered track is further from the fixes (median {far:.1f} m) than they "
+                f"are from each other ({spread:.1f} m): it does not follow them (try --gating "
+                "none or a model calibrated for these images)"
+            )
+    return out
