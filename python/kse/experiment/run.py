@@ -205,9 +205,7 @@ def run_experiment(
     md = format_table(table, conditions, eval_q, const.cov, own)
     write_text_atomic(out / "table1.md", md)
     write_text_atomic(out / "table1.csv", _table_csv(table, conditions))
-    # 6a. beside Table I: the fixes' confidence scores (kse.eval; SUE fitted on the val drives)
-    confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)
-
+    confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)  # kse.eval
     # 7. trajectories + report
     kfig = max(cfg.components)
     traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
@@ -232,9 +230,7 @@ def run_experiment(
         "dataset": str(ds_dir),
     }
     write_json_atomic(out / "summary.json", summary)
-    report = _report(
-        cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"], vapor_info,
-        confidence,
-    )  # fmt: skip
+    report = _report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
+                     vapor_info, confidence)  # fmt: skip
     write_text_atomic(out / "report.md", report)
     return summary
