@@ -7,6 +7,7 @@ retrieval fields."""
 from __future__ import annotations
 
 import importlib.util
+import json
 import math
 from pathlib import Path
 
@@ -419,8 +420,6 @@ def test_kse_evaluate_on_a_tiny_simulated_world(
 ) -> None:
     """The simulator writes the retrieval fields; ``kse evaluate`` prints the table and writes
     the JSON and one PR figure per condition, with an (untrained) exported model."""
-    import json
-
     import torch
 
     from kse.cli import main
@@ -462,3 +461,35 @@ def test_kse_evaluate_on_a_tiny_simulated_world(
     assert main(["evaluate", str(ds.root), "--model", str(m), "--split", "train",
                  "--tau", "-1", "--out", str(tmp_path / "p")]) == 2  # fmt: skip
     assert "taus: must be finite numbers > 0" in capsys.readouterr().err
+
+
+def test_the_experiments_confidence_section(tmp_path: Path) -> None:
+    """kse.experiment.report.confidence_section: the largest K's mass first (the primary
+    score), the files beside Table I, SUE fitted on the drives it is given."""
+    from types import SimpleNamespace
+
+    from kse.experiment.report import confidence_section
+
+    rng = np.random.default_rng(8)
+    n = 60
+
+    def query(name: str) -> SimpleNamespace:
+        tr = _query(n=n, k=10, retrieval_dist=np.sort(rng.uniform(0.5, 1, (n, 10)), axis=1))
+        tr.name, tr.condition = name, "snowy"
+        tr.fix_xy = rng.normal(0, 4, (n, 2))
+        tr.cand_xy = rng.normal(0, 9, (n, 10, 2))
+        return SimpleNamespace(tr=tr)
+
+    def mixtures(q: SimpleNamespace, key: str) -> np.ndarray:
+        k = int(key[1:])
+        par = np.zeros((n, k, 4))
+        par[..., 0], par[..., 1], par[..., 2] = 1 / k, 3.0, 4.0
+        return par
+
+    cfg = SimpleNamespace(components=[1, 3])
+    got = confidence_section([query("eval_snowy")], [query("val_snowy")], mixtures, cfg, tmp_path)  # type: ignore[arg-type]
+    assert got["goal"][0]["kse"] == "KSE-Net K=3 mass"
+    assert got["figures"] == ["pr_snowy.png"] and (tmp_path / "pr_snowy.png").is_file()
+    assert (tmp_path / "confidence.md").read_text() == got["markdown"]
+    saved = json.loads((tmp_path / "confidence.json").read_text())
+    assert "SUE (K=10)" in {r["score"] for r in saved["rows"]}
