@@ -487,7 +487,7 @@ def test_the_experiments_confidence_section(tmp_path: Path) -> None:
         return par
 
     cfg = SimpleNamespace(components=[1, 3])
-    got = confidence_section([query("eval_snowy")], [query("val_snowy")], mixtures, cfg, tmp_path)  # type: ignore[arg-type]
+    got = confidence_section([query("eval_snowy")], [query("val_snowy")], mixtures, cfg, tmp_path)  # type: ignore[arg-type, list-item]
     assert got["goal"][0]["kse"] == "KSE-Net K=3 mass"
     assert got["figures"] == ["pr_snowy.png"] and (tmp_path / "pr_snowy.png").is_file()
     assert (tmp_path / "confidence.md").read_text() == got["markdown"]
