@@ -81,6 +81,7 @@ const Fields<TrackConfig>& track_config_fields() {
       scalar_field("init_window", &C::init_window),
       scalar_field("max_predict_dt", &C::max_predict_dt),
       scalar_field("reinit_gap", &C::reinit_gap),
+      scalar_field("gap_cross_terms", &C::gap_cross_terms),
       scalar_field("canonical_speed", &C::canonical_speed),
       scalar_field("error_share", &C::error_share),
       scalar_field("error_tau", &C::error_tau),

@@ -314,7 +314,10 @@ class TrackRun {
       last_b_ = noise_.correlated;
     }
     const double phi = std::exp(-h / c_.error_tau);
+    const bool cross = c_.gap_cross_terms && m > 1;
+    if (cross) filter_->prepare_cross_terms(dt, c_.process_noise.yaw_rate_tau);
     for (int q = 0; q < m; ++q) filter_->predict(h, c_.process_noise, phi, last_b_);
+    if (cross) filter_->apply_cross_terms();
     return false;
   }
 
@@ -360,10 +363,11 @@ class TrackRun {
   // consistent_fixes) lie on one constant-velocity line within their own noise (residual chi2 below
   // its 99 % quantile, a speed up to max_speed), and that line's position at t_i outside the
   // filter's 99 % region (the prediction is what is wrong): the filter restarts at i from the
-  // line. Returns whether it restarted.
+  // line (lost_rejections = 0: never, as for every lost-track restart). Returns whether it
+  // restarted.
   bool restart_from_consistent_fixes(Eigen::Index i) {
     const int k = c_.consistent_fixes;
-    if (k <= 0 || static_cast<int>(run_.size()) < k) return false;
+    if (k <= 0 || c_.lost_rejections <= 0 || static_cast<int>(run_.size()) < k) return false;
     if (!(t_(i) - t_(run_.front()) >= c_.consistent_span)) return false;
     // The run's fixes of the last consistent_span seconds, at least its last k.
     auto first = run_.end() - k;

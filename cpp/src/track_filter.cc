@@ -4,6 +4,8 @@
 #include "detail/track_filter.h"
 
 #include <Eigen/Cholesky>
+#include <Eigen/Eigenvalues>
+#include <algorithm>
 #include <cmath>
 
 #include "kse/errors.h"
@@ -32,6 +34,19 @@ Gaussian2 vehicle_position(const VecN<N>& x, const MatN<N>& s) {
 }
 
 double nis_of(const Vec2& nu, const Mat2& s) { return nu.dot(s.ldlt().solve(nu)); }
+
+// f's position covariance plus q (2 x 2, positive semi-definite): an unscented step through the
+// identity (exact: it reproduces the mean and factor) with the additive factor of q on the
+// measured position (for N = 7, m = p + b: the vehicle position moves with it).
+template <int N>
+void add_position_cov(BasicSquareRootUkf<N>& f, const Mat2& q) {
+  if (!(q.trace() > 0.0) || !q.allFinite()) return;
+  const Eigen::SelfAdjointEigenSolver<Mat2> es(q);
+  Eigen::Matrix<double, N, 2> g = Eigen::Matrix<double, N, 2>::Zero();
+  g.template topRows<2>() =
+      es.eigenvectors() * es.eigenvalues().cwiseMax(0.0).cwiseSqrt().asDiagonal();
+  f.predict([](const VecN<N>& v) { return v; }, g);
+}
 
 template <int N>
 class SpfAdapter final : public TrackFilter {
@@ -81,9 +96,14 @@ class SpfAdapter final : public TrackFilter {
   }
   [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
   [[nodiscard]] std::int64_t merges() const override { return 0; }
+  void prepare_cross_terms(double dt, double tau) override {
+    q_ = position_cross_terms<N>(f_.state(), f_.factor(), dt, tau);
+  }
+  void apply_cross_terms() override { add_position_cov(f_, q_); }
 
  private:
   BasicSquareRootUkf<N> f_, saved_ = f_;
+  Mat2 q_ = Mat2::Zero();
 };
 
 template <int N>
@@ -135,6 +155,18 @@ class GsfAdapter final : public TrackFilter {
   }
   [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
   [[nodiscard]] std::int64_t merges() const override { return f_.merges(); }
+  void prepare_cross_terms(double dt, double tau) override {
+    qs_.clear();
+    for (const auto& c : f_.components()) {
+      qs_.push_back(position_cross_terms<N>(c.filter.state(), c.filter.factor(), dt, tau));
+    }
+  }
+  void apply_cross_terms() override {
+    std::vector<BasicGsfComponent<N>> bank = f_.components();
+    if (bank.size() != qs_.size()) return;
+    for (std::size_t k = 0; k < bank.size(); ++k) add_position_cov(bank[k].filter, qs_[k]);
+    f_.restore_components(bank);
+  }
 
  private:
   // The mixture of the vehicle position over the bank (the measured position for N = 5).
@@ -156,9 +188,36 @@ class GsfAdapter final : public TrackFilter {
   }
   BasicGaussianSumFilter<N> f_;
   std::vector<BasicGsfComponent<N>> saved_;
+  std::vector<Mat2> qs_;
 };
 
 }  // namespace
+
+template <int N>
+Mat2 position_cross_terms(const VecN<N>& x, const MatN<N>& s, double dt, double tau) {
+  const auto disp = [dt, tau](const Eigen::Vector3d& u) -> Vec2 {
+    Vec5 st;
+    st << 0.0, 0.0, u(0), u(1), u(2);
+    return ctrv_transition(st, dt, tau).head<2>();
+  };
+  const Eigen::Vector3d u0 = x.template segment<3>(2);
+  Mat2 q = Mat2::Zero();
+  for (int i = 0; i < N; ++i) {
+    const Eigen::Vector3d a = s.col(i).template segment<3>(2);
+    if (a.isZero(0.0)) continue;
+    for (int j = i + 1; j < N; ++j) {
+      const Eigen::Vector3d b = s.col(j).template segment<3>(2);
+      if (b.isZero(0.0)) continue;
+      const Vec2 d =
+          0.25 * (disp(u0 + a + b) - disp(u0 + a - b) - disp(u0 - a + b) + disp(u0 - a - b));
+      q += d * d.transpose();
+    }
+  }
+  q(0, 1) = q(1, 0) = 0.5 * (q(0, 1) + q(1, 0));
+  return q;
+}
+template Mat2 position_cross_terms<5>(const VecN<5>&, const MatN<5>&, double, double);
+template Mat2 position_cross_terms<7>(const VecN<7>&, const MatN<7>&, double, double);
 
 std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5& s0, const Mat5& p0,
                                                const Mat2& b0, bool correlated) {

@@ -327,6 +327,7 @@ class TrackConfig(_Bound):
     init_window: float
     max_predict_dt: float
     reinit_gap: float
+    gap_cross_terms: bool
     canonical_speed: bool
     error_share: float
     error_tau: float
@@ -382,6 +383,7 @@ class TrackConfig(_Bound):
         init_window: float = 10.0,
         max_predict_dt: float = 0.2,
         reinit_gap: float = 5.0,
+        gap_cross_terms: bool = False,
         canonical_speed: bool = True,
         error_share: float = 0.0,
         error_tau: float = 10.0,

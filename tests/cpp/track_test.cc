@@ -124,9 +124,9 @@ TEST(TrackRun, LongRejectionRunRestartsFromTheFixes) {
 
 TEST(TrackRun, ConsistentRejectedFixesRestartTheFilterAtOnce) {
   // Sparse fixes (every 3 s, a walker at 1.4 m/s, 1.5 m noise) and a filter told it starts 2 km
-  // away: chi2 gating rejects every fix. With the lost-track counter off, the third rejected
-  // fix completes a consistent run spanning 6 s, and the filter restarts there from the line
-  // through the three; without the consistency trigger the track stays lost.
+  // away: chi2 gating rejects every fix. With the lost-track counter out of reach, the third
+  // rejected fix completes a consistent run spanning 6 s, and the filter restarts there from
+  // the line through the three; without the consistency trigger the track stays lost.
   const int n = 20;
   Drive d;
   d.t.resize(n);
@@ -144,7 +144,7 @@ TEST(TrackRun, ConsistentRejectedFixesRestartTheFilterAtOnce) {
   kse::TrackConfig c;
   c.gating = kse::GatingMode::kChi2;
   c.reject_level = 0.01;
-  c.lost_rejections = 0;
+  c.lost_rejections = 1000;  // the counter never reaches it on 20 fixes
   kse::Vec5 s0;
   s0 << 2000.0, 0.0, 0.0, 1.4, 0.0;
   c.initial_state = s0;

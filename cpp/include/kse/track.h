@@ -50,7 +50,12 @@ struct TrackConfig {
   double init_window = 10.0;          ///< s, most time between the two initialising fixes
   double max_predict_dt = 0.2;        ///< s, >= 1e-4; longer predictions are cut into sub-steps
   double reinit_gap = 5.0;            ///< s, a longer gap restarts the filter; inf = never
-  bool canonical_speed = true;        ///< flip (v, theta) -> (-v, theta + pi) when v < 0
+  /// A sub-stepped prediction (dt > max_predict_dt) adds the position covariance that sigma
+  /// points miss: the second-order cross terms of (theta, v, theta_dot) over dt (docs/filters.md,
+  /// "Sparse drives"; off by default: it overshoots for heading spreads beyond ~1 rad and did
+  /// not lower the errors on the sparse drives). Shorter steps are unchanged.
+  bool gap_cross_terms = false;
+  bool canonical_speed = true;  ///< flip (v, theta) -> (-v, theta + pi) when v < 0
   /// Time-correlated fix errors (docs/filters.md): each fix's error is b + w, with b a
   /// first-order Gauss-Markov process of covariance error_share * R_dom (R_dom: the heaviest
   /// noise component, inertial) and correlation exp(-dt / error_tau) between steps, and w white
@@ -72,7 +77,8 @@ struct TrackConfig {
   /// the last consistent_span seconds, at least the last consistent_fixes: the residual
   /// chi2 of a constant-velocity line fitted through them, with their own noise, below its
   /// 99 % quantile) but not with the filter, the filter restarts at once from that line.
-  /// 0 = never; otherwise >= 3 (a line through two fixes always fits).
+  /// 0 = never (and never with lost_rejections = 0, which turns every lost-track restart off);
+  /// otherwise >= 3 (a line through two fixes always fits).
   int consistent_fixes = 3;
   double consistent_span = 2.0;  ///< s, >= 0
   /// Throws InvalidArgument naming the field ("reject_level: must lie in [0, 1), got 1") unless

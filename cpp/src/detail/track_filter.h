@@ -56,7 +56,21 @@ class TrackFilter {
   [[nodiscard]] virtual double level_exact(const Vec2& truth) const = 0;
   [[nodiscard]] virtual FilterCounters counters() const = 0;
   [[nodiscard]] virtual std::int64_t merges() const = 0;
+  // The position covariance that sigma points miss over a long prediction (docs/filters.md,
+  // "Sparse drives"): prepare from the state before the prediction over dt (OU time constant
+  // tau), add after it (per GSF component).
+  virtual void prepare_cross_terms(double dt, double tau) = 0;
+  virtual void apply_cross_terms() = 0;
 };
+
+// The second-order cross terms of the position displacement over dt that the unscented
+// transform misses: with u = (theta, v, theta_dot) = u0 + S_u xi, xi ~ N(0, I), the displacement
+// d(u) has, to second order, the covariance J J^T + 1/2 sum_i H_ii H_ii^T + sum_{i<j} H_ij H_ij^T
+// (H_ij = s_i^T (d^2 d) s_j, Gaussian fourth moments); sigma points along the columns s_i of the
+// factor capture the first two terms (beta = 2), not the third. H_ij is the central mixed
+// difference along s_i and s_j (exact for a quadratic d). Returns sum_{i<j} H_ij H_ij^T.
+template <int N>
+Mat2 position_cross_terms(const VecN<N>& x, const MatN<N>& s, double dt, double tau);
 
 // The filter TrackConfig asks for, started at N(s0, p0); with `correlated` (error_share > 0 or a
 // per-fix error_sigma) the fix error b ~ N(0, b0) is appended (independent of the vehicle
