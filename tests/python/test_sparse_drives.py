@@ -184,9 +184,9 @@ def _numpy_line_chi2(t: np.ndarray, z: np.ndarray, r: np.ndarray) -> float:
 @pytest.mark.parametrize("spread", [0.0, 3.0, 30.0])
 def test_consistent_rejected_fixes_restart_iff_their_line_fits(filt: str, spread: float) -> None:
     """A filter started 2 km off (tight covariance, chi2 gate: every fix rejected, the
-    lost-track counter off). Fixes every 3 s along a walk, with the first three moved off the
-    walk by +-spread m across it: the filter restarts at the third fix exactly when the numpy
-    chi2 of the line through those three is below chi2_2's 99 % quantile, and then ends near
+    lost-track counter out of reach). Fixes every 3 s along a walk, the first three moved off
+    the walk by +-spread m across it: the filter restarts at the third fix exactly when the
+    numpy chi2 of the line through those three is below chi2_2's 99 % quantile, and ends near
     the truth; a later run of three good fixes restarts it otherwise."""
     rng = np.random.default_rng(21)
     n, sig = 15, 1.5
@@ -195,7 +195,7 @@ def test_consistent_rejected_fixes_restart_iff_their_line_fits(filt: str, spread
     fixes = truth + rng.normal(0, sig, (n, 2))
     fixes[:3, 1] += np.array([1.0, -1.0, 1.0]) * spread
     mix = np.tile([1.0, sig, sig, 0.0], (n, 1))
-    cfg = kse.TrackConfig(filter=filt, gating="chi2", reject_level=0.01, lost_rejections=0,
+    cfg = kse.TrackConfig(filter=filt, gating="chi2", reject_level=0.01, lost_rejections=10**6,
                           initial_state=[2000.0, 0, 0, 1.4, 0], initial_cov=np.eye(5))  # fmt: skip
     r = kse.run_track(t, fixes, mix, cfg, truth)
     chi2 = _numpy_line_chi2(t[:3], fixes[:3], np.tile(np.eye(2) * sig**2, (3, 1, 1)))
@@ -210,14 +210,14 @@ def test_consistent_rejected_fixes_restart_iff_their_line_fits(filt: str, spread
 
 def test_consistent_restart_waits_for_the_span() -> None:
     """The trigger is time as well as consistency: at 10 Hz three rejected fixes span 0.2 s; a
-    filter started off (every fix rejected, the counter off) restarts once its run spans
+    filter started off (every fix rejected, the counter out of reach) restarts once its run spans
     consistent_span = 2 s, from the line through the run's last 2 s of fixes."""
     n = 60
     t = 0.1 * np.arange(n)
     truth = np.c_[10 * t, np.zeros(n)]
     fixes = truth + np.random.default_rng(3).normal(0, 1.0, (n, 2))
     mix = np.tile([1.0, 1.0, 1.0, 0.0], (n, 1))
-    cfg = kse.TrackConfig(gating="chi2", reject_level=0.01, lost_rejections=0,
+    cfg = kse.TrackConfig(gating="chi2", reject_level=0.01, lost_rejections=10**6,
                           initial_state=[500.0, 0, 0, 10, 0], initial_cov=np.eye(5))  # fmt: skip
     r = kse.run_track(t, fixes, mix, cfg, truth)
     k = int(np.flatnonzero(r.restarted_consistent)[0])
@@ -287,6 +287,36 @@ def test_predicted_covariance_grows_as_the_process_noise_says(dt: float) -> None
     blk = r.covs[1][np.ix_([0, 3], [0, 3])]
     np.testing.assert_allclose(blk, closed(p1[np.ix_([0, 3], [0, 3])], sa), rtol=1e-6)
     assert r.covs[1][3, 3] - 1.0 == pytest.approx(sa**2 * h * dt, rel=1e-9)
+
+
+def test_gap_cross_terms_give_the_cross_track_spread_sigma_points_miss() -> None:
+    """4 s from v = 1.4 +- 2 m/s, heading +- 0.5 rad (a walker whose speed is barely known):
+    Monte Carlo of the sub-stepped model (numpy, 200,000 draws) against the runner's predicted
+    position covariance. The sigma points give the cross-track variance less than half of it;
+    gap_cross_terms adds the second-order cross terms and lands within 10 %."""
+    dt, sa, sw = 4.0, 2.0, 0.2
+    p0 = np.diag([1.0, 1.0, 0.25, 4.0, 0.01])
+    rng = np.random.default_rng(9)
+    s = rng.multivariate_normal([0, 0, 0, 1.4, 0], p0, 200_000)
+    h = 0.2
+    for _ in range(20):
+        a = rng.normal(size=(len(s), 2)) * [sa, sw]
+        th, v, w = s[:, 2].copy(), s[:, 3], s[:, 4]
+        half = 0.5 * w * h
+        sinc = np.sinc(half / np.pi)
+        s[:, 0] += v * h * np.cos(th + half) * sinc + 0.5 * h * h * np.cos(th) * a[:, 0]
+        s[:, 1] += v * h * np.sin(th + half) * sinc + 0.5 * h * h * np.sin(th) * a[:, 0]
+        s[:, 2] += w * h + 0.5 * h * h * a[:, 1]
+        s[:, 3] += h * a[:, 0]
+        s[:, 4] += h * a[:, 1]
+    cross = np.var(s[:, 1])
+    got = {}
+    for on in (False, True):
+        cfg = kse.TrackConfig(initial_state=[0, 0, 0, 1.4, 0], initial_cov=p0, gap_cross_terms=on)
+        r = kse.run_track([0.0, dt], np.full((2, 2), np.nan), np.tile([1.0, 1, 1, 0], (2, 1)), cfg)
+        got[on] = r.covs[1][1, 1]
+    assert got[False] < 0.5 * cross
+    assert got[True] == pytest.approx(cross, rel=0.1)
 
 
 def test_a_single_fix_start_says_the_heading_is_unknown() -> None:
