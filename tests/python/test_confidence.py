@@ -287,6 +287,8 @@ def _inputs(name: str, seed: int, retrieval: bool = True) -> ConfidenceInputs:
     d = np.sort(rng.uniform(0.5, 1.2, (n, 10)), axis=1)
     xy = rng.normal(0, 20, (n, 10, 2))
     err[5] = np.nan  # a frame without a fix
+    inl = np.round(rng.uniform(0, 100, n) / (1 + err / 5))
+    inl[7] = -1  # nothing verified
     return ConfidenceInputs(
         name=name,
         condition="night",
@@ -295,6 +297,8 @@ def _inputs(name: str, seed: int, retrieval: bool = True) -> ConfidenceInputs:
         mixtures={"KSE-Net K=1": par},
         retrieval_dist=d if retrieval else None,
         cand_xy=xy if retrieval else None,
+        n_inliers=inl if retrieval else None,
+        inlier_ratio=inl / 150 if retrieval else None,
         tolerance_m=3.0,
     )
 
@@ -317,6 +321,8 @@ def test_evaluate_confidence_rows_are_the_direct_measures(tmp_path: Path) -> Non
             "KSE-Net K=1 mass": mass_within(ev.mixtures["KSE-Net K=1"], r["tau_m"]),
             "KSE-Net K=1 -trace": -mixture_trace(ev.mixtures["KSE-Net K=1"]),
             "n_kpm": ev.n_kpm,
+            "inliers": np.where(ev.n_inliers >= 0, ev.n_inliers, -np.inf),  # type: ignore[operator, arg-type]
+            "inlier ratio": ev.inlier_ratio,
             "L2 (-d1)": -ev.retrieval_dist[:, 0],  # type: ignore[index]
             "PA (-d1/d2)": -ev.retrieval_dist[:, 0] / ev.retrieval_dist[:, 1],  # type: ignore[index]
             "SUE (K=10)": -sue_variance(

@@ -39,11 +39,14 @@ __all__ = [
     "expected_calibration_error",
     "fit_sue_slope",
     "format_confidence_table",
+    "inlier_ratio_score",
+    "inlier_score",
     "l2_score",
     "mass_log_odds",
     "mass_within",
     "min_max_confidence",
     "mixture_trace",
+    "nkpm_score",
     "pa_score",
     "plot_pr_curves",
     "precision_recall_curve",
@@ -222,6 +225,27 @@ def mixture_trace(params: npt.ArrayLike) -> _F64:
 
 # ----------------------------------------------------------------------------------------------
 # retrieval baselines
+
+
+def nkpm_score(n_kpm: npt.ArrayLike) -> _F64:
+    """n_kpm: the number of keypoint matches of the fix's pair, the quantity [chen2023] maps to
+    the fix's sigma (Table I's n_kpm baseline); more matches, more confidence."""
+    return np.asarray(n_kpm, np.float64).reshape(-1)
+
+
+def inlier_score(n_inliers: npt.ArrayLike) -> _F64:
+    """The geometric-verification inlier count of the fix's pair, "SIFT-RANSAC inliers" of
+    [Zaffar et al., CVPR 2024, Sec. 5] (kse match's USAC inliers); -1 (nothing verified) and
+    NaN rank last."""
+    a = np.asarray(n_inliers, np.float64).reshape(-1)
+    return np.where(a >= 0, a, np.nan)
+
+
+def inlier_ratio_score(ratio: npt.ArrayLike) -> _F64:
+    """The inliers' share of the pair's raw matches (the inlier count normalised by the matches
+    it was drawn from, so that it does not grow with the image's texture alone; the RANSAC
+    inlier ratio of Fischler & Bolles, CACM 1981); NaN (no raw matches) ranks last."""
+    return np.asarray(ratio, np.float64).reshape(-1)
 
 
 def _distances(dist: npt.ArrayLike, need: int) -> _F64:
@@ -446,11 +470,11 @@ def _score_fns(
     for label, par in inp.mixtures.items():
         fns[f"{label} mass"] = ("kse", _bind(mass_log_odds, par, tau), True)
         fns[f"{label} -trace"] = ("kse", _bind(_neg_trace, par), False)
-    fns["n_kpm"] = ("baseline", lambda: inp.n_kpm, False)
+    fns["n_kpm"] = ("baseline", _bind(nkpm_score, inp.n_kpm), False)
     if inp.n_inliers is not None:
-        fns["inliers"] = ("baseline", lambda: np.asarray(inp.n_inliers), False)
+        fns["inliers"] = ("baseline", _bind(inlier_score, inp.n_inliers), False)
     if inp.inlier_ratio is not None:
-        fns["inlier ratio"] = ("baseline", lambda: np.asarray(inp.inlier_ratio), False)
+        fns["inlier ratio"] = ("baseline", _bind(inlier_ratio_score, inp.inlier_ratio), False)
     if inp.has_retrieval(1):
         fns["L2 (-d1)"] = ("baseline", lambda: l2_score(inp.retrieval_dist), False)  # type: ignore[arg-type]
     if inp.has_retrieval(2):
