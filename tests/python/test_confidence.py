@@ -154,6 +154,31 @@ def test_mass_within_against_a_fine_grid_in_the_extremes() -> None:
         assert got == pytest.approx(ref, rel=1e-6)
 
 
+def test_mass_within_against_adaptive_quadrature() -> None:
+    """The documented accuracy: sigma ratios up to 1e8, tau / sigma over many decades, against
+    scipy's adaptive quadrature of the same integral with break points at its features."""
+    from scipy.integrate import quad
+
+    worst_abs = worst_rel = 0.0
+    for s1 in (0.01, 1.0, 30.0, 1000.0):
+        for ratio in (1.0, 3.0, 100.0, 1e5, 1e8):
+            s2 = s1 / ratio
+            for tau in (0.01, 1.0, 5.0, 25.0, 1000.0):
+
+                def f(x: float, s1: float = s1, s2: float = s2, tau: float = tau) -> float:
+                    r2 = s1 * s1 * math.sin(x) ** 2 + s2 * s2 * math.cos(x) ** 2
+                    return -math.expm1(-tau * tau / (2 * r2))
+
+                pts = sorted(v for v in (10 / ratio, 1 / ratio, tau / s1, tau / s1 / 10)
+                             if 0 < v < math.pi / 2)  # fmt: skip
+                ref = 2 / math.pi * quad(f, 0, math.pi / 2, points=pts, epsabs=1e-16,
+                                         epsrel=1e-13, limit=1000)[0]  # fmt: skip
+                got = mass_within(_mixture([1.0], [s1], [s2], [0.0]), tau)[0]
+                worst_abs = max(worst_abs, abs(got - ref))
+                worst_rel = max(worst_rel, abs(got - ref) / ref)
+    assert worst_abs < 1e-14 and worst_rel < 1e-10
+
+
 def test_mass_log_odds_keeps_the_order_where_the_mass_saturates() -> None:
     a = _mixture([1.0], [0.5], [0.4], [0.0])
     b = _mixture([1.0], [0.5], [0.5], [0.0])
