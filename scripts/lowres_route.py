@@ -99,6 +99,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", default="160x120")
     ap.add_argument("--tol", type=float, default=10.0, help="right fix: within this many metres")
     ap.add_argument("--stretch", default="40,240", help="metres of road s0,s1")
+    ap.add_argument(
+        "--min-inliers", type=int, default=None, help="kse match's --min-inliers (default its own)"
+    )
     a = ap.parse_args(argv)
     size = tuple(int(v) for v in a.size.split("x"))
     s0, s1 = (float(v) for v in a.stretch.split(","))
@@ -112,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     dense = _dense_vlad_top1(m, m.root)
     rows, summary = [], {}
     for q in m.select("query"):
-        res = localize_images(idx, q.paths, m.root, labels=labels, progress=False)
+        res = localize_images(
+            idx, q.paths, m.root, labels=labels, progress=False, min_inliers=a.min_inliers
+        )
         truth = np.asarray(q.xy)
         fixed = res.ref >= 0
         xy = ref_xy[np.maximum(res.ref, 0)]
