@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["ellipse_points", "plot_track", "track_limits"]
+__all__ = ["ellipse_points", "error_bound", "plot_track", "track_limits"]
 
 # track_limits: the central share of the points that sets the view, the margin around it
 LIMIT_PERCENTILES = (1.0, 99.0)
@@ -62,9 +62,31 @@ def track_limits(
     return (c[0] - half, c[0] + half), (c[1] - half, c[1] + half)
 
 
-def _error_panel(ax: Any, t: np.ndarray, s: np.ndarray, gt: np.ndarray, f: Any) -> None:
-    """|track - ground truth| (and |fix - ground truth|) over time."""
-    ax.plot(t, np.hypot(*(s[:, :2] - gt[:, :2]).T), "-", color="tab:blue", lw=1.2, label="track")
+def error_bound(covs: npt.ArrayLike, level: float = 0.954) -> np.ndarray:
+    """The semi-major axis of each level-p ellipse of the position covariances (N, >=2, >=2):
+    sqrt(chi2_2^-1(p) lambda_max), with chi2_2^-1(p) = -2 ln(1 - p) in closed form. A track
+    error beyond it lies outside that ellipse, whatever the direction: the bound the error panel
+    draws, so that over-confidence shows at a glance."""
+    p = np.asarray(covs, dtype=np.float64)[:, :2, :2]
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level: must lie in (0, 1), got {level}")
+    lam = np.linalg.eigvalsh(0.5 * (p + np.swapaxes(p, 1, 2)))[:, -1]
+    return np.sqrt(-2.0 * np.log1p(-level) * np.maximum(lam, 0.0))
+
+
+def _error_panel(
+    ax: Any, t: np.ndarray, s: np.ndarray, gt: np.ndarray, f: Any, bound: np.ndarray, level: float
+) -> None:
+    """|track - ground truth| (and |fix - ground truth|) over time, with the track's level-p
+    bound (error_bound) as a band: the frames where the error leaves it are marked."""
+    d = np.hypot(*(s[:, :2] - gt[:, :2]).T)
+    ax.fill_between(t, 0.0, bound, color="tab:blue", alpha=0.12, lw=0,
+                    label=f"{100 * level:.1f}% ellipse, semi-major axis")  # fmt: skip
+    out = d > bound
+    if out.any():
+        ax.plot(t[out], d[out], "o", ms=3, mfc="none", color="tab:red",
+                label=f"outside the bound ({100 * out.mean():.0f}% of frames)")  # fmt: skip
+    ax.plot(t, d, "-", color="tab:blue", lw=1.2, label="track")
     if f is not None:
         ax.plot(t, np.hypot(*(f - gt[:, :2]).T), ".", ms=3, color="tab:orange", label="fixes")
         d = np.hypot(*(s[:, :2] - gt[:, :2]).T)
@@ -149,7 +171,7 @@ def plot_track(
     if not own_figure:
         return ax
     if g is not None:
-        _error_panel(ax_err, tt, s, g, f)
+        _error_panel(ax_err, tt, s, g, f, error_bound(p, level), level)
     from kse._io import atomic_write
 
     path = Path(os.fspath(ax_or_path))
