@@ -398,7 +398,8 @@ def test_help_fits_a_screen_with_defaults_and_groups(command: str) -> None:
     first_group = min(text.index(t) for t in titles)
     assert text.index("--images DIR") < first_group and text.index("--manifest PATH") < first_group
     if command == "localize":
-        gating = next(s for s in lines if s.strip().startswith("--gating"))
-        assert "(default: gm)" in gating
+        flat = " ".join(text.split())  # the help may wrap a default onto the next line
+        gating = flat[flat.index("--gating NAME") :][:90]
+        assert "(default: mixture_chi2)" in gating  # the recommended configuration
         assert "(default: gsf)" in text and "(default: 0.01)" in text
         assert text.index("--gating") < first_group

@@ -124,7 +124,11 @@ def test_cli_track_and_plot(tmp_path: Path, rng: np.random.Generator) -> None:
     assert out.returncode == 0, out.stderr
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     track = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True)
-    ref = kse.run_track(d["t"], d["fixes"], d["mixtures"], kse.TrackConfig(filter="gsf"))
+    # kse track's defaults: the recommended mixture chi2 gate at 1 % (RECOMMENDED)
+    cfg = kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01)
+    ref = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg)
+    assert "configuration: gsf, mixture_chi2 gate at 1 %, white fix errors" in out.stdout
+    assert "the recommended configuration without its correlated fix-error state" in out.stdout
     np.testing.assert_allclose(track["x"], ref.states[:, 0], rtol=1e-12, atol=1e-12)
 
 

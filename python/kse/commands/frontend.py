@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from kse.commands.track import add_error_args, error_settings
+from kse.commands.track import RECOMMENDED, add_error_args, configuration_line, error_settings
 
 
 def _origin(text: str | None) -> Any:
@@ -509,11 +509,12 @@ def register_localize(subparsers: Any) -> None:
     _add_images(p, " (GPS optional)")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
     filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
-    p.add_argument("--filter", choices=filters, metavar="NAME", default="gsf",
+    # the defaults are the recommended configuration (kse.commands.track.RECOMMENDED)
+    p.add_argument("--filter", choices=filters, metavar="NAME", default=RECOMMENDED[0],
                    help=" | ".join(filters))  # fmt: skip
-    p.add_argument("--gating", choices=gates, metavar="NAME", default="gm",
+    p.add_argument("--gating", choices=gates, metavar="NAME", default=RECOMMENDED[1],
                    help=" | ".join(gates))  # fmt: skip
-    p.add_argument("--level", type=float, default=0.01, help="rejection level 1 - alpha")
+    p.add_argument("--level", type=float, default=RECOMMENDED[2], help="rejection level 1 - alpha")
     _add_labels(p)
     g = p.add_argument_group("retrieval and matching")
     g.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
@@ -553,6 +554,7 @@ def _run_localize(args: argparse.Namespace) -> int:
     q = _localize_queries(args, idx, read_query_images)
     cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
     note, regime = error_settings(cfg, args, args.model, per_regime=True)
+    print(f"kse localize: {configuration_line(args.filter, args.gating, args.level, note)}")
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:
         extra["heading_sigma"] = args.heading_sigma
@@ -574,7 +576,6 @@ def _run_localize(args: argparse.Namespace) -> int:
         print(f"kse localize: {diag['line']}", file=sys.stderr)
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")
-    print(f"kse localize: {note}")
     summary = write_outputs(
         loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
     )

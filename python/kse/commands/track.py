@@ -51,6 +51,27 @@ REGIME_KEYS = (
 )  # fmt: skip
 
 
+# The recommended configuration (docs/experiment.md): the Gaussian-sum filter with the mixture
+# chi2 gate at 1 %, and the time-correlated fix-error state of error_correlation.json. The
+# defaults of kse localize and kse track.
+RECOMMENDED = ("gsf", "mixture_chi2", 0.01)
+
+
+def configuration_line(filt: str, gating: str, level: float, errors: str) -> str:
+    """One line naming the filter configuration a run uses, and whether it is the recommended
+    one (printed at the start of kse localize and kse track)."""
+    gate = "no gate" if gating == "none" else f"{gating} gate at {100 * level:g} %"
+    same = (filt, gating, level) == RECOMMENDED
+    correlated = not errors.startswith("white")
+    if same and correlated:
+        tag = "the recommended configuration"
+    elif same:
+        tag = "the recommended configuration without its correlated fix-error state"
+    else:
+        tag = "not the recommended gsf + mixture_chi2 at 1 % (docs/experiment.md)"
+    return f"configuration: {filt}, {gate}, {errors} -- {tag}"
+
+
 def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
     """The time-correlated fix-error options shared by `kse track` and `kse localize`, in
     ``group`` (default: a group of their own)."""
@@ -85,10 +106,15 @@ def error_settings(
     from kse.error_correlation import ErrorCorrelation
 
     path = args.error_correlation
+    note = "white fix errors"
     if path is None and model is not None:
         beside = Path(model).with_name("error_correlation.json")
         path = str(beside) if beside.is_file() else None
-    note = "white fix errors"
+        if path is None and args.error_share is None:
+            note = (
+                f"white fix errors: no {beside.name} beside the model (kse experiment writes "
+                "it; or give --error-correlation FILE), so the correlated fix-error state is off"
+            )
     note_choice = ""
     regime: list[float] | None = None
     if path is not None:
@@ -154,7 +180,8 @@ def _run(args: argparse.Namespace) -> int:
         sigma_points=kse.SigmaPointParams(alpha=args.alpha, beta=args.beta, kappa=args.kappa),
         gsf=kse.GsfOptions(max_components=args.max_components),
     )
-    apply_error_args(cfg, args)
+    note = apply_error_args(cfg, args)
+    print(f"kse track: {configuration_line(args.filter, args.gating, args.level, note)}")
     res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     cols = [d["t"][:, None], res.states, res.covs[:, 0, 0:2], res.covs[:, 1, 1:2]]
     cols += [res.rejected[:, None].astype(float), res.initialized[:, None].astype(float)]
@@ -252,11 +279,12 @@ def register_track(subparsers: Any) -> None:
     p.add_argument("output", help="track CSV to write")
     from kse import _core
 
-    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default="spf",
+    # the defaults are the recommended configuration (docs/experiment.md, configuration_line)
+    p.add_argument("--filter", choices=list(_core.FilterKind.__members__), default=RECOMMENDED[0],
                    help="sigma-point or Gaussian-sum filter")  # fmt: skip
-    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default="none",
+    p.add_argument("--gating", choices=list(_core.GatingMode.__members__), default=RECOMMENDED[1],
                    help="outlier gate of the fixes")  # fmt: skip
-    p.add_argument("--level", type=float, default=0.0, help="rejection level 1 - alpha")
+    p.add_argument("--level", type=float, default=RECOMMENDED[2], help="rejection level 1 - alpha")
 
     noise = _core.CtrvNoise()  # the library's defaults, so CLI and run_track agree
     p.add_argument("--sigma-accel", type=float, metavar="A", default=noise.sigma_accel,
