@@ -29,6 +29,12 @@ std::string usage() {
          "       [--kappa K] [--max-components C] [--prune-weight P] [--merge " +
          kse::join_names(kse::kMergeCriterionNames, "|") +
          "]\n"
+         "       [--error-share S] [--error-tau SEC]\n"
+         "Defaults: the recommended configuration, --filter gsf --gating mixture_chi2 --level "
+         "0.01,\n"
+         "with the correlated fix-error state when --error-share / --error-tau are given (the "
+         "share and tau\n"
+         "of the error_correlation.json that kse experiment writes beside the model).\n"
          "Input columns: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y] (empty x,y = no fix).\n";
 }
 
@@ -96,6 +102,10 @@ bool parse_args(int argc, char** argv, kse::TrackConfig& cfg, std::vector<std::s
       cfg.gsf.max_components = static_cast<int>(number_arg(i, argc, argv));
     } else if (a == "--prune-weight") {
       cfg.gsf.prune_weight = number_arg(i, argc, argv);
+    } else if (a == "--error-share") {
+      cfg.error_share = number_arg(i, argc, argv);
+    } else if (a == "--error-tau") {
+      cfg.error_tau = number_arg(i, argc, argv);
     } else {
       KSE_CHECK(a.empty() || a[0] != '-', a << ": unknown option");
       pos.push_back(a);
@@ -170,11 +180,33 @@ void write_output(const std::string& path, const Input& d, const kse::TrackResul
 int run(int argc, char** argv) {
   std::vector<std::string> pos;
   kse::TrackConfig cfg;
+  // the recommended configuration, as kse track and kse localize default to it
+  cfg.filter = kse::FilterKind::kGsf;
+  cfg.gating = kse::GatingMode::kMixtureChi2;
+  cfg.reject_level = 0.01;
   if (!parse_args(argc, argv, cfg, pos)) return 0;
   if (pos.size() != 2) {
     std::cerr << usage();
     return 2;
   }
+  const bool recommended = cfg.filter == kse::FilterKind::kGsf &&
+                           cfg.gating == kse::GatingMode::kMixtureChi2 && cfg.reject_level == 0.01;
+  std::cout << "kse_track: configuration: " << kse::to_string(cfg.filter) << ", "
+            << (cfg.gating == kse::GatingMode::kNone
+                    ? std::string("no gate")
+                    : std::string(kse::to_string(cfg.gating)) + " gate at " +
+                          std::to_string(100.0 * cfg.reject_level) + " %")
+            << ", "
+            << (cfg.error_share > 0.0
+                    ? "fix-error correlation share " + std::to_string(cfg.error_share) + ", tau " +
+                          std::to_string(cfg.error_tau) + " s"
+                    : std::string("white fix errors (no --error-share)"))
+            << " -- "
+            << (recommended ? (cfg.error_share > 0.0 ? "the recommended configuration"
+                                                     : "the recommended configuration without "
+                                                       "its correlated fix-error state")
+                            : "not the recommended gsf + mixture_chi2 at 1 %")
+            << "\n";
   const Input d = read_input(pos[0]);
   const auto n = static_cast<Eigen::Index>(d.t.size());
   using RowsX2 = Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>;

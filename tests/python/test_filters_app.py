@@ -57,9 +57,11 @@ def _write_csv(path: Path, rng: np.random.Generator, n: int = 120, k: int = 2) -
 @pytest.mark.parametrize(
     "args",
     [
-        ["--filter", "spf"],
+        ["--filter", "spf", "--gating", "none", "--level", "0"],
         ["--filter", "gsf", "--gating", "gm", "--level", "0.01"],
         ["--filter", "gsf", "--gating", "mixture_chi2", "--level", "0.025"],
+        [],  # the defaults: the recommended gsf + mixture_chi2 at 1 %
+        ["--error-share", "0.4", "--error-tau", "5"],  # ... with the correlated state
     ],
 )
 def test_cpp_program_matches_python_runner(
@@ -75,11 +77,21 @@ def test_cpp_program_matches_python_runner(
     assert out.returncode == 0, out.stderr
     assert "d_err" in out.stdout
     track = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True)
+    opts = dict(zip(args[::2], args[1::2], strict=True))
     cfg = kse.TrackConfig(
-        filter=args[1],
-        gating=args[3] if len(args) > 2 else "none",
-        reject_level=float(args[5]) if len(args) > 4 else 0.0,
+        filter=opts.get("--filter", "gsf"),
+        gating=opts.get("--gating", "mixture_chi2"),
+        reject_level=float(opts.get("--level", 0.01)),
+        error_share=float(opts.get("--error-share", 0.0)),
+        error_tau=float(opts.get("--error-tau", 10.0)),
     )
+    tag = "the recommended configuration"
+    if not args:
+        assert f"{tag} without its correlated fix-error state" in out.stdout
+    elif "--error-share" in opts:
+        assert "fix-error correlation share 0.4" in out.stdout and f"-- {tag}\n" in out.stdout
+    else:
+        assert "not the recommended" in out.stdout
     ref = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     got = np.c_[[track[c] for c in ("x", "y", "theta", "v", "theta_dot")]].T
     np.testing.assert_allclose(got, ref.states, rtol=1e-12, atol=1e-12)
