@@ -100,6 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--tol", type=float, default=10.0, help="right fix: within this many metres")
     ap.add_argument("--stretch", default="40,240", help="metres of road s0,s1")
     ap.add_argument(
+        "--resize-min", type=int, default=None, help="SiftExtractor's resize_min (upsampling)"
+    )
+    ap.add_argument("--no-dense", action="store_true", help="skip the denseVLAD baseline (slow)")
+    ap.add_argument(
         "--min-inliers", type=int, default=None, help="kse match's --min-inliers (default its own)"
     )
     a = ap.parse_args(argv)
@@ -110,9 +114,11 @@ def main(argv: list[str] | None = None) -> int:
         mf = _render(a.out, a.seed, size, (s0, s1))  # type: ignore[arg-type]
     m = read_manifest(mf)
     labels = PngLabels(a.out / "labels")
-    idx = build_index(m, a.out / "index", SiftExtractor(), labels, progress=False)
+    ext = SiftExtractor(resize_min=a.resize_min)
+    name = "index" if a.resize_min is None else f"index_up{a.resize_min}"
+    idx = build_index(m, a.out / name, ext, labels, progress=False)
     ref_xy = np.asarray(idx.refs.xy)
-    dense = _dense_vlad_top1(m, m.root)
+    dense = None if a.no_dense else _dense_vlad_top1(m, m.root)
     rows, summary = [], {}
     for q in m.select("query"):
         res = localize_images(
@@ -124,7 +130,11 @@ def main(argv: list[str] | None = None) -> int:
         err = np.linalg.norm(xy - truth, axis=1)
         right = fixed & (err <= a.tol)
         wrong = fixed & (err > a.tol)
-        derr = np.linalg.norm(ref_xy[dense[q.name]] - truth, axis=1)
+        derr = (
+            np.full(len(truth), np.inf)
+            if dense is None
+            else np.linalg.norm(ref_xy[dense[q.name]] - truth, axis=1)
+        )
         n = len(q.paths)
         summary[q.name] = {
             "queries": n,

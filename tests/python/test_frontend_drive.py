@@ -887,3 +887,65 @@ def test_reference_feature_cache(drive: dict[str, Any]) -> None:
         ReferenceIndex.load(root, cache_mb=-1)
     idx.close()
     assert not idx._cache and idx.features(0).image_size == disk[idx.refs.paths[0]].image_size
+
+
+# -- the resolution policy: small images upsampled before SIFT ---------------------------------
+
+
+def test_resolution_policy_maps_keypoints_back_and_threads_keep_it(drive: dict[str, Any]) -> None:
+    """resize_min: SIFT on the image upsampled to a longer side of 480 (the oracle: the same
+    upsampling by hand, then the keypoints mapped back to pixel centres), reported in the
+    original's pixels; the per-thread copies keep every setting; a stored config without the
+    key keeps its images' size; the CLI's SIFT gets the default policy."""
+    from kse.frontend.features import DEFAULT_RESIZE_MIN, extractor_from_spec, make_extractor
+    from kse.frontend.parallel import ThreadExtractors
+
+    m = drive["m"]
+    img = cv2.imread(str(m.resolve(m.select("reference")[0].paths[3])))
+    small = cv2.resize(img, (160, 100), interpolation=cv2.INTER_AREA)
+    got = SiftExtractor(resize_min=480).extract(small)
+    big = cv2.resize(cv2.cvtColor(small, cv2.COLOR_BGR2GRAY), (480, 300), cv2.INTER_LINEAR)
+    want = SiftExtractor(resize_min=None).extract(big)
+    assert got.image_size == (160, 100) and len(got) == len(want) > 0
+    np.testing.assert_allclose(got.keypoints, (want.keypoints + 0.5) / 3.0 - 0.5, atol=1e-4)
+    np.testing.assert_array_equal(got.descriptors, want.descriptors)
+    plain = SiftExtractor(resize_min=None).extract(small)
+    assert len(got) > 2 * len(plain)  # what upsampling gives SIFT at this size
+    plain_kp = SiftExtractor(resize_min=None).extract(img).keypoints
+    assert len(plain_kp) > 0  # 480x300: unchanged by the default policy
+    np.testing.assert_array_equal(SiftExtractor().extract(img).keypoints, plain_kp)
+    ex = SiftExtractor(max_keypoints=77, resize_min=320, resize_max=800)
+    assert ThreadExtractors(ex).get().config() == ex.config()
+    old = {k: v for k, v in ex.config().items() if k not in ("resize_min", "resize_max")}
+    assert make_extractor(old).config()["resize_min"] is None  # type: ignore[attr-defined]
+    assert extractor_from_spec("sift").config()["resize_min"] == DEFAULT_RESIZE_MIN
+    with pytest.raises(ValueError, match="resize_min must be >= 16"):
+        SiftExtractor(resize_min=4)
+    with pytest.raises(ValueError, match="must not exceed resize_max"):
+        SiftExtractor(resize_min=900, resize_max=800)
+
+
+def test_low_resolution_drive_gets_right_fixes(drive: dict[str, Any], tmp_path: Path) -> None:
+    """The drive's sunny references and queries downscaled to 160x100: with the default
+    resolution policy most queries get a fix and every fix is at the right place; without it
+    (images at their size) far fewer do (issue 27: 0 of 111 on a real 160x120 route)."""
+    m = drive["m"]
+    ref = m.select("reference")[0]
+    q = [t for t in m.select("query") if t.name == "eval_sunny"][0]
+    root = tmp_path / "small"
+    for tr in (ref, q):
+        for p in tr.paths:
+            img = cv2.imread(str(m.resolve(p)))
+            (root / p).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / p), cv2.resize(img, (160, 100), interpolation=cv2.INTER_AREA))
+    sm = _sub_manifest(m, [ref, q], root)
+    rights = {}
+    for policy in (480, None):
+        idx = build_index(_sub_manifest(m, [ref], root), tmp_path / f"i{policy}",
+                          SiftExtractor(resize_min=policy), None, VLAD, progress=False)  # fmt: skip
+        res = localize_images(idx, q.paths, sm.root, top_n=TOP_N, progress=False)
+        fixed = res.ref >= 0
+        err = np.linalg.norm(np.asarray(idx.refs.xy)[np.maximum(res.ref, 0)] - q.xy, axis=1)
+        assert not np.any(fixed & (err > 25.0)), err[fixed]  # no wrong fix (25 m, as VPR)
+        rights[policy] = float(np.mean(fixed & (err <= 25.0)))
+    assert rights[480] >= 0.75 and rights[480] >= rights[None] + 0.3, rights

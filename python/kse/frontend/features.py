@@ -110,6 +110,13 @@ def _grey(image: np.ndarray) -> np.ndarray:
     raise ValueError(f"image must be (H, W) or (H, W, 3), got {image.shape}")
 
 
+# Images whose longer side is below this are upsampled to it before SIFT (the resolution policy,
+# SiftExtractor.resize_min): on 160x120 routes it took right fixes from 12 % of sunny queries to
+# 100 % at no wrong fix (scripts/lowres_route.py, docs/frontend.md §2); 960x600 and 480x300
+# images are unchanged.
+DEFAULT_RESIZE_MIN = 480
+
+
 class SiftExtractor:
     """OpenCV SIFT keypoints; descriptors as RootSIFT (L1-normalise, square root: unit L2 rows,
     Arandjelović & Zisserman 2012) unless ``root_sift=False`` (plain SIFT scaled to unit L2)."""
@@ -123,6 +130,8 @@ class SiftExtractor:
         contrast_threshold: float = 0.04,
         edge_threshold: float = 10.0,
         grid_bits: int = LOCAL_BITS,
+        resize_min: int | None = DEFAULT_RESIZE_MIN,
+        resize_max: int | None = None,
     ) -> None:
         if max_keypoints <= 0:
             raise ValueError(f"max_keypoints must be > 0, got {max_keypoints}")
@@ -134,6 +143,13 @@ class SiftExtractor:
         self.root_sift = bool(root_sift)
         self.contrast_threshold = float(contrast_threshold)
         self.edge_threshold = float(edge_threshold)
+        for name, v in (("resize_min", resize_min), ("resize_max", resize_max)):
+            if v is not None and int(v) < 16:
+                raise ValueError(f"{name} must be >= 16 pixels or None, got {v}")
+        if resize_min is not None and resize_max is not None and resize_min > resize_max:
+            raise ValueError(f"resize_min ({resize_min}) must not exceed resize_max ({resize_max})")
+        self.resize_min = None if resize_min is None else int(resize_min)
+        self.resize_max = None if resize_max is None else int(resize_max)
         self._sift = cv2.SIFT_create(  # type: ignore[attr-defined]
             nfeatures=self.max_keypoints,
             contrastThreshold=self.contrast_threshold,
@@ -148,21 +164,41 @@ class SiftExtractor:
             "contrast_threshold": self.contrast_threshold,
             "edge_threshold": self.edge_threshold,
             "grid_bits": LOCAL_BITS,
+            "resize_min": self.resize_min,
+            "resize_max": self.resize_max,
         }
 
     def __repr__(self) -> str:
         return f"SiftExtractor(max_keypoints={self.max_keypoints}, root_sift={self.root_sift})"
 
+    def _scale(self, w: int, h: int) -> float:
+        """The resolution policy (as hloc's resize_max / resize_force): images whose longer side
+        is below resize_min are upsampled to it, above resize_max downsampled to it."""
+        side = max(w, h)
+        if self.resize_min is not None and side < self.resize_min:
+            return self.resize_min / side
+        if self.resize_max is not None and side > self.resize_max:
+            return self.resize_max / side
+        return 1.0
+
     def extract(self, image: np.ndarray) -> Features:
         g = _grey(image)
-        kps, desc = self._sift.detectAndCompute(g, None)
         h, w = g.shape
+        s = self._scale(w, h)
+        if s != 1.0:  # detect on the resized image, report in the original's pixels
+            size = (max(1, round(w * s)), max(1, round(h * s)))
+            interp = cv2.INTER_LINEAR if s > 1 else cv2.INTER_AREA
+            g = cv2.resize(g, size, interpolation=interp)
+        kps, desc = self._sift.detectAndCompute(g, None)
         if desc is None or not kps:
             return Features(np.zeros((0, 2)), np.zeros(0), np.zeros((0, 128)), (w, h))
         # SIFT may return a few more than nfeatures on ties: keep the strongest
         resp = np.array([k.response for k in kps], np.float32)
         keep = np.argsort(-resp, kind="stable")[: self.max_keypoints]
         pts = cv2.KeyPoint_convert(kps)[keep].astype(np.float32, copy=False)  # type: ignore[attr-defined]
+        if s != 1.0:  # pixel centres: x = (x' + 0.5) w / w' - 0.5, inside [0, w - 1]
+            k = np.array([w / g.shape[1], h / g.shape[0]], np.float32)
+            pts = np.clip((pts + 0.5) * k - 0.5, 0.0, [w - 1, h - 1]).astype(np.float32)
         d = desc[keep].astype(np.float32)
         if self.root_sift:
             d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
@@ -282,9 +318,12 @@ _WITH_PATH = {TorchScriptExtractor.name}
 
 
 def make_extractor(config: dict[str, Any]) -> Extractor:
-    """Rebuild a built-in extractor from its ``config()`` (as stored in an index)."""
+    """Rebuild a built-in extractor from its ``config()`` (as stored in an index; a SIFT config
+    without ``resize_min``, stored before the resolution policy, keeps its images' size)."""
     kind = config.get("name")
     kw = {k: v for k, v in config.items() if k != "name"}
+    if kind == "sift":
+        kw.setdefault("resize_min", None)  # an index stored before the resolution policy
     if kind not in EXTRACTORS:
         raise ValueError(
             f"extractor {kind!r} is not built in; pass your own Extractor object to the front end"
@@ -297,7 +336,11 @@ def extractor_from_spec(spec: str, max_keypoints: int = 2000, device: str = "cpu
     ``torchscript:PATH`` (on ``device``)."""
     kind, sep, path = spec.partition(":")
     if kind in EXTRACTORS and bool(sep) == (kind in _WITH_PATH):
-        config = {"path": path, "device": device} if sep else {"max_keypoints": max_keypoints}
+        config: dict[str, Any] = (
+            {"path": path, "device": device} if sep else {"max_keypoints": max_keypoints}
+        )
+        if kind == "sift":
+            config["resize_min"] = DEFAULT_RESIZE_MIN
         return make_extractor({"name": kind, **config})
     forms = [f"{n}:PATH" if n in _WITH_PATH else n for n in EXTRACTORS]
     raise ValueError(f"--features must be {', '.join(forms[:-1])} or {forms[-1]}, got {spec!r}")

@@ -121,9 +121,7 @@ class ThreadExtractors:
             return ex
         mine = getattr(self._local, "extractor", None)
         if mine is None:
-            c = ex.config()
-            mine = SiftExtractor(
-                c["max_keypoints"], c["root_sift"], c["contrast_threshold"], c["edge_threshold"]
-            )
+            c = {k: v for k, v in ex.config().items() if k != "name"}
+            mine = SiftExtractor(**c)  # every setting, the resolution policy included
             self._local.extractor = mine
         return mine  # type: ignore[no-any-return]
