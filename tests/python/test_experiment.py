@@ -25,6 +25,9 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
     assert "Table I" in (out / "report.md").read_text()
     assert "| 1 | VAPOR GSF | 0 |" in proc.stdout  # Table I printed at the end
     assert "| 2 | baseline SPF | 0 |" in proc.stdout
+    # the confidence section (docs/confidence.md) printed after Table I, as written
+    assert "Confidence of the fixes against the place-recognition scores" in proc.stdout
+    assert (out / "confidence.md").read_text().strip() in proc.stdout
     return out, json.loads((out / "summary.json").read_text())
 
 

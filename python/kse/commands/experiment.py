@@ -95,6 +95,10 @@ def _go(config: str | None, profile: str, args: argparse.Namespace) -> int:
             f"  {r['condition']:>6}  {r['model']:<26} {r['cov_68.3']:5.1f} / {r['cov_95.4']:5.1f}"
             f" / {r['cov_99.7']:5.1f}"
         )
+    conf = out / "confidence.md"
+    if conf.is_file():  # is this fix right? AUC-PR of the scores (docs/confidence.md)
+        print("\nConfidence of the fixes against the place-recognition scores:\n")
+        print(conf.read_text())
     print(
         f"\nwall time {time.time() - t0:.0f} s; report: {out / 'report.md'}; Table I: "
         f"{out / 'table1.md'} (+ .csv); Fig. 3: {out / 'fig3_calibration.png'}; trajectories: "
