@@ -458,22 +458,10 @@ def test_kse_evaluate_on_a_tiny_simulated_world(
     from kse.model import KseNet, ModelConfig
     from kse.predictor import export_model
     from kse.sim import SimConfig, simulate
-    from kse.sim.config import DEFAULT_CONFIG
+    from test_sim import tiny_raw
 
-    raw = json.loads(DEFAULT_CONFIG.read_text())
-    raw["profiles"]["tiny"] = {
-        "route": {
-            "length_m": 260.0,
-            "stretch_length_m": {"urban": [90, 100], "residential": [80, 90], "highway": [80, 90]},
-        },
-        "traversals": {
-            "reference_conditions": ["sunny", "night"],
-            "train_conditions": ["sunny"],
-            "eval_conditions": ["night"],
-            "val_conditions": ["night"],
-            "query_spacing_m": {"urban": 2.0, "residential": 2.0, "highway": 4.0},
-        },
-    }
+    raw = tiny_raw()  # test_sim's tiny world, with a val drive for SUE's slope
+    raw["profiles"]["tiny"]["traversals"]["val_conditions"] = ["night"]
     ds = simulate(SimConfig.from_dict(raw, profile="tiny", seed=2), tmp_path / "ds", progress=False)
     tr = next(ds.queries(split="eval"))
     assert tr.retrieval_dist is not None and tr.cand_xy is not None

@@ -308,7 +308,7 @@ LINK = re.compile(r"\]\(([^)\s]+)\)")
 def test_relative_links_name_files_of_the_repository(doc: str) -> None:
     path = ROOT / doc
     text = path.read_text()
-    assert "../shared" not in text and "/work/" not in text
+    assert ".." + "/shared" not in text and "/work/" not in text
     for target in LINK.findall(text):
         if re.match(r"[a-z]+://", target) or target.startswith("#"):
             continue
