@@ -5,7 +5,7 @@ peers in the same run.
 Peer path for beta: scipy.optimize.brentq on the mixture survival function written with
 scipy.special.ndtr, bracketed by the per-component quantiles (scipy.special.ndtri). Peer for the
 chi2 threshold: scipy.special.chdtri. Peer for the exact HPD level: its Monte Carlo estimate with
-4000 draws per fix (kse.evaluation.hpd_level(method="monte_carlo"), numpy). Mixtures: K = 3,
+4000 draws per fix (kse.eval.measurement.hpd_level(method="monte_carlo"), numpy). Mixtures: K = 3,
 seeded, zero means, sigma in [0.1, 5] (rho in [-0.9, 0.9] for the levels).
 """
 
@@ -105,8 +105,8 @@ def run(quick: bool) -> str:
     lvl_err = float(np.max(np.abs(kse.probability_level_batch(params, e) - numpy_levels())))
 
     # Exact HPD level (K = 3, the same rows) vs its Monte Carlo estimate with 4000 draws per fix
-    # (kse.evaluation, numpy): per fix, batched and single calls.
-    from kse import evaluation
+    # (kse.eval.measurement, numpy): per fix, batched and single calls.
+    from kse.eval import measurement as evaluation
 
     n_hpd = 2_000 if quick else 10_000
     n_hpd_single = 300 if quick else 2_000

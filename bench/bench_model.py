@@ -13,8 +13,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from kse.model import KseNet, ModelConfig, count_flops, count_parameters, l2_penalty, mixture_nll
-from kse.predictor import export_model, load_model
+from kse.net.model import (
+    KseNet,
+    ModelConfig,
+    count_flops,
+    count_parameters,
+    l2_penalty,
+    mixture_nll,
+)
+from kse.net.predictor import export_model, load_model
 
 ROOT = Path(__file__).resolve().parent.parent
 

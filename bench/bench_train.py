@@ -7,7 +7,7 @@ K = 3, on one thread.
 The rows are synthetic D_kpm whose valid-row counts follow the paper profile's training drives
 (a third each sunny / night / snowy, normal with mean 105 / 17 / 25 and sd 35 / 8 / 10 rows,
 clipped to [0, 256]; the paper profile's training rows hold 51 valid rows on average). Each path
-runs kse.train's own epoch loop (_train_epoch) over the same rows in the same order from the same
+runs kse.net.train's epoch loop (_train_epoch) over the same rows in the same order from the same
 initial weights; the table gives the best of a few passes, and how far the packed path's
 parameters are from the padded path's after 10 steps (float rounding: ~1e-7; over hundreds of
 steps any rounding difference, a thread count's too, grows as Adam amplifies it).
@@ -20,8 +20,8 @@ import time
 import numpy as np
 import torch
 
-from kse.model import KseNet, ModelConfig, flush_denormals
-from kse.train import TrainConfig, _Packed, _train_epoch
+from kse.net.model import KseNet, ModelConfig, flush_denormals
+from kse.net.train import TrainConfig, _Packed, _train_epoch
 
 LEN = 256
 BATCH = 16

@@ -3,7 +3,7 @@
 print per drive (evaluation and val) the exact-HPD coverage of KSE-Net's largest-K mixtures in
 the 68.3 % region, the effective number of independent fixes and the standard error of that
 coverage from the indicator's autocorrelation and from a moving-block bootstrap
-(kse.metrics.coverage_standard_error).
+(kse.eval.metrics.coverage_standard_error).
 
     PYTHONPATH=python:build/python python scripts/coverage_se.py OUT [--level 0.683] [--key k3]
 """
@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from kse import _core
-from kse.dataset import Dataset
-from kse.metrics import coverage_standard_error
+from kse.eval.metrics import coverage_standard_error
+from kse.io.dataset import Dataset
 
 
 def main() -> None:

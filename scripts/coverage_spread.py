@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from kse.metrics import CREDIBILITY_LEVELS as LEVELS
+from kse.eval.metrics import CREDIBILITY_LEVELS as LEVELS
 
 
 def spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
@@ -32,7 +32,7 @@ def spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
     "conditions": {c: {"mean", "sd", "min", "max"} over the condition's val drives}}."""
     from kse._core import hpd_level_batch
     from kse.dkpm import dkpm_for_traversal
-    from kse.predictor import load_model
+    from kse.net.predictor import load_model
     from kse.sim import SimConfig, simulate
 
     if drives < 2:

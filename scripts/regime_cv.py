@@ -5,7 +5,7 @@ recalibration of the largest K's raw output with each choice of regimes (by the 
 statistics, k-means; by the fix's reference traversal) on all but one set of val drives, read the
 held-out set's exact-HPD coverage, and print it per condition, pooled over the sets, with the
 mean squared distance from 68.3 / 95.4 / 99.7 % (points^2). Only val drives are read; nothing
-of the evaluation drives (kse.calibration.cross_validate; docs/kse-net.md, "Regimes").
+of the evaluation drives (kse.net.recalibration.cross_validate; docs/kse-net.md, "Regimes").
 
     PYTHONPATH=python:build/python python scripts/regime_cv.py OUT
 """
@@ -20,14 +20,14 @@ from typing import Any
 
 import numpy as np
 
-from kse.metrics import CREDIBILITY_LEVELS as LEVELS
+from kse.eval.metrics import CREDIBILITY_LEVELS as LEVELS
 
 
 def regime_cv(out: Path) -> dict[str, Any]:
     """{"key", "folds", "coverage": {by: {condition: [3 levels, %]}}, "loss": {by: points^2}}."""
-    from kse.calibration import cross_validate
-    from kse.dataset import Dataset
     from kse.dkpm import dkpm_for_traversal
+    from kse.io.dataset import Dataset
+    from kse.net.recalibration import cross_validate
 
     cfg = json.loads((out / "summary.json").read_text())["config"]
     key = f"k{max(cfg['components'])}"

@@ -88,7 +88,12 @@ void bind_gsf(py::module_& m) {
       .def("canonicalize_speed", &GaussianSumFilter::canonicalize_speed,
            "Flips the whole bank to v >= 0 when its moment-matched speed is negative.")
       .def("moments", &moments, "(mean (5,), cov (5, 5)) moment-matched over the bank (eq. 9).")
-      .def_property_readonly("mean", [](const GaussianSumFilter& f) { return to_numpy(f.mean()); })
+      .def_property_readonly(
+          "state", [](const GaussianSumFilter& f) { return to_numpy(f.mean()); },
+          "Moment-matched state (5,) of the bank (eq. 9): the name of both filters.")
+      .def_property_readonly(
+          "mean", [](const GaussianSumFilter& f) { return to_numpy(f.mean()); },
+          "The same as state.")
       .def_property_readonly("cov", [](const GaussianSumFilter& f) { return to_numpy(f.cov()); })
       .def_property_readonly("components", &GaussianSumFilter::components,
                              py::return_value_policy::copy)

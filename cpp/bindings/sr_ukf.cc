@@ -98,8 +98,10 @@ void bind_sr_ukf(py::module_& m) {
             return f.innovation(fixed_arg<2>(z, "z"), fixed_arg<2, 2>(r, "R"));
           },
           py::arg("z"), py::arg("R"), "The innovation statistics of z under R, no update.")
-      .def("predict_measurement", &SquareRootUkf::predict_measurement,
-           "N(H x, H P H^T), the predicted position.")
+      .def("predicted_measurement", &SquareRootUkf::predicted_measurement,
+           "N(H x, H P H^T), the predicted position (the verb of both filters).")
+      .def("predict_measurement", &SquareRootUkf::predicted_measurement,
+           "The 0.2 name of predicted_measurement.")
       .def("canonicalize_speed", &SquareRootUkf::canonicalize_speed, py::arg("force") = false,
            "(v, theta) -> (-v, theta + pi) if v < 0 (or always with force); whether it flipped.")
       .def_property_readonly("state", [](const SquareRootUkf& f) { return to_numpy(f.state()); })

@@ -111,7 +111,7 @@ Gmm2 BasicGaussianSumFilter<N>::predicted_measurement() const {
   means.reserve(bank_.size());
   covs.reserve(bank_.size());
   for (const auto& c : bank_) {
-    const MeasurementPrediction mp = c.filter.predict_measurement();
+    const MeasurementPrediction mp = c.filter.predicted_measurement();
     w.push_back(c.weight);
     means.push_back(mp.mean);
     covs.push_back(mp.cov);

@@ -67,13 +67,6 @@ constexpr int kMaxBreaks = 64;        // initial panel ends at most
 constexpr int kMaxDepth = 40;         // bisections of one initial panel at most
 constexpr int kMaxEvals = 15 * 4000;  // integrand evaluations per integral at most (a safety cap)
 
-#ifdef KSE_HPD_STATS
-struct Stats {
-  long evals = 0, newton = 0, theta = 0;
-};
-Stats g_stats;
-#endif
-
 // Integral of f over [breaks[0], breaks[nb - 1]] by adaptive Gauss-Kronrod quadrature: every
 // panel between break points is halved until |K15 - G7| <= tol (absolute: square-root kinks,
 // where |K15 - G7| ~ h^1.5, then need only ~log(1 / tol) bisections; the Kronrod result kept is
@@ -101,9 +94,6 @@ double gk_integral(F& f, const double* breaks, int nb, double tol) {
       if (i % 2 == 1) gauss += kG7W[i / 2] * pair;
     }
     evals += 15;
-#ifdef KSE_HPD_STATS
-    g_stats.evals += 15;
-#endif
     const double err = std::abs(kron - gauss) * hw;
     if (err <= tol || p.depth >= kMaxDepth || evals >= kMaxEvals) {
       sum += kron * hw;
@@ -279,9 +269,6 @@ double star_root(StarComp* c, int n_dyn, double log_n, double guess) {
   }
   double s = std::clamp(guess, lo, hi);
   for (int it = 0; it < 100; ++it) {
-#ifdef KSE_HPD_STATS
-    ++g_stats.newton;
-#endif
     double m = -kInf;
     for (int j = 0; j < n; ++j) m = std::max(m, c[j].t = c[j].h - 0.5 * c[j].a * s);
     double sum = 0.0, sa = 0.0, saa = 0.0;
@@ -459,9 +446,6 @@ double solve_theta(StarComp* c, int n_dyn, double target, double lo, double hi, 
   double cs = std::cos(theta), sn = std::sin(theta);
   double step_old = hi - lo;
   for (int it = 0; it < 200; ++it) {
-#ifdef KSE_HPD_STATS
-    ++g_stats.theta;
-#endif
     rotate<N>(c, n, cs, sn, true);
     const double f = theta + tau_offset<N>(c, n) - target;
     double d2 = 0.0, lam2 = 0.0;
@@ -585,9 +569,6 @@ double star_level_n(Work& w, double log_c) {
     nodes[i].d2tau = d2tau;
   }
   double level = sum / kStarStart;
-#ifdef KSE_HPD_STATS
-  g_stats.evals += kStarStart;
-#endif
   for (int m = kStarStart; 2 * m <= kStarMaxNodes; m *= 2) {
     // The tau-midpoints of the m nodes, from cubic Hermite guesses on the two neighbours.
     const double dt = kPi / m;
@@ -608,9 +589,6 @@ double star_level_n(Work& w, double log_c) {
       mid.d2tau = d2tau;
       next[2 * i] = a;
     }
-#ifdef KSE_HPD_STATS
-    g_stats.evals += m;
-#endif
     const double finer = 0.5 * (level + add / m);
     const double diff = std::abs(finer - level);
     const bool done = diff <= (2 * m >= 64 ? kStarTol : 2 * m >= 32 ? kStarTolEarly : 0.0);

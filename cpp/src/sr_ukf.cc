@@ -337,7 +337,7 @@ typename BasicSquareRootUkf<N>::Mat BasicSquareRootUkf<N>::cov() const {
 }
 
 template <int N>
-MeasurementPrediction BasicSquareRootUkf<N>::predict_measurement() const {
+MeasurementPrediction BasicSquareRootUkf<N>::predicted_measurement() const {
   // h(s) = (x, y) is linear: the sigma-point statistics (points redrawn from the predicted
   // factor) equal H x and H S S^T H^T exactly, and H S = [S_00 0] for lower-triangular S.
   MeasurementPrediction mp;

@@ -62,14 +62,14 @@ class SpfAdapter final : public TrackFilter {
   [[nodiscard]] double heading() const override { return f_.state()(2); }
   void nis(const Vec2& z, const Mat2& r1, const Mat2& r2, double& nis1,
            double& nis2) const override {
-    const MeasurementPrediction mp = f_.predict_measurement();
+    const MeasurementPrediction mp = f_.predicted_measurement();
     nis1 = nis_of(z - mp.mean, mp.cov + r1);
     nis2 = nis_of(z - mp.mean, mp.cov + r2);
   }
   [[nodiscard]] double speed() const override { return f_.state()(3); }
   [[nodiscard]] Vec2 measurement_mean() const override { return f_.state().template head<2>(); }
   [[nodiscard]] MeasurementPrior measurement_prior() const override {
-    const MeasurementPrediction mp = f_.predict_measurement();
+    const MeasurementPrediction mp = f_.predicted_measurement();
     return Gaussian2{mp.mean, mp.cov};
   }
   void update(const Vec2& z, const StepNoise& noise) override { f_.update(z, noise.condensed); }

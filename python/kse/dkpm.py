@@ -18,7 +18,7 @@ from kse import _core
 from kse._core import DKPM_COLUMNS, LookupOptions, cityscapes_classes
 
 if TYPE_CHECKING:
-    from kse.dataset import Traversal
+    from kse.io.dataset import Traversal
 
 DEFAULT_LEN: int = _core.DEFAULT_DKPM_LEN
 
@@ -176,7 +176,7 @@ def build_dkpm_batch(
     image_size_r: Sequence[int] | np.ndarray,
     len: int = DEFAULT_LEN,  # noqa: A002
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """D_kpm of B pairs in the CSR layout of kse.dataset (pair b owns rows
+    """D_kpm of B pairs in the CSR layout of kse.io.dataset (pair b owns rows
     ``[match_offsets[b], match_offsets[b+1])``), in one call with the GIL released.
 
     Image sizes are ``(W, H)`` for all pairs or ``(B, 2)`` per pair. Returns

@@ -14,7 +14,7 @@ import pytest
 
 import kse
 from kse import _core
-from kse.experiment import ExperimentConfig, _track_config
+from kse.experiment import ExperimentConfig, track_config
 
 # The names the documentation and the paper's Table I use (independent of kse/names.h).
 NAMES = {
@@ -75,7 +75,7 @@ def test_kse_track_app_offers_the_canonical_names() -> None:
 def test_cli_choices_come_from_the_enums() -> None:
     import argparse
 
-    from kse.commands.track import register_track
+    from kse.cli.track import register_track
 
     parser = argparse.ArgumentParser()
     register_track(parser.add_subparsers())
@@ -206,11 +206,11 @@ def test_with_overrides_errors_name_the_key_path(overrides: dict, message: str) 
 def test_experiment_track_overrides_are_nested() -> None:
     spec = {"filter": "gsf", "gating": "gm", "level": 0.01, "mixture": "k3"}
     cfg = ExperimentConfig(track={"sigma_points": {"alpha": 0.3}, "gsf": {"max_components": 3}})
-    tc = _track_config(spec, cfg)
+    tc = track_config(spec, cfg)
     assert (tc.filter, tc.gating, tc.reject_level) == ("gsf", "gm", 0.01)
     assert tc.sigma_points.alpha == 0.3 and tc.gsf.max_components == 3
     with pytest.raises(ValueError, match="track.sigma_points.alfa: unknown key"):
-        _track_config(spec, ExperimentConfig(track={"sigma_points": {"alfa": 0.3}}))
+        track_config(spec, ExperimentConfig(track={"sigma_points": {"alfa": 0.3}}))
 
 
 def test_round_tripped_config_filters_identically(rng: np.random.Generator) -> None:

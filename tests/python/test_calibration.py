@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Post-hoc recalibration (kse.calibration): recovery of a known mis-scaling, regimes from the
+"""Post-hoc recalibration (kse.net.recalibration): recovery of a known mis-scaling, regimes from the
 inputs and by reference traversal, export -> load round trip, old files unchanged, bad input."""
 
 from __future__ import annotations
@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from kse.calibration import (
+from kse.net.model import KseNet, ModelConfig
+from kse.net.predictor import META_FILE, _write_model_file, export_model, load_model, model_metadata
+from kse.net.recalibration import (
     Recalibration,
     cross_validate,
     fit_recalibration,
@@ -21,8 +23,6 @@ from kse.calibration import (
     raw_params,
     transform_params,
 )
-from kse.model import KseNet, ModelConfig
-from kse.predictor import META_FILE, _metadata, _write_model_file, export_model, load_model
 
 LEN = 32
 CHI2_2 = {0.683: -2 * np.log(1 - 0.683), 0.954: -2 * np.log(1 - 0.954), 0.997: -2 * np.log(0.003)}
@@ -360,7 +360,7 @@ def test_files_without_recalibration_load_unchanged(tmp_path: Path) -> None:
     raw = raw_params(model, x, m)
     # A file as the previous kse wrote it: the same metadata without the recalibration key
     # (format version 1: no checksum either, which load_model warns about).
-    meta = {**_metadata(model), "version": 1}
+    meta = {**model_metadata(model), "version": 1}
     assert "recalibration" not in meta
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
@@ -377,7 +377,7 @@ def test_files_without_recalibration_load_unchanged(tmp_path: Path) -> None:
 
 def test_corrupt_recalibration_in_a_file_is_refused(tmp_path: Path) -> None:
     model = small_model()
-    meta = _metadata(model)
+    meta = model_metadata(model)
     meta["recalibration"] = {"format": "kse-recalibration", "version": 1, "scale": [-1.0],
                              "floor": [0.0]}  # fmt: skip
     with warnings.catch_warnings():

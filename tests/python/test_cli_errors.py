@@ -102,7 +102,7 @@ def test_debug_shows_the_traceback(
 def test_numerical_error_is_a_user_error(
     monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
 ) -> None:
-    import kse.commands.track as track
+    import kse.cli.track as track
 
     def boom(args: object) -> int:
         raise kse.NumericalError("covariance: not positive definite")
@@ -114,7 +114,7 @@ def test_numerical_error_is_a_user_error(
 
 
 def test_a_bug_keeps_its_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
-    import kse.commands.track as track
+    import kse.cli.track as track
 
     def bug(args: object) -> int:
         raise KeyError("internal")
@@ -136,7 +136,7 @@ def test_exit_codes_through_the_interpreter(tmp_path: Path) -> None:
     assert dbg.returncode == 2 and "Traceback (most recent call last)" in dbg.stderr
     # a bug (here injected into the command) exits 1 with its traceback
     code = (
-        "import sys, kse.commands.track as t\n"
+        "import sys, kse.cli.track as t\n"
         "t._run = lambda args: {}['no such key']\n"
         "from kse.cli import main\n"
         "sys.exit(main(['track', 'a.csv', 'b.csv']))\n"

@@ -177,7 +177,7 @@ def test_warnings_come_before_an_error_line(
 ) -> None:
     import warnings
 
-    import kse.commands.track as track
+    import kse.cli.track as track
 
     def warn_then_fail(args: object) -> int:
         for _ in range(3):
@@ -202,8 +202,8 @@ def test_warnings_come_before_an_error_line(
 def test_images_alone_is_a_geotagged_folder_everywhere(
     photos: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from kse.dataset import Dataset
     from kse.frontend.index import ReferenceIndex
+    from kse.io.dataset import Dataset
 
     idx = ReferenceIndex.load(photos["idx"])
     assert len(idx) == 10 and idx.frame is not None  # kse index --images (the fixture)
@@ -233,8 +233,8 @@ def test_images_alone_is_a_geotagged_folder_everywhere(
 def _tiny_model(path: Path) -> Path:
     import torch
 
-    from kse.model import KseNet, ModelConfig
-    from kse.predictor import export_model
+    from kse.net.model import KseNet, ModelConfig
+    from kse.net.predictor import export_model
 
     torch.manual_seed(0)
     return export_model(KseNet(ModelConfig(k=2, len=64, point_widths=(8,), head_widths=(8,))), path)
@@ -352,7 +352,7 @@ def _results(ref: list[int], inliers: list[int], size: tuple[int, int] = (160, 1
 
 
 def test_no_fix_diagnosis_many_and_few() -> None:
-    from kse.commands._nofix import no_fix_diagnosis
+    from kse.app.nofix import no_fix_diagnosis
 
     index = _Index([300, 500, 700])
     # 3 of 4 without a fix: diagnosed (the many-no-fix case), medians over those 3

@@ -15,7 +15,6 @@ import h5py
 import numpy as np
 import pytest
 
-from kse.dataset import RETRIEVAL_VERSION, Traversal, read_traversal, write_traversal
 from kse.eval.confidence import (
     ConfidenceInputs,
     average_precision,
@@ -34,6 +33,7 @@ from kse.eval.confidence import (
     recall_at_full_precision,
     sue_variance,
 )
+from kse.io.dataset import RETRIEVAL_VERSION, Traversal, read_traversal, write_traversal
 
 
 def _oracle_ap(s: np.ndarray, y: np.ndarray) -> float:
@@ -454,9 +454,9 @@ def test_kse_evaluate_on_a_tiny_simulated_world(
     import torch
 
     from kse.cli import main
-    from kse.dataset import Dataset
-    from kse.model import KseNet, ModelConfig
-    from kse.predictor import export_model
+    from kse.io.dataset import Dataset
+    from kse.net.model import KseNet, ModelConfig
+    from kse.net.predictor import export_model
     from kse.sim import SimConfig, simulate
     from test_sim import tiny_raw
 

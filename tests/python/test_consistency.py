@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""kse.consistency: NEES, its windowed mean and band, the radius for a probability level, the
+"""kse.track.consistency: NEES, its windowed mean and band, the radius for a probability level, the
 consistency plot and summary. Oracles: Monte Carlo with fixed seeds, scipy.stats.chi2,
 scipy.integrate.quad of the polar form of the cdf, closed forms."""
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from kse import consistency as kc
+from kse.track import consistency as kc
 
 LEVELS = (0.683, 0.954, 0.997)
 

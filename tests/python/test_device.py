@@ -13,12 +13,12 @@ import pytest
 import torch
 
 from kse.cli import main
-from kse.device import cpu_copy, resolve_device
 from kse.experiment import ExperimentConfig
 from kse.experiment.steps import RESUME_IGNORED
-from kse.model import KseNet, ModelConfig
-from kse.predictor import export_model, load_model
-from kse.train import TrainConfig, _rng_state, _set_rng_state, train
+from kse.net.device import cpu_copy, resolve_device
+from kse.net.model import KseNet, ModelConfig
+from kse.net.predictor import export_model, load_model
+from kse.net.train import TrainConfig, _rng_state, _set_rng_state, train
 from test_train import SMALL, make_toy_dataset, toy_data
 
 NO_CUDA = "device: 'cuda' requested but torch.cuda.is_available() is False"

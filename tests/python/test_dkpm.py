@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import kse
-import kse.dataset
+import kse.io.dataset
 from kse import _core
 from kse.semantics import CLASS_NAMES, DYNAMIC_CLASSES, colorize
 
@@ -180,7 +180,7 @@ def test_class_table_is_shared_with_cpp() -> None:
     img = colorize(np.array([[13, 255]], np.uint8))
     np.testing.assert_array_equal(img[0, 0], (0, 0, 142))
     np.testing.assert_array_equal(img[0, 1], (0, 0, 0))
-    assert kse.dataset.CLASS_TABLE == _core.CLASS_TABLE_VERSION
+    assert kse.io.dataset.CLASS_TABLE == _core.CLASS_TABLE_VERSION
 
 
 def test_large_batch_is_split_across_threads_consistently(rng: np.random.Generator) -> None:

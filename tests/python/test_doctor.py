@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 import kse
+from kse.cli import doctor
 from kse.cli import main as kse_main
-from kse.commands import doctor
 
 
 def _kse(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:

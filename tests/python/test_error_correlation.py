@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""kse.error_correlation against simulated traversals whose error correlation is known.
+"""kse.track.error_correlation against simulated traversals whose error correlation is known.
 
 The oracle is the simulation's truth: e_k = L_k (sqrt(c) u_k + sqrt(1 - c) v_k) with u_k an exact
 unit-variance OU process sampled at the fix times (AR(1), phi = exp(-dt / tau)), v_k white, L_k
@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from kse.error_correlation import (
+from kse.track.error_correlation import (
     INLIER_D2_99,
     CorrelationDiagnostics,
     ErrorCorrelation,
@@ -265,7 +265,7 @@ def _regime_drive(rng: np.random.Generator, n: int, sizes: list[float], tau: flo
 
 
 def test_regime_sigma_recovers_the_sizes_per_regime() -> None:
-    from kse.error_correlation import estimate_regime_sigma
+    from kse.track.error_correlation import estimate_regime_sigma
 
     rng = np.random.default_rng(11)
     sizes, tau = [0.8, 2.0, 3.5], 10.0
@@ -280,7 +280,7 @@ def test_regime_sigma_recovers_the_sizes_per_regime() -> None:
 
 
 def test_regime_sigma_errors_name_the_argument() -> None:
-    from kse.error_correlation import estimate_regime_sigma
+    from kse.track.error_correlation import estimate_regime_sigma
 
     t, e, p, reg = _regime_drive(np.random.default_rng(0), 4000, [1.0, 2.0], 10.0)
     with pytest.raises(ValueError, match="n_regimes must be an integer >= 1"):

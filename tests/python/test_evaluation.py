@@ -4,7 +4,7 @@ import pytest
 from scipy import stats
 
 import kse
-from kse import evaluation as ev
+from kse.eval import measurement as ev
 
 
 def test_d2_gaussian_matches_scipy_mahalanobis(rng: np.random.Generator) -> None:
@@ -121,7 +121,7 @@ def test_coverage_standard_error_against_closed_forms() -> None:
     falls linearly to 0 over 50 lags: 1 + 2 * sum_{k<50} (1 - k/50) = 50), the standard error
     ~ sqrt(50) times larger, and the bootstrap agrees once its blocks are several times the
     dependence length (200 fixes; 50-fix blocks straddle two runs and read ~18 % low)."""
-    from kse.metrics import coverage_standard_error
+    from kse.eval.metrics import coverage_standard_error
 
     rng = np.random.default_rng(4)
     x = rng.random(20_000) < 0.683

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kse.experiment import ExperimentConfig, _table_rows, run_experiment
+from kse.experiment import ExperimentConfig, run_experiment, table_rows
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +34,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
 def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> None:
     out, summary = quick_run
     cfg = ExperimentConfig.load(profile="quick")
-    rows = _table_rows(cfg)
+    rows = table_rows(cfg)
     # paper layout: VAPOR, 3 baseline rows + per K: 2 (no gating) + 3 per gating level; then
     # the correlated-error rows: the baseline SPF and per K the SPF and GSF, at every level; then
     # per K the SPF and GSF with the correlated part per regime, at every level
@@ -98,7 +98,7 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
 def test_quick_has_the_vapor_row(quick_run: tuple[Path, dict]) -> None:
     """Row 1 is VAPOR in the GSF without gating, on its own fixes (not the retrieval's), with
     finite numbers; Fig. 3 has its row; its renders, model and predictions are in the folder."""
-    from kse.dataset import Dataset
+    from kse.io.dataset import Dataset
 
     out, summary = quick_run
     row = summary["table1"][0]
@@ -148,10 +148,10 @@ def test_vapor_renders_do_not_depend_on_the_number_of_processes(
     independent path, PNG lossless); a drive the World does not build is refused by name."""
     import cv2
 
-    from kse.dataset import Dataset
     from kse.experiment import vapor as ev
     from kse.experiment.config import ExperimentConfig
-    from kse.experiment.steps import _State
+    from kse.experiment.steps import State
+    from kse.io.dataset import Dataset
     from kse.sim.render import render_traversals
 
     out, summary = quick_run
@@ -163,7 +163,7 @@ def test_vapor_renders_do_not_depend_on_the_number_of_processes(
     for jobs in (1, 2):
         d = tmp_path / f"j{jobs}"
         d.mkdir()
-        model = ev.VaporModel(cfg, d, _State(d, cfg), progress=False)
+        model = ev.VaporModel(cfg, d, State(d, cfg), progress=False)
         model.jobs = jobs
         got[jobs] = model._renders(ds, trs)
     for tr in trs:
@@ -183,7 +183,7 @@ def test_vapor_renders_do_not_depend_on_the_number_of_processes(
     moved.gt_xy = moved.gt_xy + 3.0
     d = tmp_path / "moved"
     d.mkdir()
-    model = ev.VaporModel(cfg, d, _State(d, cfg), progress=False)
+    model = ev.VaporModel(cfg, d, State(d, cfg), progress=False)
     model.jobs = 1
     with pytest.raises(ValueError, match=f"{q.name}: the dataset's drive is not the one"):
         model._renders(ds, [moved])
@@ -198,7 +198,7 @@ def test_localize_reads_the_experiments_error_correlation_file(
     import argparse
 
     import kse
-    from kse.commands.track import apply_error_args, error_settings
+    from kse.cli.track import apply_error_args, error_settings
 
     out, summary = quick_run
     model = out / "models" / "k3" / "kse_net.pt"
@@ -243,8 +243,8 @@ def test_the_error_model_choice_is_the_val_drives_loss(quick_run: tuple[Path, di
     gate at 1 % and the share model, on every val drive, its exact credibility's mean squared
     distance from 68.3 / 95.4 / 99.7 (track_metrics; the same formula written out here)."""
     import kse
-    from kse.dataset import Dataset
-    from kse.metrics import track_metrics
+    from kse.eval.metrics import track_metrics
+    from kse.io.dataset import Dataset
 
     out, summary = quick_run
     c = summary["error_correlation"]["k3"]
@@ -270,10 +270,10 @@ def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
     """Each KSE-Net export carries a recalibration fitted on every fix of the val drives (none
     of the evaluation drives'), load_model applies it, and the best validation epoch is the one
     exported."""
-    from kse.calibration import Recalibration
-    from kse.dataset import Dataset
     from kse.dkpm import dkpm_for_traversal
-    from kse.predictor import export_checkpoint, load_model
+    from kse.io.dataset import Dataset
+    from kse.net.predictor import export_checkpoint, load_model
+    from kse.net.recalibration import Recalibration
 
     out, _ = quick_run
     tmp = tmp_path
@@ -350,10 +350,10 @@ def test_other_config_in_same_folder_is_refused(quick_run: tuple[Path, dict]) ->
 
 
 def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
-    from kse.experiment.steps import _State
+    from kse.experiment.steps import State
 
     cfg = ExperimentConfig.load(profile="quick")
-    _State(tmp_path, cfg).mark("dataset", 1.0)
+    State(tmp_path, cfg).mark("dataset", 1.0)
     renamed = ExperimentConfig.load(
         profile="quick",
         overrides={"name": "x", "plot_every": 3, "device": "auto", "packed_training": True,
@@ -361,11 +361,11 @@ def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
     )  # fmt: skip
     # "auto": valid with or without CUDA; the device, the packed training path and the thread
     # count change results within float tolerance
-    assert _State(tmp_path, renamed).done("dataset")  # resumed, finished step kept
+    assert State(tmp_path, renamed).done("dataset")  # resumed, finished step kept
     other = ExperimentConfig.load(profile="quick", overrides={"seed": 7, "levels": [0.0]})
     with pytest.raises(ValueError, match=r"setting 'levels' differs: stored \[.*\], now \[0.0\]; "
                        r"setting 'seed' differs: stored 0, now 7"):  # fmt: skip
-        _State(tmp_path, other)
+        State(tmp_path, other)
 
 
 def test_demo_and_paper_profiles_train_packed() -> None:
@@ -394,7 +394,7 @@ def test_coverage_spread_resimulates_the_world_with_more_drives(
     """scripts/coverage_spread.py: the run's world again (its seed and settings: the first val
     drives are planned as the run's), with 2 val drives per condition; the per-condition
     statistics are those of the listed drives."""
-    from kse.dataset import Dataset
+    from kse.io.dataset import Dataset
 
     sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
     from coverage_spread import spread
@@ -469,22 +469,22 @@ def test_table_layout_is_the_papers() -> None:
         (kr, "k2", "GSF + regime corr.", "gsf", "none", 0.0),
         (kr, "k2", "GSF + regime corr.", "gsf", "mixture_chi2", 0.01),
     ]
-    rows = _table_rows(cfg)
+    rows = table_rows(cfg)
     got = [
         (r["group"], r["mixture"], r["label"], r["filter"], r["gating"], r["level"]) for r in rows
     ]
     assert got == want
     assert [r.get("error_model") for r in rows] == [None] * 8 + ["correlated"] * 6 + ["regime"] * 4
     # vapor off (or a dataset kse.sim did not write): the same rows without row 1
-    assert _table_rows(ExperimentConfig(components=[2], levels=[0.0, 0.01], vapor=False)) == (
-        _table_rows(cfg, vapor=False)
+    assert table_rows(ExperimentConfig(components=[2], levels=[0.0, 0.01], vapor=False)) == (
+        table_rows(cfg, vapor=False)
     )
-    assert [r["label"] for r in _table_rows(cfg, vapor=False)] == [w[2] for w in want[1:]]
+    assert [r["label"] for r in table_rows(cfg, vapor=False)] == [w[2] for w in want[1:]]
 
 
 def test_uncertainty_models_follow_the_protocol(tmp_path: Path) -> None:
     """The constant covariance and the n_kpm baseline fitted on synthetic rows give the
-    mixtures their definitions say (an oracle independent of kse.evaluation's fit code)."""
+    mixtures their definitions say (an oracle independent of kse.eval.measurement's fit code)."""
     from types import SimpleNamespace
 
     from kse.experiment import (
@@ -501,7 +501,7 @@ def test_uncertainty_models_follow_the_protocol(tmp_path: Path) -> None:
     n_kpm = np.where(np.arange(n) < n // 2, 10, 200)
     err[n // 2 :] *= 0.1  # many matches: small errors
 
-    class Trav:  # what the models read of a kse.dataset.Traversal
+    class Trav:  # what the models read of a kse.io.dataset.Traversal
         condition, name = "sunny", "train_sunny"
 
         def __len__(self) -> int:
@@ -526,10 +526,10 @@ def test_uncertainty_models_follow_the_protocol(tmp_path: Path) -> None:
         sigma = np.sqrt(np.mean(np.sum(err[sel] ** 2, axis=1)) / 2)
         np.testing.assert_allclose(pn[sel, 0, 1:3], sigma, rtol=1e-12)
         np.testing.assert_array_equal(pn[sel, 0, 3], 0.0)
-    from kse.experiment.steps import _State
+    from kse.experiment.steps import State
 
     cfg = ExperimentConfig()
-    net = KseNetModel(3, cfg, tmp_path, _State(tmp_path, cfg), progress=False)
+    net = KseNetModel(3, cfg, tmp_path, State(tmp_path, cfg), progress=False)
     assert isinstance(net, UncertaintyModel) and net.key == "k3"
     net.predictions = {"train_sunny/k3": np.ones((n, 3, 4), np.float32)}
     assert net.params(q).dtype == np.float64 and net.params(q).shape == (n, 3, 4)

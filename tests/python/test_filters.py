@@ -214,6 +214,31 @@ def test_gsf_with_one_component_equals_spf(rng: np.random.Generator) -> None:
     np.testing.assert_allclose(gsf.covs, spf.covs, rtol=0, atol=1e-12)
 
 
+def test_both_filters_speak_one_vocabulary(rng: np.random.Generator) -> None:
+    """state / cov / predicted_measurement() on the SPF and the GSF (issue 25); a one-component
+    GSF equals the SPF under these names, and the 0.2 names (SPF predict_measurement, GSF mean)
+    still give the same values."""
+    a = rng.normal(size=(5, 5))
+    x0, p0 = rng.normal(size=5), a @ a.T + 5 * np.eye(5)
+    spf = kse.SquareRootUkf(x0, p0)
+    gsf = kse.GaussianSumFilter(x0, p0)
+    noise = kse.CtrvNoise(sigma_accel=0.5, sigma_yaw_accel=0.1)
+    r = np.array([[2.0, 0.3], [0.3, 1.0]])
+    z = x0[:2] + rng.normal(size=2)
+    for f in (spf, gsf):
+        f.predict(0.1, noise)
+    spf.update(z, r)
+    gsf.update(z, kse.Gmm2(weights=[1.0], covs=r[None]))
+    np.testing.assert_allclose(gsf.state, spf.state, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(gsf.cov, spf.cov, rtol=0, atol=1e-12)
+    mp, mix = spf.predicted_measurement(), gsf.predicted_measurement()
+    np.testing.assert_allclose(mp.mean, spf.state[:2], rtol=0, atol=0)
+    np.testing.assert_allclose(mp.cov, spf.cov[:2, :2], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(mix.means[0], mp.mean, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(spf.predict_measurement().mean, mp.mean)
+    np.testing.assert_array_equal(gsf.mean, gsf.state)
+
+
 def test_gsf_update_is_the_exact_mixture_posterior(rng: np.random.Generator) -> None:
     """One update of a one-component bank with a K = 3 mixture, no reduction: the moment-matched
     posterior of the exact Gaussian-sum posterior (per-component Kalman updates, weights by

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import kse
-from kse.commands.track import read_track_csv
-from kse.plotting import ellipse_points, plot_track
+from kse.io.plotting import ellipse_points, plot_track
+from kse.io.track_csv import read_track_csv
 
 
 def _kse_track_binary() -> Path:

@@ -18,7 +18,6 @@ import pytest
 import torch
 
 from kse.cli import main as kse_main
-from kse.dataset import Dataset
 from kse.frontend import (
     LocalFrame,
     PngLabels,
@@ -35,6 +34,7 @@ from kse.frontend import (
 )
 from kse.frontend.matching import MnnRatioMatcher
 from kse.frontend.pipeline import _PER_MATCH, _PER_QUERY
+from kse.io.dataset import Dataset
 from kse.sim import SimConfig, build_world
 from kse.sim.render import render_traversals
 
@@ -221,8 +221,8 @@ def test_index_resumes_after_interruption(drive: dict[str, Any], tmp_path: Path)
 
 
 def _tiny_kse_net(path: Path, recalibration: Any = None) -> Path:
-    from kse.model import KseNet, ModelConfig
-    from kse.predictor import export_model
+    from kse.net.model import KseNet, ModelConfig
+    from kse.net.predictor import export_model
 
     torch.manual_seed(0)
     cfg = ModelConfig(k=2, len=64, point_widths=(8, 16), head_widths=(8,))
@@ -234,7 +234,7 @@ def _check_interchange(loc: Path, bag: Path) -> None:
     from rosbags.rosbag2 import Reader
     from rosbags.typesys import Stores, get_typestore
 
-    from kse.outputs import read_tum
+    from kse.io.outputs import read_tum
 
     tr = np.genfromtxt(loc / "track.csv", delimiter=",", names=True)
     fx = np.genfromtxt(loc / "fixes.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
@@ -292,11 +292,12 @@ def test_cli_localize_writes_track(drive: dict[str, Any], tmp_path: Path) -> Non
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def test_localize_called_directly(drive: dict[str, Any], tmp_path: Path) -> None:
-    """kse.frontend.localize.localize as a program calls it: the fixes are those of
+    """kse.app.localize.localize as a program calls it: the fixes are those of
     localize_images, the mixtures those of the model on D_kpm, the track follows the GPS."""
     import kse
-    from kse.frontend.localize import localize, query_images, write_outputs
-    from kse.predictor import load_model
+    from kse.app.localize import localize, write_outputs
+    from kse.frontend.queries import query_images
+    from kse.net.predictor import load_model
 
     model = load_model(_tiny_kse_net(tmp_path / "net.pt"))
     q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
@@ -339,7 +340,7 @@ def test_localize_called_directly(drive: dict[str, Any], tmp_path: Path) -> None
                  progress=False, regime_sigma=[1.5, 2.0])  # fmt: skip
     # A recalibration with regimes by reference: each fix's regime is the traversal of its
     # reference image (all ref_sunny here), a frame without a fix falls in "*".
-    from kse.calibration import Recalibration
+    from kse.net.recalibration import Recalibration
 
     byref = Recalibration(scale=[1.7, 0.8], floor=[0.3, 0.0], by="reference",
                           references=["ref_sunny", "*"])  # fmt: skip

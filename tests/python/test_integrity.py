@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import torch
 
-from kse.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from kse.model import KseNet, ModelConfig
-from kse.predictor import DIGEST_KEY, META_FILE, _metadata, _write_model_file, load_model
-from kse.train import TrainConfig, TrainData, train
+from kse.net.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+from kse.net.model import KseNet, ModelConfig
+from kse.net.predictor import DIGEST_KEY, META_FILE, _write_model_file, load_model, model_metadata
+from kse.net.train import TrainConfig, TrainData, train
 
 LEN = 64
 
@@ -70,7 +70,7 @@ def raw_torchscript_output(path: Path, x: np.ndarray, m: np.ndarray) -> np.ndarr
 
 
 def test_model_with_a_flipped_byte_is_refused(tmp_path: Path) -> None:
-    from kse.predictor import export_model
+    from kse.net.predictor import export_model
 
     good = export_model(net(), tmp_path / "model.pt")
     bad = tmp_path / "flipped.pt"
@@ -96,7 +96,7 @@ def test_model_with_a_flipped_byte_is_refused(tmp_path: Path) -> None:
 
 
 def test_untouched_model_loads_with_identical_predictions(tmp_path: Path) -> None:
-    from kse.predictor import export_model
+    from kse.net.predictor import export_model
 
     model = net()
     path = export_model(model, tmp_path / "model.pt")
@@ -113,10 +113,10 @@ def test_untouched_model_loads_with_identical_predictions(tmp_path: Path) -> Non
 
 
 def test_version_1_model_without_digest_loads_with_a_warning(tmp_path: Path) -> None:
-    from kse.predictor import export_model
+    from kse.net.predictor import export_model
 
     model = net()
-    meta = {**_metadata(model), "version": 1}
+    meta = {**model_metadata(model), "version": 1}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.save(script(model), str(tmp_path / "v1.pt"),
@@ -127,7 +127,7 @@ def test_version_1_model_without_digest_loads_with_a_warning(tmp_path: Path) -> 
     new = load_model(export_model(model, tmp_path / "v2.pt"))
     np.testing.assert_array_equal(old.predict(x, m), new.predict(x, m))
     # a version-2 file must carry its digest: removing it is refused, not a silent downgrade
-    meta2 = {**_metadata(model)}
+    meta2 = {**model_metadata(model)}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)
         torch.jit.save(script(model), str(tmp_path / "nodigest.pt"),
@@ -138,7 +138,7 @@ def test_version_1_model_without_digest_loads_with_a_warning(tmp_path: Path) -> 
 
 def test_edited_metadata_is_refused(tmp_path: Path) -> None:
     """A metadata value changed after export (keeping the stored digest) is caught too."""
-    from kse.predictor import export_model
+    from kse.net.predictor import export_model
 
     path = export_model(net(), tmp_path / "model.pt")
     with warnings.catch_warnings():
@@ -157,7 +157,7 @@ def test_edited_metadata_is_refused(tmp_path: Path) -> None:
 def write_with_meta(path: Path, module: torch.jit.ScriptModule, **changes: Any) -> Path:
     """A model file whose metadata has ``changes`` (None deletes a key) and a valid digest, so
     that the field checks, not the checksum, have to catch it."""
-    meta = _metadata(net())
+    meta = model_metadata(net())
     for key, value in changes.items():
         if value is None:
             meta.pop(key, None)

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
-"""kse._io.atomic_write: the content lands on success; on an exception the old file stays as it
-was and no temporary file is left in the folder."""
+"""kse.io.atomic.atomic_write: the content lands on success; on an exception the old file stays as
+it was and no temporary file is left in the folder."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 import pytest
 
-from kse._io import atomic_write, write_json_atomic, write_text_atomic
+from kse.io.atomic import atomic_write, write_json_atomic, write_text_atomic
 
 
 class Boom(Exception):

@@ -336,7 +336,7 @@ def test_cli_index_and_match_a_vpr_folder(
     assert rec["25"]["20"] is None and rec["25"]["10"] is None  # only 5 candidates
     assert rec["25"]["1"] == 1.0  # every query verifies its own place first
     assert summary["recall_retrieval"]["recall"]["25"]["5"] == 1.0  # all 8 places: the top 5
-    from kse.dataset import Dataset
+    from kse.io.dataset import Dataset
 
     tr = Dataset.open(out).load("toy_queries")
     frame = LocalFrame(float(db[0, 0]), float(db[0, 1]))

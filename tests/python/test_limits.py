@@ -197,7 +197,7 @@ def test_build_dkpm_batch_offsets_must_be_integers() -> None:
 def test_training_leaves_the_denormal_flag_as_it_found_it() -> None:
     """Training flushes float denormals to zero (speed) but must not leave the process-wide flag
     on: afterwards 5e-324 is still a positive double for numpy and kse._core."""
-    from kse.model import flush_denormals
+    from kse.net.model import flush_denormals
 
     tiny = np.nextafter(0.0, 1.0)
     assert tiny * np.float64(1.0) > 0.0

@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from kse.dataset import Dataset
+from kse.io.dataset import Dataset
 from test_train import make_toy_dataset
 
 

@@ -9,7 +9,7 @@ import torch
 from scipy.special import logsumexp
 from scipy.stats import multivariate_normal
 
-from kse.model import (
+from kse.net.model import (
     KseNet,
     ModelConfig,
     count_flops,

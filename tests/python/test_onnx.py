@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
-from kse.checkpoint import save_checkpoint
 from kse.cli import main
-from kse.model import KseNet, ModelConfig
-from kse.onnx_export import export_onnx, read_onnx_meta
-from kse.predictor import COLUMNS
+from kse.net.checkpoint import save_checkpoint
+from kse.net.model import KseNet, ModelConfig
+from kse.net.onnx import export_onnx, read_onnx_meta
+from kse.net.predictor import COLUMNS
 
 ort = pytest.importorskip("onnxruntime")  # in the test extra; importorskip for a bare install
 

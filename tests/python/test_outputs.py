@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from kse.frontend.geodesy import LocalFrame
-from kse.outputs import (
+from kse.io.outputs import (
     fix_covariances_enu,
     quaternion_yaw,
     read_tum,
@@ -24,7 +24,7 @@ from kse.outputs import (
     write_tum,
     yaw_quaternion,
 )
-from kse.plotting import plot_track, track_limits
+from kse.io.plotting import plot_track, track_limits
 
 ORIGIN = (42.2936, -83.7134)
 

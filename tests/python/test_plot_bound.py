@@ -14,7 +14,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from scipy.stats import chi2  # noqa: E402
 
-from kse.plotting import _error_panel, error_bound, plot_track  # noqa: E402
+from kse.io.plotting import _error_panel, error_bound, plot_track  # noqa: E402
 
 
 def test_error_bound_is_the_semi_major_axis(rng: np.random.Generator) -> None:

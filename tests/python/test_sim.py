@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.stats import spearmanr
 
-from kse.dataset import Dataset
+from kse.io.dataset import Dataset
 from kse.sim import CLASS_ID, Camera, SimConfig, build_world, error_summary, simulate
 from kse.sim.config import CameraConfig
 from kse.sim.retrieval import match_pairs, observe

@@ -14,7 +14,7 @@ import pytest
 from scipy import stats
 
 import kse
-from kse.frontend.localize import track_guard
+from kse.track.guard import track_guard
 
 FILTERS = ("spf", "gsf")
 GATINGS = (("none", 0.0), ("chi2", 0.01), ("gm", 0.01), ("mixture_chi2", 0.01), ("chi2", 0.025))

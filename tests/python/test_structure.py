@@ -107,8 +107,11 @@ def test_cycle_finder_finds_a_known_cycle() -> None:
 
 def test_import_graph_sees_function_level_imports() -> None:
     g = _import_graph()
-    assert "kse.predictor" in g["kse"]  # the lazy kse.load_model, imported inside __getattr__
-    assert "kse.checkpoint" in g["kse.train"] and "kse.checkpoint" in g["kse.predictor"]
+    assert "kse.net.predictor" in g["kse"]  # the lazy kse.load_model, imported inside __getattr__
+    assert (
+        "kse.net.checkpoint" in g["kse.net.train"]
+        and "kse.net.checkpoint" in g["kse.net.predictor"]
+    )
 
 
 def test_no_import_cycle() -> None:
@@ -133,8 +136,152 @@ def test_import_kse_does_not_import_torch_but_load_model_does() -> None:
         "import sys, kse\n"
         "print('torch' in sys.modules)\n"
         "f = kse.load_model\n"
-        "import kse.predictor\n"
-        "print('torch' in sys.modules, f is kse.predictor.load_model)\n"
+        "import kse.net.predictor\n"
+        "print('torch' in sys.modules, f is kse.net.predictor.load_model)\n"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True", "True"]
+
+
+# The layers of docs/design.md ("Layers"), lowest first. A module may import its own package and any
+# lower layer; never a higher one, nor a sibling package of its own layer.
+LAYERS: list[set[str]] = [
+    {"kse._core", "kse._moved", "kse.gmm", "kse.dkpm", "kse.semantics"},
+    {"kse.io"},
+    {"kse.eval"},
+    {"kse.track", "kse.net", "kse.sim", "kse.frontend"},
+    {"kse.app"},
+    {"kse.experiment"},
+    {"kse.cli"},
+    {"kse.__main__"},
+]
+
+
+def _unit(module: str) -> str | None:
+    """The layer unit of a module: its package under kse, or the core module itself; None for the
+    package's root (``kse/__init__.py``, a facade over the core and kse.track.filters)."""
+    if module == "kse":
+        return None
+    parts = module.split(".")
+    return ".".join(parts[:2])
+
+
+def _rank(unit: str) -> int:
+    for i, layer in enumerate(LAYERS):
+        if unit in layer:
+            return i
+    raise AssertionError(f"{unit} is in no layer of LAYERS (docs/design.md)")
+
+
+def _attribute_uses_of_kse(path: Path) -> set[str]:
+    """``kse.<name>`` attribute reads in a module that does ``import kse``: the facade's names
+    resolve to the module that defines them (kse.GsfFilter -> kse.track.filters)."""
+    import kse
+
+    tree = ast.parse(path.read_text(), str(path))
+    if not any(
+        isinstance(n, ast.Import) and any(a.name == "kse" for a in n.names) for n in ast.walk(tree)
+    ):
+        return set()
+    out: set[str] = set()
+    for n in ast.walk(tree):
+        if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name) and n.value.id == "kse":
+            obj = getattr(kse, n.attr, None)
+            mod = getattr(obj, "__module__", None) or getattr(obj, "__name__", None)
+            if isinstance(mod, str) and mod.startswith("kse."):
+                out.add(mod)
+    return out
+
+
+def _type_only_imports(path: Path) -> set[str]:
+    """kse modules imported only under ``if TYPE_CHECKING:`` (annotations; nothing runs)."""
+    out: set[str] = set()
+    for n in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(n, ast.If) and isinstance(n.test, ast.Name) and n.test.id == "TYPE_CHECKING":
+            for s in ast.walk(n):
+                if isinstance(s, ast.ImportFrom) and s.module:
+                    out.add(s.module)
+    return out
+
+
+def _layer_violations(
+    graph: dict[str, set[str]], uses: dict[str, set[str]] | None = None
+) -> list[str]:
+    """``a -> b`` for every import (or ``kse.<name>`` use) of a higher layer or of a sibling
+    package of the same layer; the core modules (layer 0) may use each other."""
+    bad = []
+    for m, deps in sorted(graph.items()):
+        um = _unit(m)
+        if um is None:
+            continue
+        for d in sorted(deps | (uses or {}).get(m, set())):
+            ud = _unit(d)
+            if ud is None or ud == um or (_rank(ud) == 0 and _rank(um) == 0):
+                continue
+            if _rank(ud) >= _rank(um):
+                bad.append(f"{m} -> {d}")
+    return bad
+
+
+def test_every_module_is_in_a_layer() -> None:
+    for m in _modules():
+        u = _unit(m)
+        if u is not None:
+            _rank(u)
+
+
+def test_layer_checker_flags_upward_and_sibling_imports() -> None:
+    g = {
+        "kse.io.x": {"kse.net.y", "kse.gmm"},  # up to layer 3: bad; down to the core: fine
+        "kse.net.y": {"kse.track.z", "kse.eval.w", "kse.net.v"},  # a sibling: bad
+        "kse.gmm": {"kse._core"},
+        "kse": {"kse.cli.q"},  # the facade is exempt
+    }
+    assert _layer_violations(g) == ["kse.io.x -> kse.net.y", "kse.net.y -> kse.track.z"]
+    assert _layer_violations({"kse.frontend.a": set()}, {"kse.frontend.a": {"kse.app.b"}}) == [
+        "kse.frontend.a -> kse.app.b"
+    ]
+
+
+def test_no_module_imports_a_higher_layer() -> None:
+    mods = _modules()
+    graph = {
+        m: {d for d in deps if d not in _type_only_imports(mods[m][0])}
+        for m, deps in _import_graph().items()
+    }
+    uses = {m: _attribute_uses_of_kse(path) for m, (path, _) in mods.items()}
+    assert _layer_violations(graph, uses) == []
+
+
+def test_old_module_paths_import_the_new_module_with_a_warning() -> None:
+    """The 0.2 paths of kse/_moved.py give the very module at its new home (so isinstance and
+    monkeypatch agree), with a DeprecationWarning naming it; each new home exists."""
+    code = (
+        "import importlib, json, warnings\n"
+        "import kse._moved as mv\n"
+        "out = {}\n"
+        "for old, new in sorted(mv.MOVED.items()):\n"
+        "    with warnings.catch_warnings(record=True) as w:\n"
+        "        warnings.simplefilter('always')\n"
+        "        m = importlib.import_module(old)\n"
+        "    out[old] = [m is importlib.import_module(new), m.__name__,\n"
+        "                [str(x.message) for x in w if x.category is DeprecationWarning]]\n"
+        "from kse.commands.track import add_error_args\n"
+        "import kse.cli.track\n"
+        "out['attr'] = add_error_args is kse.cli.track.add_error_args\n"
+        "print(json.dumps(out))\n"
+    )
+    import json
+
+    out = json.loads(
+        subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+        .stdout.strip()
+        .splitlines()[-1]
+    )
+    from kse._moved import MOVED
+
+    assert out.pop("attr") is True
+    assert set(out) == set(MOVED)
+    for old, (same, name, warned) in out.items():
+        assert same and name == MOVED[old], old
+        assert warned == [f"{old} moved to {MOVED[old]} in kse 0.3; the old path goes in 0.4"]

@@ -13,8 +13,8 @@ import pytest
 import torch
 
 import kse
-from kse.model import KseNet, ModelConfig
-from kse.predictor import export_model, load_model
+from kse.net.model import KseNet, ModelConfig
+from kse.net.predictor import export_model, load_model
 
 LEN = 48
 SQ, SR = (640, 480), (512, 384)

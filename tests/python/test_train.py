@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 import torch
 
-from kse.dataset import Dataset, Traversal
-from kse.model import KseNet, ModelConfig, mixture_nll
-from kse.train import (
+from kse.io.dataset import Dataset, Traversal
+from kse.net.model import KseNet, ModelConfig, mixture_nll
+from kse.net.train import (
     TrainConfig,
     TrainData,
     evaluate_nll,
@@ -146,7 +146,7 @@ def test_resume_before_the_first_checkpoint_starts_fresh(
 
 
 def make_toy_dataset(root: Path, seed: int, frames: int = 120) -> Dataset:
-    """A kse.dataset folder: one reference traversal, train and val query traversals whose
+    """A kse.io.dataset folder: one reference traversal, train and val query traversals whose
     car-frame errors follow the toy rule (computed on the matches of each frame)."""
     rng = np.random.default_rng(seed)
     ds = Dataset.create(root, {"generator": "test_train.make_toy_dataset"})
@@ -200,7 +200,7 @@ def test_dataset_loading_uses_error_car_and_the_cpp_builder(tmp_path: Path) -> N
     order = np.argsort(-tr.matches(i)["scores"], kind="stable")[:LEN]
     np.testing.assert_array_equal(data.dkpm[10, : order.size, 4], tr.matches(i)["scores"][order])
     assert data.mask[10].sum() == min(LEN, order.size)
-    # each fix's reference traversal name, for regimes by reference (kse.calibration)
+    # each fix's reference traversal name, for regimes by reference (kse.net.recalibration)
     assert data.references is not None and set(data.references) == {"ref"}
     assert data.subset(np.arange(5)).references.tolist() == ["ref"] * 5
     tr.ref_traversal = np.where(np.arange(len(tr)) % 3 == 0, -1, 0).astype(np.int32)
@@ -212,7 +212,7 @@ def test_dataset_loading_uses_error_car_and_the_cpp_builder(tmp_path: Path) -> N
 
 def test_cli_train_and_export(tmp_path: Path) -> None:
     from kse.cli import main
-    from kse.predictor import load_model
+    from kse.net.predictor import load_model
 
     make_toy_dataset(tmp_path / "ds", 6)
     args = ["--len", str(LEN), "--k", "2", "--point-widths", "8,16", "--head-widths", "16"]

@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
-"""The VAPOR baseline (kse.vapor, kse.mixture_fit): the sample -> K = 3 mixture fit against a
-known mixture, the mixture rows about a fix against kse's own rotation, the regressor on toy
+"""The VAPOR baseline (kse.net.vapor, kse.net.mixture_fit): the sample -> K = 3 mixture fit against
+a known mixture, the mixture rows about a fix against kse's own rotation, the regressor on toy
 problems (a position written into the image; one image seen at two places), its bad input and
 its isolation from the global RNGs. The experiment's VAPOR row: tests/python/test_experiment.py."""
 
@@ -12,8 +12,8 @@ import torch
 from scipy.optimize import linear_sum_assignment
 
 from kse import _core
-from kse.mixture_fit import fit_gmm, params_about
-from kse.vapor import VaporConfig, load_vapor, train_vapor
+from kse.net.mixture_fit import fit_gmm, params_about
+from kse.net.vapor import VaporConfig, load_vapor, train_vapor
 
 TRUE_W = np.array([0.5, 0.3, 0.2])
 TRUE_MU = np.array([[0.0, 0.0], [40.0, 5.0], [-25.0, 30.0]])

@@ -54,7 +54,7 @@ struct Dkpm {
                               ImageSize size_r, const cv::Mat& labels_q, const cv::Mat& labels_r,
                               int len, const LookupOptions& lookup = {});
 
-/// B pairs of matches in the CSR layout of kse.dataset: pair b owns rows
+/// B pairs of matches in the CSR layout of kse.io.dataset: pair b owns rows
 /// [offsets[b], offsets[b+1]) of the concatenated arrays. Sizes are per pair (B entries each).
 struct MatchesCsr {
   const std::int64_t* offsets = nullptr;  ///< (B+1,), non-decreasing, 0 <= o[0], o[B] <= m

@@ -78,6 +78,8 @@ class BasicGaussianSumFilter {
   /// Moment-matched mean and covariance over the bank (eq. 9); theta averaged as residuals
   /// about the heaviest component and wrapped.
   [[nodiscard]] Vec mean() const;
+  /// The same as mean(): the state's name in both filters (SquareRootUkf::state()).
+  [[nodiscard]] Vec state() const { return mean(); }
   [[nodiscard]] Mat cov() const;
   /// mean() and cov() in one pass.
   void moments(Vec& mean, Mat& cov) const;

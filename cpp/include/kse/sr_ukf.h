@@ -88,8 +88,12 @@ class BasicSquareRootUkf {
   /// m' = m - (1 - phi) b + w (exact: linear, square-root form by one QR). phi in [0, 1], B SPD.
   void predict_fix_error(double phi, const Mat2& b_cov);
 
-  /// Predicted measurement distribution N(H x, H P H^T) with H = [I2 0].
-  [[nodiscard]] MeasurementPrediction predict_measurement() const;
+  /// Predicted measurement distribution N(H x, H P H^T) with H = [I2 0] (the verb of both
+  /// filters; predict_measurement is its 0.2 name).
+  [[nodiscard]] MeasurementPrediction predicted_measurement() const;
+  [[nodiscard]] MeasurementPrediction predict_measurement() const {
+    return predicted_measurement();
+  }
   /// The innovation statistics of z under measurement noise R, without updating.
   [[nodiscard]] UpdateInfo innovation(const Vec2& z, const Mat2& R) const;
   /// Kalman update with z = H s + N(0, R). Throws InvalidArgument unless z finite, R SPD.

@@ -20,7 +20,7 @@ namespace kse {
 class KseNetModel {
  public:
   /// Loads `path` onto `device`: "cpu" (the default), "cuda" or "cuda:N" (where libtorch sees
-  /// that CUDA device), or "auto" (cuda when available, else cpu), as kse.device in Python.
+  /// that CUDA device), or "auto" (cuda when available, else cpu), as kse.net.device in Python.
   /// Throws InvalidArgument if the file is missing, corrupt, or not a kse-net export (no
   /// kse_meta.json inside, or no k / len attributes), or for an unknown or absent device.
   /// Inputs are moved to the device and the outputs back; results agree with the CPU within

@@ -25,12 +25,13 @@ enum class GatingMode { kNone, kChi2, kGm, kMixtureChi2 };
 
 /// Configuration of run_track. Initialisation: with initial_state, the filter starts at t[0]
 /// from N(initial_state, initial_cov) and updates with the fix at step 0. Otherwise it starts at
-/// an anchor fix a: the first fix that has a later fix b within init_window seconds at least
-/// max(init_baseline, init_baseline_sigmas * sigma_a) metres away (sigma_a: the largest
-/// standard deviation of a's condensed noise); position = z_a, heading = atan2(z_b - z_a),
-/// speed = |z_b - z_a| / (t_b - t_a), theta_dot = 0, covariance propagated from the two fixes'
-/// noise (plus the speed / heading change over t_b - t_a); steps before a copy the state at a
-/// (initialized = 0). Without such a pair: a and the next fix, variances at least init_sigma_*.
+/// an anchor fix a: the first fix whose following fixes within init_window seconds fit a
+/// constant-velocity line (weights from each fix's dominant noise component, outliers left out by
+/// a 99.9 % residual chi2 test) that covers at least init_baseline metres, with a fitted
+/// velocity whose standard deviation is at most init_sigma_speed and init_sigma_heading * speed;
+/// position, heading and speed come from that line, theta_dot = 0, covariance from the fit;
+/// steps before a copy the state at a (initialized = 0). Without such a line: a and the next fix,
+/// variances at least init_sigma_* (a single fix: heading variance pi^2, docs/filters.md).
 /// Long predictions are cut into equal sub-steps of at most max_predict_dt; after a gap between
 /// time stamps longer than reinit_gap the filter restarts as at the start (see docs/filters.md).
 struct TrackConfig {

@@ -19,7 +19,7 @@ struct KseNetModel::Impl {
 
 namespace {
 
-// The device named by `name` (the spellings of kse.device in Python); InvalidArgument for an
+// The device named by `name` (the spellings of kse.net.device in Python); InvalidArgument for an
 // unknown name or a CUDA device libtorch does not see.
 torch::Device parse_device(const std::string& name) {
   if (name == "cpu") return torch::Device(torch::kCPU);

@@ -393,7 +393,7 @@ class ConfidenceInputs:
         mixtures: Mapping[str, np.ndarray] | None = None,
         tolerance_m: float | None = None,
     ) -> ConfidenceInputs:
-        """From a query ``kse.dataset.Traversal``; its ``attrs["tolerance_m"]``, where set,
+        """From a query ``kse.io.dataset.Traversal``; its ``attrs["tolerance_m"]``, where set,
         overrides ``tolerance_m`` (the dataset's, e.g. its manifest meta)."""
         if tr.fix_xy is None:
             raise ValueError(f"traversal {tr.name!r}: not a query traversal (no fixes)")
@@ -685,7 +685,7 @@ def plot_pr_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kse._io import atomic_write
+    from kse.io.atomic import atomic_write
 
     travs = list(dict.fromkeys((r["traversal"], r["condition"]) for r in result.rows))
     conds = [c for _, c in travs]

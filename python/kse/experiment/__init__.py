@@ -10,7 +10,7 @@ stopped (``kse experiment CONFIG --out DIR`` again, or ``kse demo`` again):
 3. ``predict``   predict the error mixtures of every evaluation query;
 4. ``baselines`` constant covariance (tuned on the validation split) and the per-condition
                  n_kpm model of [chen2023] (fitted on the training traversal of that condition);
-   ``vapor_*``   Table I's row 1, the VAPOR-style pose regressor (kse.vapor): render the
+   ``vapor_*``   Table I's row 1, the VAPOR-style pose regressor (kse.net.vapor): render the
                  references and evaluation queries at low resolution, train on the references'
                  images only, predict each evaluation image's fix and K = 3 mixture;
 5. ``fig3``      measurement-level calibration histograms, one row per uncertainty model;
@@ -25,7 +25,7 @@ Modules: ``config`` (ExperimentConfig and the profiles), ``steps`` (state, data,
 uncertainty models that follow ``UncertaintyModel``, the fix-error correlation), ``vapor``
 (VaporModel: row 1, the one model with fixes of its own), ``table``
 (Table I's layout as data, its filter runs and renderings), ``report`` (figures, report.md) and
-``run`` (run_experiment); the metrics themselves live in kse.metrics.
+``run`` (run_experiment); the metrics themselves live in kse.eval.metrics.
 """
 
 from kse.experiment.config import CONFIG_DIR, PROFILES, ExperimentConfig
@@ -42,10 +42,10 @@ from kse.experiment.table import (
     TABLE_SECTIONS,
     RowTemplate,
     Section,
-    _table_rows,
-    _track_config,
     format_table,
     recommended_spec,
+    table_rows,
+    track_config,
 )
 from kse.experiment.vapor import VaporModel
 
@@ -63,8 +63,8 @@ __all__ = [
     "Section",
     "UncertaintyModel",
     "VaporModel",
-    "_table_rows",
-    "_track_config",
+    "table_rows",
+    "track_config",
     "format_table",
     "recommended_spec",
     "run_experiment",

@@ -35,20 +35,20 @@ class ExperimentConfig:
     val_fraction: float = 0.15  # of the training queries, for best-epoch and constant cov
     levels: list[float] = field(default_factory=lambda: [0.0, 0.01, 0.025])
     nkpm_bins: int = 10
-    # fit kse.calibration on the held-out "val" drives and apply it to KSE-Net's output (no
+    # fit kse.net.recalibration on the held-out "val" drives and apply it to KSE-Net's output (no
     # "val" drives in the dataset: no recalibration)
     recalibrate: bool = True
     track: dict[str, Any] = field(default_factory=dict)  # kse.TrackConfig overrides
     plot_every: int = 10  # ellipse every n-th step in trajectory plots
-    # Table I's row 1: the VAPOR-style pose regressor of kse.vapor (renders the simulated
+    # Table I's row 1: the VAPOR-style pose regressor of kse.net.vapor (renders the simulated
     # world, so it runs only on a dataset that kse.sim wrote); vapor_options: overrides of
-    # kse.vapor.VaporConfig (docs/experiment.md, "VAPOR")
+    # kse.net.vapor.VaporConfig (docs/experiment.md, "VAPOR")
     vapor: bool = True
     vapor_options: dict[str, Any] = field(default_factory=dict)
-    # torch device of KSE-Net's training and prediction (kse.device: cpu, cuda, cuda:N, auto);
+    # torch device of KSE-Net's training and prediction (kse.net.device: cpu, cuda, cuda:N, auto);
     # a resumed run may change it (steps.RESUME_IGNORED): devices agree within float tolerance
     device: str = "cpu"
-    # KSE-Net training through KseNet.forward_packed (kse.train.TrainConfig.packed): the same
+    # KSE-Net training through KseNet.forward_packed (kse.net.train.TrainConfig.packed): the same
     # protocol, equal to the padded path up to float rounding, several times faster; a resumed
     # run may change it (steps.RESUME_IGNORED). Off by default (the padded path, as the paper
     # describes it); the demo and paper profiles turn it on, the quick profile keeps the padded
@@ -99,8 +99,8 @@ class ExperimentConfig:
             raise ValueError(f"val_fraction must lie in (0, 0.5), got {self.val_fraction}")
         if not isinstance(self.vapor, bool):
             raise ValueError(f"vapor must be true or false, got {self.vapor!r}")
-        from kse.device import resolve_device
-        from kse.vapor import VaporConfig
+        from kse.net.device import resolve_device
+        from kse.net.vapor import VaporConfig
 
         resolve_device(self.device, "device")
         VaporConfig.from_dict(self.vapor_options, where="vapor_options")

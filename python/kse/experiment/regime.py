@@ -11,10 +11,10 @@ from typing import Any
 
 import numpy as np
 
-from kse._io import write_json_atomic
 from kse.experiment.config import ExperimentConfig
-from kse.experiment.steps import KseNetModel, _log, _Query
-from kse.experiment.table import _track_config
+from kse.experiment.steps import KseNetModel, Query, log
+from kse.experiment.table import track_config
+from kse.io.atomic import write_json_atomic
 
 __all__ = ["REGIME_SCALE_RATIO", "REGIME_SCALE_STEPS", "regime_sigmas"]
 
@@ -45,13 +45,13 @@ def _walk_scale(loss: Any) -> tuple[int, list[dict[str, float]]]:
 
 
 def _filtered_loss(
-    key: str, tc: Any, fit_q: list[_Query], mixtures: Any, sigma: Any = None
+    key: str, tc: Any, fit_q: list[Query], mixtures: Any, sigma: Any = None
 ) -> float:
     """Mean squared distance (points^2) of the filtered exact credibility of model ``key`` in
     filter tc on the drives fit_q from 68.3 / 95.4 / 99.7 %; ``sigma(q)``: run_track's per-fix
     error_sigma for drive q (None: the share model of tc, or white errors)."""
     import kse
-    from kse.metrics import CREDIBILITY_LEVELS, track_metrics
+    from kse.eval.metrics import CREDIBILITY_LEVELS, track_metrics
 
     cells = []
     for q in fit_q:
@@ -70,7 +70,7 @@ def _regime_loss(
     base: np.ndarray,
     regimes: dict[str, np.ndarray],
     tc: Any,
-    fit_q: list[_Query],
+    fit_q: list[Query],
     mixtures: Any,
 ) -> float:
     """_filtered_loss of model ``key`` with the per-regime sizes scale * base."""
@@ -84,18 +84,18 @@ def _own_filter(net: KseNetModel, c: dict[str, Any], cfg: ExperimentConfig, mode
     spec = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
     if net.k == 1:
         spec = {"filter": "spf", "gating": "chi2", "level": 0.01}
-    return _track_config({**spec, "mixture": net.key, "error_model": model}, cfg, {net.key: c})
+    return track_config({**spec, "mixture": net.key, "error_model": model}, cfg, {net.key: c})
 
 
 def _fit_regime(
     net: KseNetModel,
     c: dict[str, Any],
-    fit_q: list[_Query],
+    fit_q: list[Query],
     mixtures: Any,
     cfg: ExperimentConfig,
 ) -> None:
     """The per-regime sizes of model net (see _regime_error_sigma) into c."""
-    from kse.error_correlation import estimate_regime_sigma
+    from kse.track.error_correlation import estimate_regime_sigma
 
     rc = net.recalibration()  # None: one regime
     tau = float("inf") if c.get("tau") is None else float(c["tau"])
@@ -108,7 +108,7 @@ def _fit_regime(
     k_best, fit = _walk_scale(loss)
     best = REGIME_SCALE_RATIO**k_best
     c.update(regime_sigma=[float(v) for v in best * base], regime_scale=best, regime_fit=fit)
-    _log(
+    log(
         f"fix-error correlation per regime ({net.key}): sigma "
         f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best:.3g} of the "
         f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
@@ -118,7 +118,7 @@ def _fit_regime(
 def _choose_error_model(
     net: KseNetModel,
     c: dict[str, Any],
-    fit_q: list[_Query],
+    fit_q: list[Query],
     mixtures: Any,
     cfg: ExperimentConfig,
 ) -> None:
@@ -131,7 +131,7 @@ def _choose_error_model(
     regime_loss = min(f["loss"] for f in c["regime_fit"])
     choice = "regime" if regime_loss < share_loss else "correlated"
     c.update(share_loss=share_loss, regime_loss=regime_loss, error_model=choice)
-    _log(
+    log(
         f"fix-error model ({net.key}): {choice} (filtered-credibility loss on {len(fit_q)} "
         f"held-out drives: share {share_loss:.1f}, per regime {regime_loss:.1f} points^2)"
     )
@@ -139,7 +139,7 @@ def _choose_error_model(
 
 def _regime_error_sigma(
     nets: list[KseNetModel],
-    fit_q: list[_Query],
+    fit_q: list[Query],
     mixtures: Any,
     corr: dict[str, dict[str, Any]],
     cfg: ExperimentConfig,
@@ -148,7 +148,7 @@ def _regime_error_sigma(
     """The time-correlated fix-error part per recalibration regime (docs/filters.md, "The
     correlated part per fix"), for every KSE-Net model with a recalibration, on the held-out
     val drives (never the evaluation drives): sigma_r from the errors' autocovariance
-    (kse.error_correlation.estimate_regime_sigma, with the model's tau), times one scale
+    (kse.track.error_correlation.estimate_regime_sigma, with the model's tau), times one scale
     RATIO**k (_walk_scale), the one whose filtered exact credibility on the same drives (the
     model's own filter, _own_filter) is nearest 68.3 / 95.4 / 99.7 % in the least-squares sense
     (a local minimum on the grid, walking from 1); then the error model of the recommended row
@@ -174,7 +174,7 @@ def _regime_error_sigma(
 
 def regime_sigmas(
     nets: list[KseNetModel],
-    fit_q: list[_Query],
+    fit_q: list[Query],
     mixtures: Any,
     corr: dict[str, dict[str, Any]],
     cfg: ExperimentConfig,
@@ -186,7 +186,7 @@ def regime_sigmas(
     by_key = {n.key: n for n in nets}
     cache: dict[tuple[str, str], np.ndarray] = {}
 
-    def sigmas(q: _Query, key: str) -> np.ndarray:
+    def sigmas(q: Query, key: str) -> np.ndarray:
         if (q.tr.name, key) not in cache:
             cache[(q.tr.name, key)] = by_key[key].regimes(q)
         return np.asarray(corr[key]["regime_sigma"])[cache[(q.tr.name, key)]]

@@ -12,37 +12,37 @@ from typing import Any
 import numpy as np
 
 from kse import _core
-from kse import evaluation as ev
-from kse._io import write_text_atomic
-from kse.dataset import Dataset
+from kse.eval import measurement as ev
 from kse.experiment.config import ExperimentConfig
-from kse.experiment.steps import _Query, _State
+from kse.experiment.steps import Query, State
 from kse.experiment.table import (
     RECOMMENDED_LABELS,
-    _csv,
-    _error_sigma,
-    _recommended_row,
-    _track_config,
+    recommended_row,
     recommended_spec,
+    row_error_sigma,
+    track_config,
+    write_csv,
 )
+from kse.io.atomic import write_text_atomic
+from kse.io.dataset import Dataset
 
 __all__ = ["confidence_section", "plot_fig3"]
 
 
 def confidence_section(
-    eval_q: list[_Query], fit_q: list[_Query], mixtures: Any, cfg: ExperimentConfig, out: Path
+    eval_q: list[Query], fit_q: list[Query], mixtures: Any, cfg: ExperimentConfig, out: Path
 ) -> dict[str, Any]:
     """Beside Table I: is this fix right? AUC-PR, R@100P and ECE of KSE-Net's mass within tau
     (the largest K first: the primary score) and the baselines per evaluation drive
     (kse.eval.confidence, docs/confidence.md); SUE's slope fitted on ``fit_q`` (the val
     drives). Writes confidence.json, confidence.md, pr_<condition>.png; returns the summary."""
-    from kse._io import write_json_atomic
     from kse.eval.confidence import (
         ConfidenceInputs,
         evaluate_confidence,
         format_confidence_table,
         plot_pr_curves,
     )
+    from kse.io.atomic import write_json_atomic
 
     ks = sorted(cfg.components, reverse=True)
     ev = [
@@ -59,7 +59,7 @@ def confidence_section(
 
 
 def plot_fig3(
-    eval_q: list[_Query],
+    eval_q: list[Query],
     mixtures: Any,
     cov_const: np.ndarray,
     cfg: ExperimentConfig,
@@ -133,13 +133,13 @@ def plot_fig3(
         }
         for p in panels
     ]
-    write_text_atomic(out / "fig3_coverage.csv", _csv(calib_rows))
+    write_text_atomic(out / "fig3_coverage.csv", write_csv(calib_rows))
     return calib_rows
 
 
-def _plot_consistency(
+def plot_consistency_panels(
     table: list[dict[str, Any]],
-    eval_q: list[_Query],
+    eval_q: list[Query],
     mixtures: Any,
     corr: dict[str, Any],
     cfg: ExperimentConfig,
@@ -150,13 +150,13 @@ def _plot_consistency(
     windowed NEES with its band, for the baseline (its first row), the paper's K=max row with the
     lowest mean d_err, and the recommended row."""
     import kse
-    from kse.consistency import ConsistencyPanel, plot_consistency
+    from kse.track.consistency import ConsistencyPanel, plot_consistency
 
     kmax = max(cfg.components)
     paper = [r for r in table if r["mixture"] == f"k{kmax}" and "error_model" not in r]
     best = min(paper, key=lambda r: np.mean([v["d_err"] for v in r["results"].values()]))
     picks = [next(r for r in table if r["mixture"] == "nkpm"), best]
-    rec = _recommended_row(table, corr)
+    rec = recommended_row(table, corr)
     if rec is not None:
         picks.append(table[rec - 1])
     files = []
@@ -168,9 +168,9 @@ def _plot_consistency(
                 q.tr.t,
                 q.tr.fix_xy,
                 mixtures(q, r["mixture"]),
-                _track_config(r, cfg, corr),
+                track_config(r, cfg, corr),
                 ground_truth=q.tr.gt_xy,
-                error_sigma=_error_sigma(r, q, sigmas),
+                error_sigma=row_error_sigma(r, q, sigmas),
             )
             on = np.asarray(res.initialized)
             gate = "" if r["level"] == 0 else f", {r['gating']} {r['level'] * 100:g}%"
@@ -191,8 +191,8 @@ def _plot_consistency(
     return files
 
 
-def _plot_trajectories(
-    eval_q: list[_Query],
+def plot_trajectories(
+    eval_q: list[Query],
     mixtures: Any,
     method: str,
     cfg: ExperimentConfig,
@@ -201,7 +201,7 @@ def _plot_trajectories(
     sigmas: Any = None,
 ) -> list[str]:
     import kse
-    from kse.plotting import plot_track
+    from kse.io.plotting import plot_track
 
     spec = recommended_spec(int(method[1:]), corr)
     label = RECOMMENDED_LABELS[spec["error_model"]]
@@ -212,9 +212,9 @@ def _plot_trajectories(
             q.tr.t,
             q.tr.fix_xy,
             mixtures(q, method),
-            _track_config(spec, cfg, corr),
+            track_config(spec, cfg, corr),
             ground_truth=q.tr.gt_xy,
-            error_sigma=_error_sigma(spec, q, sigmas),
+            error_sigma=row_error_sigma(spec, q, sigmas),
         )
         name = f"trajectory_{q.tr.condition}.png"
         plot_track(
@@ -233,13 +233,13 @@ def _plot_trajectories(
     return files
 
 
-def _report(
+def write_report(
     cfg: ExperimentConfig,
     table_md: str,
     calib: list[dict[str, Any]],
     traj: list[str],
     consistency: list[str],
-    state: _State,
+    state: State,
     ds: Dataset,
     recall: dict[str, Any] | None = None,
     vapor: dict[str, Any] | None = None,

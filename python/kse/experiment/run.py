@@ -12,50 +12,50 @@ from typing import Any
 
 import numpy as np
 
-from kse._io import write_json_atomic, write_text_atomic
-from kse.dataset import Dataset, Traversal
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.regime import regime_sigmas
 from kse.experiment.report import (
-    _plot_consistency,
-    _plot_trajectories,
-    _report,
     confidence_section,
+    plot_consistency_panels,
     plot_fig3,
+    plot_trajectories,
+    write_report,
 )
 from kse.experiment.steps import (
     ConstantCovariance,
     KseNetModel,
     NkpmBaseline,
+    Query,
+    State,
     UncertaintyModel,
-    _error_correlations,
-    _fit_data,
-    _log,
-    _prepare,
-    _Query,
-    _simulate,
-    _State,
+    error_correlations,
+    fit_data,
+    log,
     predict_all,
+    prepare,
+    simulate_world,
 )
 from kse.experiment.table import (
-    _recommended_row,
-    _run_table,
-    _table_csv,
-    _table_rows,
     format_table,
+    recommended_row,
     row_key,
+    run_table,
+    table_csv,
+    table_rows,
 )
 from kse.experiment.vapor import VaporModel
+from kse.io.atomic import write_json_atomic, write_text_atomic
+from kse.io.dataset import Dataset, Traversal
 
 __all__ = ["run_experiment"]
 
 
 def _table1(
-    eval_q: list[_Query],
+    eval_q: list[Query],
     mixtures: Any,
     corr: dict[str, Any],
     cfg: ExperimentConfig,
-    state: _State,
+    state: State,
     out: Path,
     progress: bool,
     fixes: Any = None,
@@ -67,14 +67,14 @@ def _table1(
     if state.done("table1") and table_path.is_file():
         return list(json.loads(table_path.read_text()))
     t0 = time.time()
-    rows = _table_rows(cfg, vapor=vapor)
+    rows = table_rows(cfg, vapor=vapor)
     # rows of an interrupted table (written after every row) are not run again
     partial = out / "table1.partial.json"
     done = {}
     if partial.is_file():
         done = {row_key(r): r["results"] for r in json.loads(partial.read_text())}
-        _log(f"Table I: {len(done)} rows from {partial.name}")
-    table = _run_table(
+        log(f"Table I: {len(done)} rows from {partial.name}")
+    table = run_table(
         rows, eval_q, mixtures, corr, cfg, progress, fixes, sigmas, done,
         on_row=lambda t: write_json_atomic(partial, t),
     )  # fmt: skip
@@ -84,7 +84,7 @@ def _table1(
     return table
 
 
-def _recall(refs: list[Traversal], eval_q: list[_Query]) -> dict[str, Any]:
+def _recall(refs: list[Traversal], eval_q: list[Query]) -> dict[str, Any]:
     """Recall@N of the global retrieval at 25 / 10 m per evaluation drive (kse.frontend.recall),
     against every reference's label; {} when the dataset keeps no candidates."""
     from kse.frontend.recall import recall_at_n_xy
@@ -103,9 +103,9 @@ def _vapor(
     cfg: ExperimentConfig,
     ds: Dataset,
     refs: list[Traversal],
-    eval_q: list[_Query],
+    eval_q: list[Query],
     out: Path,
-    state: _State,
+    state: State,
     progress: bool,
 ) -> VaporModel | None:
     """Table I's row 1: the VAPOR-style pose regressor, trained on the reference drives'
@@ -114,7 +114,7 @@ def _vapor(
     if not cfg.vapor:
         return None
     if ds.manifest.get("meta", {}).get("generator") != "kse.sim":
-        _log("VAPOR (row 1) skipped: it renders the simulated world, and this dataset is not one")
+        log("VAPOR (row 1) skipped: it renders the simulated world, and this dataset is not one")
         return None
     vapor = VaporModel(cfg, out, state, progress)
     vapor.run(ds, refs, eval_q)
@@ -122,7 +122,7 @@ def _vapor(
 
 
 def _vapor_summary(
-    vapor: VaporModel | None, table: list[dict[str, Any]], eval_q: list[_Query]
+    vapor: VaporModel | None, table: list[dict[str, Any]], eval_q: list[Query]
 ) -> dict[str, Any] | None:
     """summary.json's "vapor": its fixes' error per condition, its rows, its config."""
     if vapor is None:
@@ -144,20 +144,20 @@ def run_experiment(
     cfg.validate()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    state = _State(out, cfg)
+    state = State(out, cfg)
     t_start = time.time()
     torch.set_num_threads(cfg.threads or max(1, os.cpu_count() or 1))
 
     # 1. dataset, and the training / evaluation queries
     ds_dir = Path(cfg.dataset) if cfg.dataset else out / "dataset"
-    _simulate(cfg, state, ds_dir, out, progress)
+    simulate_world(cfg, state, ds_dir, out, progress)
     ds = Dataset.open(ds_dir)
     refs = [ds.load(name) for name in ds.references()]
-    train_q = _prepare(ds, "train", cfg.len, refs)
-    eval_q = _prepare(ds, "eval", cfg.len, refs)
-    val_q = _prepare(ds, "val", cfg.len, refs, required=False)  # held-out drives (recalibration)
+    train_q = prepare(ds, "train", cfg.len, refs)
+    eval_q = prepare(ds, "eval", cfg.len, refs)
+    val_q = prepare(ds, "val", cfg.len, refs, required=False)  # held-out drives (recalibration)
     conditions = [q.tr.condition for q in eval_q]
-    data = _fit_data(train_q, cfg)
+    data = fit_data(train_q, cfg)
 
     # 2.-4. the uncertainty models: KSE-Net per K (trained, recalibrated on the held-out drives,
     # then predicted in one step), the constant covariance and the n_kpm baseline
@@ -174,12 +174,12 @@ def run_experiment(
     # 4a. Table I's row 1: the VAPOR-style pose regressor (fixes of its own)
     vapor = _vapor(cfg, ds, refs, eval_q, out, state, progress)
 
-    def mixtures(q: _Query, method: str) -> np.ndarray:
+    def mixtures(q: Query, method: str) -> np.ndarray:
         if method == "vapor" and vapor is not None:
             return vapor.params(q)
         return models[method].params(q)
 
-    def fixes(q: _Query, method: str) -> np.ndarray:
+    def fixes(q: Query, method: str) -> np.ndarray:
         if method == "vapor" and vapor is not None:
             return vapor.fixes(q)
         assert q.tr.fix_xy is not None
@@ -187,7 +187,7 @@ def run_experiment(
 
     # 4b.-c. time correlation of the fix errors per uncertainty model, and the correlated part's
     # size per recalibration regime, on the held-out drives (the training drives without them)
-    corr = _error_correlations(val_q or train_q, mixtures, cfg, out)
+    corr = error_correlations(val_q or train_q, mixtures, cfg, out)
     sigmas = regime_sigmas(nets, val_q or train_q, mixtures, corr, cfg, out)
 
     # 5. Fig. 3
@@ -204,12 +204,12 @@ def run_experiment(
     )
     md = format_table(table, conditions, eval_q, const.cov, own)
     write_text_atomic(out / "table1.md", md)
-    write_text_atomic(out / "table1.csv", _table_csv(table, conditions))
+    write_text_atomic(out / "table1.csv", table_csv(table, conditions))
     confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)  # kse.eval
     # 7. trajectories + report
     kfig = max(cfg.components)
-    traj = _plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
-    consistency = _plot_consistency(table, eval_q, mixtures, corr, cfg, out, sigmas)
+    traj = plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
+    consistency = plot_consistency_panels(table, eval_q, mixtures, corr, cfg, out, sigmas)
     summary = {
         "config": asdict(cfg),
         "recall": _recall(refs, eval_q),
@@ -217,7 +217,7 @@ def run_experiment(
         "table1": table,
         "calibration": calib_rows,
         "error_correlation": corr,
-        "recommended_row": _recommended_row(table, corr),
+        "recommended_row": recommended_row(table, corr),
         "vapor": vapor_info,
         "confidence": {k: v for k, v in confidence.items() if k != "markdown"},
         "figures": {
@@ -230,7 +230,7 @@ def run_experiment(
         "dataset": str(ds_dir),
     }
     write_json_atomic(out / "summary.json", summary)
-    report = _report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
+    report = write_report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
                      vapor_info, confidence)  # fmt: skip
     write_text_atomic(out / "report.md", report)
     return summary

@@ -15,13 +15,13 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from kse import _core
-from kse import evaluation as ev
-from kse._io import atomic_write, write_json_atomic
-from kse._resume import config_differences
-from kse.dataset import Dataset, Traversal
 from kse.dkpm import dkpm_for_traversal
-from kse.error_correlation import INLIER_D2_99, estimate_error_correlation
+from kse.eval import measurement as ev
 from kse.experiment.config import ExperimentConfig
+from kse.io.atomic import atomic_write, write_json_atomic
+from kse.io.dataset import Dataset, Traversal
+from kse.io.resume import config_differences
+from kse.track.error_correlation import INLIER_D2_99, estimate_error_correlation
 
 __all__ = [
     "ConstantCovariance",
@@ -38,7 +38,7 @@ __all__ = [
 RESUME_IGNORED = ("name", "plot_every", "device", "packed_training", "threads")
 
 
-class _State:
+class State:
     def __init__(self, out: Path, cfg: ExperimentConfig) -> None:
         self.path = out / "state.json"
         cfg_d = asdict(cfg)
@@ -67,11 +67,11 @@ class _State:
         write_json_atomic(self.path, self.d)
 
 
-def _log(msg: str) -> None:
+def log(msg: str) -> None:
     print(f"[kse experiment] {msg}", flush=True)
 
 
-def _save_npz(path: Path, **arrays: np.ndarray) -> None:
+def save_npz(path: Path, **arrays: np.ndarray) -> None:
     savez: Any = np.savez  # numpy's stub types **kwds as its allow_pickle flag
     with atomic_write(path, "wb") as f:
         savez(f, **arrays)
@@ -94,7 +94,7 @@ def _split_train_val(n: int, frac: float, seed: int) -> tuple[np.ndarray, np.nda
 
 
 @dataclass
-class _Query:
+class Query:
     """One evaluation or training traversal, ready for the models and filters."""
 
     tr: Traversal
@@ -105,9 +105,9 @@ class _Query:
     refs: np.ndarray  # (N,) str: the fix's reference traversal, "" where there is no fix
 
 
-def _prepare(
+def prepare(
     ds: Dataset, split: str, length: int, refs: list[Traversal], required: bool = True
-) -> list[_Query]:
+) -> list[Query]:
     """The query traversals of one split with their D_kpm; refs: the dataset's references (read
     once by the caller, in Dataset.references() order)."""
     ref_sizes = [r.frame_sizes() for r in refs]
@@ -115,7 +115,7 @@ def _prepare(
     for tr in ds.queries(split=split):
         rows, mask, n_kpm = dkpm_for_traversal(tr, length, ref_sizes or None)
         names = tr.fix_references([r.name for r in refs])
-        out.append(_Query(tr, rows, mask, tr.error_car(), np.asarray(n_kpm), names))
+        out.append(Query(tr, rows, mask, tr.error_car(), np.asarray(n_kpm), names))
     if not out and required:
         raise ValueError(f"{ds.root}: the dataset has no {split!r} query traversals")
     return out
@@ -126,15 +126,15 @@ class FitData:
     """What the uncertainty models are fitted on: the training queries with the indices of their
     training / validation frames (with a fix), and those rows stacked."""
 
-    parts_tr: list[tuple[_Query, np.ndarray]]
-    parts_va: list[tuple[_Query, np.ndarray]]
-    data_tr: Any  # kse.train.TrainData
+    parts_tr: list[tuple[Query, np.ndarray]]
+    parts_va: list[tuple[Query, np.ndarray]]
+    data_tr: Any  # kse.net.train.TrainData
     data_va: Any
 
 
-def _fit_data(train_q: list[_Query], cfg: ExperimentConfig) -> FitData:
+def fit_data(train_q: list[Query], cfg: ExperimentConfig) -> FitData:
     """Train / validation split of the training queries (per traversal, contiguous blocks)."""
-    from kse.train import TrainData
+    from kse.net.train import TrainData
 
     parts_tr, parts_va = [], []
     for i, q in enumerate(train_q):
@@ -144,7 +144,7 @@ def _fit_data(train_q: list[_Query], cfg: ExperimentConfig) -> FitData:
         parts_tr.append((q, idx_tr))
         parts_va.append((q, idx_va))
 
-    def stack(parts: list[tuple[_Query, np.ndarray]]) -> TrainData:
+    def stack(parts: list[tuple[Query, np.ndarray]]) -> TrainData:
         return TrainData(
             np.concatenate([q.dkpm[i] for q, i in parts]),
             np.concatenate([q.mask[i] for q, i in parts]),
@@ -154,8 +154,8 @@ def _fit_data(train_q: list[_Query], cfg: ExperimentConfig) -> FitData:
     return FitData(parts_tr, parts_va, stack(parts_tr), stack(parts_va))
 
 
-def _simulate(
-    cfg: ExperimentConfig, state: _State, ds_dir: Path, out: Path, progress: bool
+def simulate_world(
+    cfg: ExperimentConfig, state: State, ds_dir: Path, out: Path, progress: bool
 ) -> None:
     """Step 1: simulate the world into ds_dir (unless done or a dataset is given)."""
     if cfg.dataset or state.done("dataset"):
@@ -163,7 +163,7 @@ def _simulate(
     from kse.sim import SimConfig, error_summary, plot_error_histograms, simulate
 
     t0 = time.time()
-    _log(f"simulating the world (profile {cfg.sim_profile}) -> {ds_dir}")
+    log(f"simulating the world (profile {cfg.sim_profile}) -> {ds_dir}")
     sim_cfg = SimConfig.load(cfg.sim_config, profile=cfg.sim_profile)
     sim_cfg.seed = cfg.seed
     ds = simulate(sim_cfg, ds_dir, progress=progress)
@@ -185,7 +185,7 @@ class UncertaintyModel(Protocol):
 
     def fit(self, data: FitData) -> None: ...
 
-    def params(self, q: _Query) -> np.ndarray: ...
+    def params(self, q: Query) -> np.ndarray: ...
 
 
 class ConstantCovariance:
@@ -199,7 +199,7 @@ class ConstantCovariance:
     def fit(self, data: FitData) -> None:
         self.cov = ev.constant_covariance(data.data_va.err.astype(np.float64))
 
-    def params(self, q: _Query) -> np.ndarray:
+    def params(self, q: Query) -> np.ndarray:
         assert self.cov is not None, "fit first"
         return np.repeat(ev.params_from_covs(self.cov), len(q.tr), axis=0)
 
@@ -218,7 +218,7 @@ class NkpmBaseline:
         for q, idx in data.parts_tr:
             self.models[q.tr.condition] = ev.NkpmModel.fit(q.n_kpm[idx], q.err[idx], self.bins)
 
-    def params(self, q: _Query) -> np.ndarray:
+    def params(self, q: Query) -> np.ndarray:
         return self.models[q.tr.condition].params(q.n_kpm)
 
 
@@ -230,7 +230,7 @@ class KseNetModel:
     ``raw_params`` the network's own output."""
 
     def __init__(
-        self, k: int, cfg: ExperimentConfig, out: Path, state: _State, progress: bool
+        self, k: int, cfg: ExperimentConfig, out: Path, state: State, progress: bool
     ) -> None:
         self.k, self.cfg, self.state, self.progress = k, cfg, state, progress
         self.key = f"k{k}"
@@ -238,36 +238,36 @@ class KseNetModel:
         self.path = self.dir / "kse_net.pt"
         self.predictions: dict[str, np.ndarray] = {}
 
-    def _recalibration(self, model: Any, calib: list[_Query]) -> Any:
-        """kse.calibration fitted on the model's raw output for the fixes of the held-out
+    def _recalibration(self, model: Any, calib: list[Query]) -> Any:
+        """kse.net.recalibration fitted on the model's raw output for the fixes of the held-out
         drives; None without them (or with too few fixes)."""
-        from kse.calibration import MIN_FIXES, fit_model_recalibration
+        from kse.net.recalibration import MIN_FIXES, fit_model_recalibration
 
         parts = [(q, np.flatnonzero(np.all(np.isfinite(q.err), axis=1))) for q in calib]
         n = sum(len(i) for _, i in parts)
         if not self.cfg.recalibrate or n < MIN_FIXES:
             if self.cfg.recalibrate:
-                _log(f"K={self.k}: {n} held-out val fixes (< {MIN_FIXES}): not recalibrated")
+                log(f"K={self.k}: {n} held-out val fixes (< {MIN_FIXES}): not recalibrated")
             return None
         dkpm = np.concatenate([q.dkpm[i] for q, i in parts])
         mask = np.concatenate([q.mask[i] for q, i in parts])
         err = np.concatenate([q.err[i] for q, i in parts])
         refs = np.concatenate([q.refs[i] for q, i in parts])
         rc = fit_model_recalibration(model, dkpm, mask, err, references=refs, seed=self.cfg.seed)
-        _log(f"K={self.k}: recalibrated on {n} held-out val fixes: {rc}")
+        log(f"K={self.k}: recalibrated on {n} held-out val fixes: {rc}")
         return rc
 
-    def fit(self, data: FitData, calib: list[_Query] | None = None) -> None:
-        from kse.checkpoint import load_checkpoint
-        from kse.model import ModelConfig
-        from kse.predictor import export_model
-        from kse.train import TrainConfig, train
+    def fit(self, data: FitData, calib: list[Query] | None = None) -> None:
+        from kse.net.checkpoint import load_checkpoint
+        from kse.net.model import ModelConfig
+        from kse.net.predictor import export_model
+        from kse.net.train import TrainConfig, train
 
         cfg, k, step = self.cfg, self.k, f"train_k{self.k}"
         if self.state.done(step):
             return
         t0 = time.time()
-        _log(
+        log(
             f"training KSE-Net K={k}: {len(data.data_tr)} training / {len(data.data_va)} "
             f"validation fixes, {cfg.epochs} epochs"
         )
@@ -310,25 +310,25 @@ class KseNetModel:
             },
         )
 
-    def params(self, q: _Query) -> np.ndarray:
+    def params(self, q: Query) -> np.ndarray:
         return self.predictions[f"{q.tr.name}/{self.key}"].astype(np.float64)
 
     def recalibration(self) -> Any:
         """The Recalibration exported with the model (state.json's train_k<K>), or None."""
-        from kse.calibration import Recalibration
+        from kse.net.recalibration import Recalibration
 
         d = self.state.d["done"].get(f"train_k{self.k}", {})
         rc = d.get("recalibration") if isinstance(d, dict) else None
         return None if rc is None else Recalibration.from_dict(rc)
 
-    def regimes(self, q: _Query) -> np.ndarray:
+    def regimes(self, q: Query) -> np.ndarray:
         """The recalibration's regime of every fix of q (all 0 without one)."""
         rc = self.recalibration()
         if rc is None:
             return np.zeros(len(q.tr), dtype=np.int64)
         return np.asarray(rc.regimes(q.dkpm, q.mask, q.refs))
 
-    def raw_params(self, q: _Query) -> np.ndarray:
+    def raw_params(self, q: Query) -> np.ndarray:
         """The network's output before the recalibration (= params without one)."""
         key = f"{q.tr.name}/{self.key}/raw"
         return (self.predictions[key] if key in self.predictions else self.params(q)).astype(
@@ -336,9 +336,9 @@ class KseNetModel:
         )
 
 
-def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, out: Path) -> None:
+def predict_all(nets: list[KseNetModel], queries: list[Query], state: State, out: Path) -> None:
     """Step 3: every net's mixtures of every query, in one predictions.npz (resumable)."""
-    from kse.predictor import load_model
+    from kse.net.predictor import load_model
 
     pred_path = out / "predictions.npz"
     if not state.done("predict"):
@@ -351,7 +351,7 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
                 if pred.recalibration is not None:
                     raw = pred.predict(q.dkpm, q.mask, calibrated=False)
                     arrays[f"{q.tr.name}/{net.key}/raw"] = raw
-        _save_npz(pred_path, **arrays)
+        save_npz(pred_path, **arrays)
         state.mark("predict", time.time() - t0)
     with np.load(pred_path) as z:
         preds = {key: z[key] for key in z.files}
@@ -363,8 +363,8 @@ def predict_all(nets: list[KseNetModel], queries: list[_Query], state: _State, o
 # time correlation of the fix errors
 
 
-def _error_correlations(
-    train_q: list[_Query], mixtures: Any, cfg: ExperimentConfig, out: Path
+def error_correlations(
+    train_q: list[Query], mixtures: Any, cfg: ExperimentConfig, out: Path
 ) -> dict[str, dict[str, Any]]:
     """(share, tau, max_sigma) of each uncertainty model's fix errors, estimated on the training
     traversals (never the evaluation ones), written to error_correlation.json and beside each
@@ -388,7 +388,7 @@ def _error_correlations(
         inl = np.concatenate(d2) < INLIER_D2_99
         max_sigma = float(np.sqrt(c.share * np.median(np.concatenate(var)[inl])))
         result[method] = {**c.to_json(), "max_sigma": max_sigma if c.share > 0 else None}
-        _log(
+        log(
             f"fix-error correlation ({method}): share {c.share:.2f}, tau {c.tau:.1f} s, "
             f"max sigma {max_sigma:.2f} m"
         )

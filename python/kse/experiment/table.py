@@ -8,7 +8,7 @@ level > 0), None where the row is not run at that level. ``order`` says how rows
 ``"level"`` = for each level, every template that applies; ``"template"`` = for each template,
 every level. The result is the paper's Table I (§IV-C) followed by the same models with the
 time-correlated fix-error state (docs/filters.md). Row 1 is the VAPOR-style pose regressor
-(kse.vapor) in the GSF, as in the paper; it is the one model with fixes of its own (``fixes``),
+(kse.net.vapor) in the GSF, as in the paper; it is the one model with fixes of its own (``fixes``),
 and it is left out with ``vapor: false`` or on a dataset that kse.sim did not write.
 """
 
@@ -21,9 +21,10 @@ from typing import Any
 
 import numpy as np
 
+from kse.eval.metrics import track_metrics
 from kse.experiment.config import ExperimentConfig
-from kse.experiment.steps import _Query
-from kse.metrics import track_metrics
+from kse.experiment.steps import Query
+from kse.track.configure import RECOMMENDED
 
 __all__ = [
     "RECOMMENDED",
@@ -113,7 +114,7 @@ def _section_models(section: Section, cfg: ExperimentConfig, vapor: bool) -> lis
     return out
 
 
-def _table_rows(cfg: ExperimentConfig, vapor: bool | None = None) -> list[dict[str, Any]]:
+def table_rows(cfg: ExperimentConfig, vapor: bool | None = None) -> list[dict[str, Any]]:
     """Table I's layout: one spec (group, mixture, label, filter, gating, level[, error_model])
     per row, from TABLE_SECTIONS; vapor: whether the VAPOR row is run (default cfg.vapor)."""
     vapor = cfg.vapor if vapor is None else vapor
@@ -141,7 +142,7 @@ def _table_rows(cfg: ExperimentConfig, vapor: bool | None = None) -> list[dict[s
     return rows
 
 
-def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None) -> Any:
+def track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None) -> Any:
     import kse
 
     tc = kse.TrackConfig(filter=spec["filter"], gating=spec["gating"], reject_level=spec["level"])
@@ -157,7 +158,7 @@ def _track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None)
     return tc.with_overrides(cfg.track, prefix="track")
 
 
-def _error_sigma(spec: dict[str, Any], q: _Query, sigmas: Any) -> np.ndarray | None:
+def row_error_sigma(spec: dict[str, Any], q: Query, sigmas: Any) -> np.ndarray | None:
     """run_track's error_sigma for a row: the per-regime sizes of its model for q's fixes
     (``sigmas(q, mixture)``) on "regime" rows, None elsewhere."""
     if spec.get("error_model") != "regime":
@@ -167,9 +168,9 @@ def _error_sigma(spec: dict[str, Any], q: _Query, sigmas: Any) -> np.ndarray | N
     return np.asarray(sigmas(q, spec["mixture"]), np.float64)
 
 
-def _run_table(
+def run_table(
     rows_spec: list[dict[str, Any]],
-    eval_q: list[_Query],
+    eval_q: list[Query],
     mixtures: Any,
     corr: dict[str, Any],
     cfg: ExperimentConfig,
@@ -211,9 +212,9 @@ def _run_table(
                 q.tr.t,
                 fix,
                 mixtures(q, spec["mixture"]),
-                _track_config(spec, cfg, corr),
+                track_config(spec, cfg, corr),
                 ground_truth=q.tr.gt_xy,
-                error_sigma=_error_sigma(spec, q, sigmas),
+                error_sigma=row_error_sigma(spec, q, sigmas),
             )
             row["results"][q.tr.condition] = track_metrics(res)
             bar.update(1)
@@ -238,7 +239,6 @@ def row_key(spec: dict[str, Any]) -> tuple[Any, ...]:
 # restart). Its error model (the share model or the size per recalibration regime) is the one
 # each run's held-out val drives choose (regime._choose_error_model, corr[key]["error_model"]);
 # "regime" when the file does not say.
-RECOMMENDED = {"filter": "gsf", "gating": "mixture_chi2", "level": 0.01}
 RECOMMENDED_LABELS = {"correlated": "GSF + corr.", "regime": "GSF + regime corr."}
 
 
@@ -255,7 +255,7 @@ def recommended_spec(kmax: int, corr: dict[str, Any] | None) -> dict[str, Any]:
     return {**RECOMMENDED, "mixture": key, "error_model": model}
 
 
-def _recommended_row(table: list[dict[str, Any]], corr: dict[str, Any] | None) -> int | None:
+def recommended_row(table: list[dict[str, Any]], corr: dict[str, Any] | None) -> int | None:
     kmax = max((int(r["mixture"][1:]) for r in table if r["mixture"].startswith("k")), default=0)
     spec = recommended_spec(kmax, corr)
     for r in table:
@@ -264,7 +264,7 @@ def _recommended_row(table: list[dict[str, Any]], corr: dict[str, Any] | None) -
     return None
 
 
-def _mean_fix_error(q: _Query) -> float:
+def _mean_fix_error(q: Query) -> float:
     e = q.err[np.all(np.isfinite(q.err), axis=1)]
     return float(np.mean(np.linalg.norm(e, axis=1)))
 
@@ -272,7 +272,7 @@ def _mean_fix_error(q: _Query) -> float:
 def format_table(
     table: list[dict[str, Any]],
     conditions: list[str],
-    eval_q: list[_Query],
+    eval_q: list[Query],
     cov_const: np.ndarray | None = None,
     own_fix_error: dict[str, dict[str, float]] | None = None,
 ) -> str:
@@ -313,7 +313,7 @@ def format_table(
     return "\n".join(lines) + "\n"
 
 
-def _csv(rows: list[dict[str, Any]]) -> str:
+def write_csv(rows: list[dict[str, Any]]) -> str:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
@@ -321,7 +321,7 @@ def _csv(rows: list[dict[str, Any]]) -> str:
     return buf.getvalue()
 
 
-def _table_csv(table: list[dict[str, Any]], conditions: list[str]) -> str:
+def table_csv(table: list[dict[str, Any]], conditions: list[str]) -> str:
     rows = []
     for r in table:
         for c in conditions:
@@ -348,4 +348,4 @@ def _table_csv(table: list[dict[str, Any]], conditions: list[str]) -> str:
                     "n_restarts": res["n_restarts"],
                 }
             )
-    return _csv(rows)
+    return write_csv(rows)

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""The VAPOR baseline of Table I's row 1 in the experiment (kse.vapor, docs/experiment.md).
+"""The VAPOR baseline of Table I's row 1 in the experiment (kse.net.vapor, docs/experiment.md).
 
 Three resumable steps, each recorded in state.json: ``vapor_render`` renders the reference
 traversals (every ``ref_stride``-th frame) and every evaluation query at low resolution with
@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from kse.dataset import Dataset, Traversal, car_from_inertial
 from kse.experiment.config import ExperimentConfig
-from kse.experiment.steps import _log, _Query, _save_npz, _State
+from kse.experiment.steps import Query, State, log, save_npz
+from kse.io.dataset import Dataset, Traversal, car_from_inertial
 
 __all__ = ["VaporModel", "simulated_world"]
 
@@ -103,8 +103,8 @@ class VaporModel:
 
     key = "vapor"
 
-    def __init__(self, cfg: ExperimentConfig, out: Path, state: _State, progress: bool) -> None:
-        from kse.vapor import VaporConfig
+    def __init__(self, cfg: ExperimentConfig, out: Path, state: State, progress: bool) -> None:
+        from kse.net.vapor import VaporConfig
 
         self.cfg, self.state, self.progress = cfg, state, progress
         self.vcfg = VaporConfig.from_dict(cfg.vapor_options)
@@ -159,7 +159,7 @@ class VaporModel:
                 owner.append(tr)
         n = sum(len(t[1]) for t in tasks)
         jobs = max(1, min(self.jobs, len(tasks)))
-        _log(
+        log(
             f"VAPOR: rendering {n} frames at {size[0]}x{size[1]} ({len(todo)} traversals, "
             f"{jobs} process{'es' if jobs > 1 else ''})"
         )
@@ -185,7 +185,7 @@ class VaporModel:
                 tr = owner[k]
                 if k + 1 == len(tasks) or owner[k + 1] is not tr:
                     imgs_tr = np.concatenate(parts)
-                    _save_npz(rdir / f"{tr.name}.npz", images=imgs_tr, frames=self._frames(tr))
+                    save_npz(rdir / f"{tr.name}.npz", images=imgs_tr, frames=self._frames(tr))
                     parts = []
         finally:
             bar.close()
@@ -194,7 +194,7 @@ class VaporModel:
 
     def _train(self, refs: list[Traversal], renders: dict[str, np.ndarray]) -> Any:
         """Step vapor_train: on the references' images, GPS labels and headings only."""
-        from kse.vapor import load_vapor, train_vapor
+        from kse.net.vapor import load_vapor, train_vapor
 
         path = self.dir / "model.pt"
         if self.state.done("vapor_train") and path.is_file():
@@ -205,7 +205,7 @@ class VaporModel:
             [(r.gps_xy if r.gps_xy is not None else r.gt_xy)[self._frames(r)] for r in refs]
         )
         head = np.concatenate([r.gt_heading[self._frames(r)] for r in refs])
-        _log(f"VAPOR: training on {len(imgs)} reference images, {self.vcfg.epochs} epochs")
+        log(f"VAPOR: training on {len(imgs)} reference images, {self.vcfg.epochs} epochs")
         reg, hist = train_vapor(imgs, pos, head, self.vcfg, seed=self.seed, progress=self.progress)
         reg.save(path, {"n_train": len(imgs), "loss": hist})
         self.state.mark(
@@ -213,7 +213,7 @@ class VaporModel:
         )
         return reg
 
-    def run(self, ds: Dataset, refs: list[Traversal], eval_q: list[_Query]) -> None:
+    def run(self, ds: Dataset, refs: list[Traversal], eval_q: list[Query]) -> None:
         """The three steps (each skipped when state.json has it and its file is there)."""
         pred_path = self.dir / "predictions.npz"
         if not (self.state.done("vapor_predict") and pred_path.is_file()):
@@ -232,24 +232,24 @@ class VaporModel:
                     f"{q.tr.name}/covs": p.gmm.covs,
                     f"{q.tr.name}/samples": p.samples.astype(np.float32),
                 }
-            _save_npz(pred_path, **arrays)
+            save_npz(pred_path, **arrays)
             self.state.mark("vapor_predict", time.time() - t0)
         with np.load(pred_path) as z:
             self.pred = {k: z[k] for k in z.files}
         for cond, v in self.fix_error_summary(eval_q).items():
-            _log(f"VAPOR {cond}: fix error mean {v['mean']:.1f} m, median {v['median']:.1f} m")
+            log(f"VAPOR {cond}: fix error mean {v['mean']:.1f} m, median {v['median']:.1f} m")
 
-    def fixes(self, q: _Query) -> np.ndarray:
+    def fixes(self, q: Query) -> np.ndarray:
         return self.pred[f"{q.tr.name}/fix_xy"].astype(np.float64)
 
-    def params(self, q: _Query) -> np.ndarray:
+    def params(self, q: Query) -> np.ndarray:
         return self.pred[f"{q.tr.name}/params"].astype(np.float64)
 
-    def errors(self, q: _Query) -> np.ndarray:
+    def errors(self, q: Query) -> np.ndarray:
         """(N, 2) e = r_gt - fix in the query's car frame (ground-truth heading)."""
         return car_from_inertial(q.tr.gt_xy - self.fixes(q), q.tr.gt_heading)
 
-    def fix_error_summary(self, eval_q: list[_Query]) -> dict[str, dict[str, float]]:
+    def fix_error_summary(self, eval_q: list[Query]) -> dict[str, dict[str, float]]:
         """Mean / median |e| (m) of VAPOR's fixes per condition."""
         out = {}
         for q in eval_q:

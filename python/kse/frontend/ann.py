@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from kse._io import atomic_write
 from kse.frontend.retrieval import GlobalIndex, check_queries, faiss_available, unit_grid
+from kse.io.atomic import atomic_write
 
 __all__ = ["ANN_FILE", "BACKENDS", "IvfConfig", "IvfIndex", "build_ivf", "open_global_index"]
 

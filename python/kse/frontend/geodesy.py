@@ -46,6 +46,7 @@ __all__ = [
     "check_latlon",
     "heading_from_track",
     "latlon_problem",
+    "parse_origin",
     "scale_error",
 ]
 
@@ -204,6 +205,23 @@ class LocalFrame:
             return cls(float(obj["lat0"]), float(obj["lon0"]), float(obj.get("h0", 0.0)))
         except (KeyError, TypeError, ValueError) as exc:
             raise ValueError(f"{where}: {exc}") from None
+
+
+def parse_origin(text: str | None, arg: str = "--origin") -> LocalFrame | None:
+    """``LAT,LON[,H]`` (degrees, metres) as the LocalFrame centred there (None: not given);
+    ValueError naming ``arg`` when it is not two or three numbers or lies off the globe."""
+    if text is None:
+        return None
+    try:
+        parts = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{arg} must be LAT,LON[,H] in degrees, got {text!r}") from None
+    if len(parts) not in (2, 3):
+        raise ValueError(f"{arg} must be LAT,LON[,H] in degrees, got {text!r}")
+    try:
+        return LocalFrame(*parts)
+    except ValueError as exc:  # latitude / longitude out of range
+        raise ValueError(f"{arg} {text!r}: {exc}") from None
 
 
 def heading_from_track(xy: np.ndarray, baseline: float = 2.0) -> np.ndarray:

@@ -78,7 +78,7 @@ def _open(path: str | os.PathLike[str], mode: str) -> h5py.File:
         raise ValueError(f"{p}: not a readable HDF5 file ({exc})") from None
 
 
-def _features_of(g: h5py.Group, name: str, src: str) -> Features:
+def features_of(g: h5py.Group, name: str, src: str) -> Features:
     for key in ("keypoints", "descriptors"):
         if key not in g:
             raise ValueError(f"{src}: image {name!r} has no dataset {key!r}")
@@ -110,7 +110,7 @@ def read_features(
         for name in wanted:
             if name not in f:
                 raise ValueError(f"{path}: no features for image {name!r}")
-            out[name] = _features_of(f[name], name, str(path))
+            out[name] = features_of(f[name], name, str(path))
     return out
 
 
@@ -283,6 +283,6 @@ def read_pairs(path: str | os.PathLike[str]) -> list[tuple[str, str]]:
 
 
 def write_pairs(path: str | os.PathLike[str], pairs: Iterable[tuple[str, str]]) -> None:
-    from kse._io import write_text_atomic
+    from kse.io.atomic import write_text_atomic
 
     write_text_atomic(path, "".join(f"{a} {b}\n" for a, b in pairs))

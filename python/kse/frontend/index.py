@@ -31,7 +31,6 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from kse._io import atomic_write, write_json_atomic
 from kse.frontend.ann import ANN_FILE, IvfConfig, IvfIndex, build_ivf, open_global_index
 from kse.frontend.features import Extractor, Features, read_image
 from kse.frontend.geodesy import LocalFrame
@@ -40,6 +39,7 @@ from kse.frontend.manifest import Manifest, ManifestTraversal
 from kse.frontend.parallel import ThreadExtractors, check_jobs, ordered_map
 from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, unit_grid
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
+from kse.io.atomic import atomic_write, write_json_atomic
 
 __all__ = ["ReferenceIndex", "ReferenceTable", "build_index", "extract_image"]
 
@@ -202,7 +202,7 @@ class ReferenceIndex:
     def features(self, i: int) -> Features:
         """The local features of reference i (a new Features object on read-only arrays that
         may be shared with other calls)."""
-        from kse.frontend.hloc import _features_of
+        from kse.frontend.hloc import features_of
 
         i = int(i)
         with self._h5_lock:
@@ -214,7 +214,7 @@ class ReferenceIndex:
                 self._h5 = h5py.File(self.root / "features.h5", "r")
             h5 = self._h5
         name = self.refs.paths[i]
-        feat = _features_of(h5[name], name, str(self.root / "features.h5"))
+        feat = features_of(h5[name], name, str(self.root / "features.h5"))
         for a in (feat.keypoints, feat.scores, feat.descriptors, feat.classes):
             if a is not None:
                 a.flags.writeable = False

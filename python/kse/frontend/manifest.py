@@ -322,7 +322,7 @@ def write_manifest(
 ) -> None:
     """Write traversals as a manifest CSV (lat/lon when a frame is given, else x/y), with a
     ``gps_sigma`` column (empty cells where unknown) when any traversal states accuracies."""
-    from kse._io import atomic_write
+    from kse.io.atomic import atomic_write
 
     for tr in traversals:
         _check_gps_sigma(tr, str(csv_path))

@@ -7,7 +7,7 @@ references by cosine, keypoint matching with each, **geometric verification** of
 = the one with the most verified inliers (ties: the better retrieval rank), as hloc and
 Patch-NetVLAD re-rank. The fix is that reference's GPS position -- or no fix (NaN) when even
 the best has fewer than ``min_inliers`` verified inliers. The stored matches (the rows of
-D_kpm) are the verified ones. The results go to the kse dataset format (kse.dataset), so
+D_kpm) are the verified ones. The results go to the kse dataset format (kse.io.dataset), so
 training, experiments and filters run on real drives unchanged. Frames are processed by a pool
 of ``jobs`` threads (SIFT, BLAS and USAC release the GIL) with results in input order,
 identical to a serial run. Work is checkpointed in chunks: an interrupted run resumes.
@@ -27,8 +27,6 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kse._io import atomic_write, write_json_atomic
-from kse.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 from kse.frontend.features import Extractor, Features, make_extractor
 from kse.frontend.index import ReferenceIndex, ReferenceTable, extract_image
 from kse.frontend.manifest import ManifestTraversal
@@ -36,6 +34,8 @@ from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher, match_all
 from kse.frontend.parallel import ThreadExtractors, check_jobs, default_jobs, ordered_map
 from kse.frontend.semantics import LabelSource, NoLabels
 from kse.frontend.verify import VerifyConfig, verify_matches
+from kse.io.atomic import atomic_write, write_json_atomic
+from kse.io.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 
 __all__ = [
     "DEFAULT_MIN_INLIERS",

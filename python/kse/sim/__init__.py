@@ -2,7 +2,7 @@
 """kse.sim: the simulated driving world (docs/simulator.md).
 
 ``SimConfig.load(path, profile)`` -> ``build_world(cfg)`` -> ``simulate(cfg, out_dir)``
-writes a kse dataset (kse.dataset) with reference and query traversals whose fixes come out of
+writes a kse dataset (kse.io.dataset) with reference and query traversals whose fixes come out of
 a simulated retrieval pipeline (global top-n, most keypoint matches wins).
 """
 

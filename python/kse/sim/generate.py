@@ -11,19 +11,20 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from kse.dataset import Dataset, Traversal, retrieval_dist_from_cosine
+from kse.io.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 from kse.sim.camera import Camera
 from kse.sim.config import SimConfig
 from kse.sim.retrieval import (
     Embeddings,
     Observations,
     RefDatabase,
+    Retrieval,
     concat_observations,
     global_descriptors,
     observe,
     retrieve,
 )
-from kse.sim.world import World, build_world
+from kse.sim.world import TraversalPlan, World, build_world
 
 
 def simulate(
@@ -41,7 +42,40 @@ def simulate(
     emb = Embeddings(world, int(seeds[0].generate_state(1)[0]))
     refs = [p for p in world.traversals if p.role == "reference"]
     queries = [p for p in world.traversals if p.role == "query"]
-    conds = sorted(cfg.conditions)
+    obs, desc = _observe_all(world, camera, emb, cfg, seeds, progress)
+    db = _reference_database(refs, obs, desc, sorted(cfg.conditions))
+    out = Path(out_dir)
+    ds = Dataset.create(out, meta={"generator": "kse.sim", "config": cfg.to_dict()})
+    w, h = (int(v) for v in cfg.camera.image_size)
+    for p in refs:
+        ds.add(_reference_traversal(p, (w, h)))
+    nq = sum(len(p.s) for p in queries)
+    bar = tqdm(total=nq, desc="simulate: retrieve", unit="query", disable=not progress)
+    for p in queries:
+        rng = np.random.default_rng(seeds[3 + 2 * p.index])
+        r = retrieve(
+            obs[p.name], desc[p.name], p.condition, db, cfg, rng, bar if progress else None
+        )
+        ds.add(_query_traversal(p, r, db, (w, h)))
+    bar.close()
+    summary = error_summary(ds)
+    ds.manifest["meta"]["summary"] = summary
+    ds._save()
+    if progress:
+        print(format_summary(summary))
+    return ds
+
+
+def _observe_all(
+    world: World,
+    camera: Camera,
+    emb: Embeddings,
+    cfg: SimConfig,
+    seeds: list[np.random.SeedSequence],
+    progress: bool,
+) -> tuple[dict[str, Observations], dict[str, np.ndarray]]:
+    """Observations and global descriptors of every traversal, by name; traversal p draws
+    from its own stream seeds[2 + 2 * p.index]."""
     total = sum(len(p.s) for p in world.traversals)
     bar = tqdm(total=total, desc="simulate: observe", unit="frame", disable=not progress)
     obs: dict[str, Observations] = {}
@@ -51,7 +85,18 @@ def simulate(
         obs[p.name] = observe(world, camera, p, rng, progress=bar if progress else None)
         desc[p.name] = global_descriptors(obs[p.name], emb, p.condition, cfg, rng)
     bar.close()
-    db = RefDatabase(
+    return obs, desc
+
+
+def _reference_database(
+    refs: list[TraversalPlan],
+    obs: dict[str, Observations],
+    desc: dict[str, np.ndarray],
+    conds: list[str],
+) -> RefDatabase:
+    """The reference traversals' frames concatenated into one retrieval database (conds: the
+    sorted condition names)."""
+    return RefDatabase(
         desc=np.concatenate([desc[p.name] for p in refs]),
         traversal=np.concatenate([np.full(len(p.s), i, np.int32) for i, p in enumerate(refs)]),
         frame=np.concatenate([np.arange(len(p.s)) for p in refs]),
@@ -59,62 +104,51 @@ def simulate(
         gps_xy=np.concatenate([p.gps_xy for p in refs if p.gps_xy is not None]),
         obs=concat_observations([obs[p.name] for p in refs]),
     )
-    out = Path(out_dir)
-    ds = Dataset.create(out, meta={"generator": "kse.sim", "config": cfg.to_dict()})
-    w, h = (int(v) for v in cfg.camera.image_size)
-    for p in refs:
-        ds.add(
-            Traversal(
-                name=p.name,
-                role="reference",
-                condition=p.condition,
-                split=p.split,
-                t=p.t,
-                gt_xy=p.xy,
-                gt_heading=p.heading,
-                image_size=(w, h),
-                gps_xy=p.gps_xy,
-                attrs={"simulated": True, "speed_mean": float(p.speed.mean())},
-            )
-        )
-    nq = sum(len(p.s) for p in queries)
-    bar = tqdm(total=nq, desc="simulate: retrieve", unit="query", disable=not progress)
-    for p in queries:
-        rng = np.random.default_rng(seeds[3 + 2 * p.index])
-        r = retrieve(
-            obs[p.name], desc[p.name], p.condition, db, cfg, rng, bar if progress else None
-        )
-        ds.add(
-            Traversal(
-                name=p.name,
-                role="query",
-                condition=p.condition,
-                split=p.split,
-                t=p.t,
-                gt_xy=p.xy,
-                gt_heading=p.heading,
-                image_size=(w, h),
-                fix_xy=db.gps_xy[r.ref_row],
-                ref_traversal=db.traversal[r.ref_row].astype(np.int32),
-                ref_index=db.frame[r.ref_row].astype(np.int64),
-                match_offsets=r.offsets,
-                kp_q=r.kp_q.astype(np.float32),
-                kp_r=r.kp_r.astype(np.float32),
-                scores=r.scores.astype(np.float32),
-                class_q=r.class_q.astype(np.uint8),
-                class_r=r.class_r.astype(np.uint8),
-                cand_xy=db.gps_xy[r.cand_row],
-                retrieval_dist=retrieval_dist_from_cosine(r.cand_sim),
-                attrs={"simulated": True},
-            )
-        )
-    bar.close()
-    summary = error_summary(ds)
-    ds.manifest["meta"]["summary"] = summary
-    ds._save()
-    if progress:
-        print(format_summary(summary))
-    return ds
+
+
+def _reference_traversal(p: TraversalPlan, image_size: tuple[int, int]) -> Traversal:
+    """The dataset traversal of reference plan p (ground truth and its GPS labels)."""
+    return Traversal(
+        name=p.name,
+        role="reference",
+        condition=p.condition,
+        split=p.split,
+        t=p.t,
+        gt_xy=p.xy,
+        gt_heading=p.heading,
+        image_size=image_size,
+        gps_xy=p.gps_xy,
+        attrs={"simulated": True, "speed_mean": float(p.speed.mean())},
+    )
+
+
+def _query_traversal(
+    p: TraversalPlan, r: Retrieval, db: RefDatabase, image_size: tuple[int, int]
+) -> Traversal:
+    """The dataset traversal of query plan p: its retrieval r against db as fixes, matches and
+    candidates."""
+    return Traversal(
+        name=p.name,
+        role="query",
+        condition=p.condition,
+        split=p.split,
+        t=p.t,
+        gt_xy=p.xy,
+        gt_heading=p.heading,
+        image_size=image_size,
+        fix_xy=db.gps_xy[r.ref_row],
+        ref_traversal=db.traversal[r.ref_row].astype(np.int32),
+        ref_index=db.frame[r.ref_row].astype(np.int64),
+        match_offsets=r.offsets,
+        kp_q=r.kp_q.astype(np.float32),
+        kp_r=r.kp_r.astype(np.float32),
+        scores=r.scores.astype(np.float32),
+        class_q=r.class_q.astype(np.uint8),
+        class_r=r.class_r.astype(np.uint8),
+        cand_xy=db.gps_xy[r.cand_row],
+        retrieval_dist=retrieval_dist_from_cosine(r.cand_sim),
+        attrs={"simulated": True},
+    )
 
 
 def error_summary(ds: Dataset) -> dict[str, Any]:
@@ -162,7 +196,7 @@ def plot_error_histograms(ds: Dataset, path: str | os.PathLike[str], max_m: floa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kse._io import atomic_write
+    from kse.io.atomic import atomic_write
 
     trs = list(ds.queries())
     fig, axes = plt.subplots(2, len(trs), figsize=(3.2 * len(trs), 5.5), squeeze=False)

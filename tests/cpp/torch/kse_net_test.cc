@@ -24,7 +24,7 @@ fs::path temp_dir() {
   return d;
 }
 
-// Exports KseNet(k=2, len=16) with kse.predictor.export_model; returns the file.
+// Exports KseNet(k=2, len=16) with kse.net.predictor.export_model; returns the file.
 fs::path export_small_model() {
   const char* src = std::getenv("KSE_SOURCE_DIR");
   if (src == nullptr) ADD_FAILURE() << "KSE_SOURCE_DIR is not set (ctest sets it)";
@@ -34,8 +34,8 @@ fs::path export_small_model() {
   const std::string cmd =
       "PYTHONPATH=" + (source / "python").string() + ":" + (build / "python").string() + " " +
       (source / ".venv/bin/python").string() +
-      " -c \"import torch; from kse.model import KseNet, ModelConfig; "
-      "from kse.predictor import export_model; torch.manual_seed(0); "
+      " -c \"import torch; from kse.net.model import KseNet, ModelConfig; "
+      "from kse.net.predictor import export_model; torch.manual_seed(0); "
       "export_model(KseNet(ModelConfig(k=2, len=16, point_widths=(8,), head_widths=(8,))), '" +
       out.string() + "')\"";
   EXPECT_EQ(std::system(cmd.c_str()), 0) << cmd;

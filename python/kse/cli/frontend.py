@@ -1,0 +1,616 @@
+# SPDX-License-Identifier: Apache-2.0
+"""``kse index`` / ``kse match`` / ``kse localize``: the image front end on the command line
+(docs/frontend.md).
+
+- ``kse index --manifest refs.csv --out INDEX``: local features + VLAD of the reference images.
+- ``kse match --index INDEX --manifest queries.csv --out DATASET``: fixes + keypoint matches of
+  the query images, written as a kse dataset (``kse train`` / ``kse experiment`` read it); or
+  ``kse match --hloc-features F --hloc-matches M --hloc-pairs P --references refs.csv ...`` to
+  turn hloc outputs into the same dataset.
+- ``kse localize --index INDEX --images DIR --model kse_net.pt --out OUT``: fixes, KSE-Net
+  mixtures and the filtered track (CSV, GeoJSON, PNG with uncertainty ellipses).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import shutil
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kse.cli.track import add_error_args, error_settings
+from kse.frontend.geodesy import parse_origin
+from kse.track.configure import RECOMMENDED, configuration_line
+
+
+def _extractor(args: argparse.Namespace) -> Any:
+    from kse.frontend.features import extractor_from_spec
+
+    return extractor_from_spec(args.features, max_keypoints=args.max_keypoints, device=args.device)
+
+
+def _labels(args: argparse.Namespace) -> Any:
+    from kse.frontend.semantics import make_label_source
+
+    return make_label_source(args.segmenter, args.labels, device=args.device)
+
+
+def _add_labels(p: Any) -> None:
+    p.add_argument(
+        "--segmenter", metavar="PT", default=None,
+        help="TorchScript segmenter for keypoint classes",
+    )  # fmt: skip
+    p.add_argument(
+        "--labels", metavar="DIR", default=None, help="or trainId PNGs mirroring the images"
+    )
+
+
+def _add_performance(p: argparse.ArgumentParser, restart: bool = False) -> None:
+    g = p.add_argument_group("performance")
+    g.add_argument(
+        "--jobs", type=int, metavar="N", default=None,
+        help="frames at once (default: all usable cores)",
+    )  # fmt: skip
+    g.add_argument("--device", default="cpu", help="torch device of learned models")
+    g.add_argument("--no-progress", action="store_true", help="no progress bars")
+    if restart:
+        g.add_argument("--restart", action="store_true", help="ignore partial results")
+
+
+def _add_layout(p: argparse.ArgumentParser, fps: bool = False) -> None:
+    from kse.frontend.exif import DEFAULT_FPS
+    from kse.frontend.layouts import LAYOUTS
+
+    g = p.add_argument_group("dataset layouts of --manifest (docs/frontend.md)")
+    g.add_argument(
+        "--layout", choices=LAYOUTS, metavar="NAME", default="auto",
+        help=" | ".join(x for x in LAYOUTS if x != "auto"),
+    )  # fmt: skip
+    g.add_argument("--utm-zone", metavar="ZONE", default=None, help="e.g. 17T, 54S (dbstruct)")
+    g.add_argument("--vpr-split", metavar="NAME", default=None, help="images/<split> of vpr")
+    if fps:
+        g.add_argument("--fps", type=float, default=DEFAULT_FPS,
+                       help="frame rate of photos without capture times")  # fmt: skip
+
+
+def _add_images(p: argparse.ArgumentParser, what: str) -> None:
+    p.add_argument(
+        "--images", metavar="DIR", default=None,
+        help=f"folder of EXIF-geotagged photos{what}; or the --manifest's image root",
+    )  # fmt: skip
+    p.add_argument(
+        "--manifest", metavar="PATH", default=None,
+        help="CSV of paths, times, positions; or a dataset",
+    )  # fmt: skip
+
+
+BACKENDS = ["auto", "numpy", "faiss", "faiss-ivf"]
+NEED_IMAGES = "give --images DIR (a folder of EXIF-geotagged photos) or --manifest CSV"
+
+
+def _read_input(args: argparse.Namespace, frame: Any) -> Any:
+    """The images as a kse Manifest: --manifest of any layout (--images: its image root), or
+    --images alone, a folder of EXIF-geotagged photos (the exif layout), in every command."""
+    from kse.frontend.layouts import read_layout
+
+    src, images, layout = args.manifest, args.images, args.layout
+    if src is None:
+        if images is None:
+            raise ValueError(f"{NEED_IMAGES} (or a dataset folder, see --layout)")
+        if layout not in ("auto", "exif"):
+            raise ValueError(
+                f"--layout {layout} reads --manifest: give --manifest PATH (--images alone is "
+                "a folder of EXIF-geotagged photos)"
+            )
+        src, images, layout = images, None, "exif"
+    return read_layout(
+        src, layout, images, frame=frame, utm_zone=args.utm_zone, split=args.vpr_split,
+        fps=getattr(args, "fps", None),
+    )  # fmt: skip
+
+
+def _add_verify(p: argparse.ArgumentParser) -> None:
+    from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
+    from kse.frontend.verify import METHODS, VerifyConfig
+
+    d = VerifyConfig()
+    g = p.add_argument_group("verification of each candidate pair (USAC)")
+    g.add_argument(
+        "--min-inliers", type=int, metavar="N", default=None,
+        help=f"fewer verified inliers: no fix (default {DEFAULT_MIN_INLIERS}; 0 with "
+        "--verify none)",
+    )  # fmt: skip
+    g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
+    g.add_argument("--verify-threshold", type=float, metavar="PX", default=d.threshold,
+                   help="inlier distance")  # fmt: skip
+    g.add_argument("--verify-confidence", type=float, metavar="P", default=d.confidence,
+                   help="USAC confidence")  # fmt: skip
+    g.add_argument("--verify-iterations", type=int, metavar="N", default=d.max_iterations,
+                   help="USAC iterations at most")  # fmt: skip
+    g.add_argument("--verify-min-matches", type=int, metavar="N", default=d.min_matches,
+                   help="fewest raw matches to verify")  # fmt: skip
+    g.add_argument("--verify-seed", type=int, metavar="N", default=d.seed, help="USAC seed")
+
+
+def _verify(args: argparse.Namespace) -> Any:
+    from kse.frontend.verify import VerifyConfig
+
+    return VerifyConfig(
+        method=args.verify,
+        threshold=args.verify_threshold,
+        confidence=args.verify_confidence,
+        max_iterations=args.verify_iterations,
+        min_matches=args.verify_min_matches,
+        seed=args.verify_seed,
+    )
+
+
+# -- kse index ---------------------------------------------------------------------------------
+
+
+def _parser(subparsers: Any, name: str, usage: str, description: str) -> Any:
+    from kse.cli._help import HelpFormatter
+
+    return subparsers.add_parser(
+        name, help=description.split(";")[0], usage=f"%(prog)s {usage} [options]",
+        description=f"{description} (docs/frontend.md)", formatter_class=HelpFormatter,
+    )  # fmt: skip
+
+
+def register_index(subparsers: Any) -> None:
+    p = _parser(
+        subparsers, "index", "(--images DIR | --manifest PATH) --out DIR",
+        "build the reference index from an image folder; local features + VLAD",
+    )  # fmt: skip
+    _add_images(p, "")
+    p.add_argument("--out", metavar="DIR", required=True, help="index folder to write")
+    p.add_argument("--origin", metavar="LAT,LON[,H]", default=None, help="of the local frame")
+    p.add_argument("--features", default="sift", help="sift | xfeat | torchscript:MODEL.pt")
+    p.add_argument("--max-keypoints", type=int, metavar="N", default=2000, help="per image")
+    _add_labels(p)
+    g = p.add_argument_group("global descriptors (retrieval)")
+    g.add_argument("--clusters", type=int, metavar="N", default=64, help="VLAD codebook size")
+    g.add_argument("--pca", type=int, metavar="N", default=256, help="VLAD PCA dim (0: none)")
+    g.add_argument("--seed", type=int, default=0, help="of the codebook and the IVF")
+    g.add_argument("--global-descriptors", metavar="H5", default=None,
+                   help="hloc global descriptors instead of VLAD")  # fmt: skip
+    g.add_argument(
+        "--backend", default="exact", choices=["exact", "faiss-ivf"],
+        help="exact | faiss-ivf (large maps; faiss-cpu)",
+    )  # fmt: skip
+    g.add_argument("--nprobe", type=int, metavar="N", default=32, help="IVF cells a query visits")
+    _add_layout(p)
+    _add_performance(p)
+    p.set_defaults(func=_run_index)
+
+
+def _run_index(args: argparse.Namespace) -> int:
+    from kse.frontend.ann import IvfConfig
+    from kse.frontend.index import build_index
+    from kse.frontend.retrieval import VladConfig
+
+    m = _read_input(args, parse_origin(args.origin))
+    vc = VladConfig(n_clusters=args.clusters, pca_dim=args.pca or None, seed=args.seed)
+    idx = build_index(
+        m,
+        args.out,
+        _extractor(args),
+        labels=_labels(args),
+        vlad_config=vc,
+        global_descriptors=args.global_descriptors,
+        progress=not args.no_progress,
+        jobs=args.jobs,
+        ivf=IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None,
+    )
+    print(
+        f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
+        f"global descriptors {idx.global_index.dim}-D ({idx.meta['global']['kind']}) -> {args.out}"
+    )
+    return 0
+
+
+# -- kse match ---------------------------------------------------------------------------------
+
+
+def register_match(subparsers: Any) -> None:
+    p = _parser(
+        subparsers, "match", "--index DIR (--images DIR | --manifest PATH) --out DIR",
+        "localise query images: fixes + D_kpm dataset; for kse train / kse experiment",
+    )  # fmt: skip
+    p.add_argument("--index", metavar="DIR", default=None, help="index folder from kse index")
+    _add_images(p, "")
+    p.add_argument("--out", metavar="DIR", required=True, help="dataset folder (or extend one)")
+    p.add_argument("--split", default="eval", choices=["train", "val", "eval"],
+                   help="of the query traversals")  # fmt: skip
+    p.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
+    _add_labels(p)
+    g = p.add_argument_group("retrieval and matching")
+    g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
+    g.add_argument("--global-descriptors", metavar="H5", default=None,
+                   help="hloc global descriptors of the queries")  # fmt: skip
+    g.add_argument("--backend", default="auto", choices=BACKENDS, metavar="NAME",
+                   help=" | ".join(BACKENDS))  # fmt: skip
+    _add_verify(p)
+    _add_layout(p, fps=True)
+    g = p.add_argument_group("outputs")
+    g.add_argument("--export-hloc", metavar="DIR", default=None, help="also hloc files there")
+    g = p.add_argument_group("from hloc outputs (instead of --index)")
+    g.add_argument("--hloc-features", metavar="H5", default=None, help="of the queries")
+    g.add_argument("--hloc-ref-features", metavar="H5", default=None,
+                   help="of the references (default: --hloc-features)")  # fmt: skip
+    g.add_argument("--hloc-matches", metavar="H5", default=None, help="matches.h5")
+    g.add_argument("--hloc-pairs", metavar="TXT", default=None, help="query reference pairs")
+    g.add_argument("--references", metavar="CSV", default=None, help="the reference images")
+    _add_performance(p, restart=True)
+    p.set_defaults(func=_run_match)
+
+
+def _run_match(args: argparse.Namespace) -> int:
+    from kse.frontend.pipeline import to_traversal, write_dataset
+    from kse.frontend.queries import check_same_frame, query_traversals
+
+    if args.hloc_features or args.hloc_matches or args.hloc_pairs:
+        return _run_match_hloc(args)
+    if args.index is None:
+        raise ValueError("give --index (or the --hloc-* inputs)")
+    from kse.frontend.hloc import read_global_descriptors
+    from kse.frontend.index import ReferenceIndex
+    from kse.frontend.matching import MnnRatioMatcher
+    from kse.frontend.pipeline import localize_images
+
+    idx = ReferenceIndex.load(args.index, backend=args.backend)
+    m = _read_input(args, idx.frame)
+    check_same_frame(idx.frame, m)
+    labels = _labels(args)
+    matcher = MnnRatioMatcher(ratio=args.ratio)
+    verify = _verify(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
+    trs = []
+    summary: dict[str, Any] = {}
+    for q in query_traversals(m):
+        keypoints: list[int] = []  # per query image processed (not those of a checkpoint)
+
+        def on_query(rel: str, fq: Any, row: int, mm: Any, kp: list[int] = keypoints) -> None:
+            kp.append(len(fq))
+            if exporter is not None:
+                exporter.add(rel, fq, row, mm)
+
+        g = None
+        if args.global_descriptors:
+            _, g = read_global_descriptors(args.global_descriptors, q.paths)
+        ck = out / ".partial" / q.name
+        if (args.restart or exporter is not None) and ck.exists():
+            shutil.rmtree(ck)
+        res = localize_images(
+            idx,
+            q.paths,
+            m.root,
+            matcher=matcher,
+            labels=labels,
+            top_n=args.top_n,
+            global_descriptors=g,
+            checkpoint=ck,
+            progress=not args.no_progress,
+            on_query=on_query,
+            verify=verify,
+            min_inliers=args.min_inliers,
+            jobs=args.jobs,
+        )
+        attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers}
+        tr = to_traversal(idx.refs, q, res, split=args.split, attrs=attrs)
+        trs.append(tr)
+        summary[q.name] = _report_traversal(idx, q, res, tr, verify, args.min_inliers, keypoints)
+    _write_match_summary(out, summary)
+    write_dataset(out, idx.refs, trs, meta={"index": str(Path(args.index).resolve())})
+    if (out / ".partial").is_dir() and not any((out / ".partial").iterdir()):
+        (out / ".partial").rmdir()
+    if exporter is not None:
+        exporter.close()
+        print(f"kse match: hloc files in {args.export_hloc}")
+    print(f"kse match: dataset {out}")
+    return 0
+
+
+def _report_traversal(
+    idx: Any, q: Any, res: Any, tr: Any, verify: Any, min_inliers: int | None, kp: list[int]
+) -> dict[str, Any]:
+    """Print a query traversal's lines (stdout; why there is no fix on stderr) and return its
+    match_summary.json entry."""
+    from kse.app.nofix import no_fix_diagnosis
+
+    no_fix = int(np.sum(res.ref < 0))
+    if no_fix < len(tr):
+        print(
+            f"kse match: {q.name}: {len(tr)} queries, median n_kpm "
+            f"{float(np.median(tr.n_kpm)):.0f}, median |fix - GPS| "
+            f"{_median_fix_error(tr)}, no fix {no_fix}"
+        )
+    else:
+        print(f"kse match: {q.name}: {len(tr)} queries, no fix for any")
+    entry = _match_summary(idx, q, res, tr)
+    print(f"kse match: {q.name}: {entry.pop('recall_line')}")
+    diag = no_fix_diagnosis(idx, res, _min_inliers(min_inliers, verify), verify.enabled, kp)
+    if diag is not None:
+        print(f"kse match: {q.name}: {diag['line']}", file=sys.stderr)
+    entry["no_fix_diagnosis"] = diag
+    return entry
+
+
+def _min_inliers(given: int | None, verify: Any) -> int:
+    """The --min-inliers in force (its default depends on --verify)."""
+    from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
+
+    if given is not None:
+        return int(given)
+    return DEFAULT_MIN_INLIERS if verify.enabled else 0
+
+
+def _match_summary(idx: Any, q: Any, res: Any, tr: Any) -> dict[str, Any]:
+    """A query traversal's fix error, no-fix rate and Recall@N (retrieval order, and after the
+    re-ranking by verified inliers) against the manifest GPS."""
+    from kse.frontend.recall import format_recall, recall_at_n, rerank_by_inliers
+
+    d = np.hypot(*(tr.fix_xy - tr.gt_xy).T)
+    ok = np.isfinite(d)
+    retrieval = recall_at_n(res.cand_ref, idx.refs.xy, q.xy)
+    verified = recall_at_n(rerank_by_inliers(res.cand_ref, res.cand_inliers), idx.refs.xy, q.xy)
+    return {
+        "n_queries": len(tr),
+        "no_fix": int(np.sum(res.ref < 0)),
+        "no_fix_rate": float(np.mean(res.ref < 0)) if len(tr) else None,
+        "median_fix_error_m": float(np.median(d[ok])) if ok.any() else None,
+        "recall_retrieval": retrieval,
+        "recall_verified": verified,
+        "recall_line": f"retrieval {format_recall(retrieval)}; verified {format_recall(verified)}",
+    }
+
+
+def _write_match_summary(out: Path, summary: dict[str, Any]) -> None:
+    """DATASET/match_summary.json: one entry per query traversal, kept across runs that add
+    traversals to the same dataset."""
+    from kse.io.atomic import write_json_atomic
+
+    path = out / "match_summary.json"
+    old: dict[str, Any] = {}
+    if path.is_file():
+        with contextlib.suppress(ValueError, OSError):
+            old = json.loads(path.read_text()).get("traversals", {})
+    write_json_atomic(path, {"traversals": {**old, **summary}})
+
+
+def _median_fix_error(tr: Any) -> str:
+    d = np.hypot(*(tr.fix_xy - tr.gt_xy).T)
+    return f"{float(np.median(d[np.isfinite(d)])):.2f} m" if np.isfinite(d).any() else "-"
+
+
+class _HlocExporter:
+    """Collects query features and chosen matches; writes hloc features/matches/pairs."""
+
+    def __init__(self, out: Path, idx: Any) -> None:
+        from kse.io.atomic import atomic_write
+
+        out.mkdir(parents=True, exist_ok=True)
+        self.out, self.idx = out, idx
+        self._files = contextlib.ExitStack()  # close() commits both files
+        self.feat_tmp = self._files.enter_context(atomic_write(out / "features.h5", "path"))
+        shutil.copyfile(idx.root / "features.h5", self.feat_tmp)
+        self.match_tmp = self._files.enter_context(atomic_write(out / "matches.h5", "path"))
+        self.match_tmp.unlink()  # created by the first write_matches (none: no matches.h5)
+        self.pairs: list[tuple[str, str]] = []
+
+    def add(self, rel: str, fq: Any, row: int, m: Any) -> None:
+        from kse.frontend.hloc import write_features, write_matches
+
+        write_features(self.feat_tmp, {rel: fq}, float16=False)
+        if row < 0:  # no fix: the query's features, no pair
+            return
+        ref = self.idx.refs.paths[row]
+        write_matches(self.match_tmp, {(rel, ref): (m, len(fq))}, float16=False)
+        self.pairs.append((rel, ref))
+
+    def close(self) -> None:
+        from kse.frontend.hloc import write_pairs
+
+        self._files.close()
+        write_pairs(self.out / "pairs.txt", self.pairs)
+
+
+def _run_match_hloc(args: argparse.Namespace) -> int:
+    from kse.frontend.hloc import read_pairs
+    from kse.frontend.manifest import read_manifest
+    from kse.frontend.pipeline import results_from_hloc, to_traversal, write_dataset
+    from kse.frontend.queries import check_same_frame, query_traversals
+
+    missing = [
+        n
+        for n, v in (
+            ("--hloc-features", args.hloc_features),
+            ("--hloc-matches", args.hloc_matches),
+            ("--hloc-pairs", args.hloc_pairs),
+            ("--references", args.references),
+        )
+        if v is None
+    ]
+    if missing:
+        raise ValueError(f"from hloc outputs, also give {', '.join(missing)}")
+    refs_m = read_manifest(args.references, args.images if args.manifest is not None else None)
+    qm = _read_input(args, refs_m.frame)
+    check_same_frame(refs_m.frame, qm)
+    ref_travs = refs_m.select("reference")
+    table = _table_from_hloc(ref_travs, args.hloc_ref_features or args.hloc_features)
+    pairs = read_pairs(args.hloc_pairs)
+    trs = []
+    for q in query_traversals(qm):
+        res = results_from_hloc(
+            q.paths,
+            table,
+            pairs,
+            args.hloc_features,
+            args.hloc_matches,
+            features_r=args.hloc_ref_features,
+        )
+        trs.append(to_traversal(table, q, res, split=args.split, attrs={"source": "hloc"}))
+        print(f"kse match: {q.name}: {len(q)} queries from hloc outputs")
+    write_dataset(args.out, table, trs, meta={"source": "hloc"})
+    print(f"kse match: dataset {args.out}")
+    return 0
+
+
+def _table_from_hloc(ref_travs: list[Any], features: str) -> Any:
+    import h5py
+
+    from kse.frontend.index import ReferenceTable
+
+    sizes: list[tuple[int, int]] = []  # per image: a traversal may mix sizes
+    with h5py.File(features, "r") as f:
+        for tr in ref_travs:
+            for p in tr.paths:
+                if p not in f or "image_size" not in f[p]:
+                    raise ValueError(f"{features}: no features (image_size) for reference {p}")
+                w, h = (int(v) for v in f[p]["image_size"][()][:2])
+                sizes.append((w, h))
+    return ReferenceTable.from_manifest(ref_travs, np.array(sizes, np.int32).reshape(-1, 2))
+
+
+# -- kse localize ------------------------------------------------------------------------------
+
+
+def register_localize(subparsers: Any) -> None:
+    from kse import _core
+
+    p = _parser(
+        subparsers, "localize", "--index DIR --model PT (--images DIR | --manifest PATH) --out DIR",
+        "images + KSE-Net -> fixes, mixtures, filtered track; CSV, TUM, GeoJSON, PNG",
+    )  # fmt: skip
+    p.add_argument("--index", metavar="DIR", required=True, help="index folder from kse index")
+    p.add_argument("--model", metavar="PT", required=True, help="TorchScript KSE-Net (kse export)")
+    _add_images(p, " (GPS optional)")
+    p.add_argument("--out", metavar="DIR", required=True, help="output folder")
+    filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
+    # the defaults are the recommended configuration (kse.track.configure.RECOMMENDED)
+    p.add_argument("--filter", choices=filters, metavar="NAME", default=RECOMMENDED["filter"],
+                   help=" | ".join(filters))  # fmt: skip
+    p.add_argument("--gating", choices=gates, metavar="NAME", default=RECOMMENDED["gating"],
+                   help=" | ".join(gates))  # fmt: skip
+    p.add_argument(
+        "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
+    )
+    _add_labels(p)
+    g = p.add_argument_group("retrieval and matching")
+    g.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
+    g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
+    g.add_argument("--backend", default="auto", choices=BACKENDS, metavar="NAME",
+                   help=" | ".join(BACKENDS))  # fmt: skip
+    g.add_argument("--prior", action="store_true",
+                   help="only candidates in the filter's 99.7%% region")  # fmt: skip
+    _add_verify(p)
+    _add_layout(p)
+    g = p.add_argument_group("tracking")
+    g.add_argument("--fps", type=float, default=10.0, help="frame rate of photos without times")
+    g.add_argument(
+        "--heading-sigma", type=float, metavar="RAD", default=None,
+        help="spread of the manifest's first heading (default 0.1)",
+    )  # fmt: skip
+    add_error_args(p, g)
+    g = p.add_argument_group("outputs")
+    g.add_argument("--every", type=int, metavar="N", default=5, help="an ellipse every N steps")
+    g.add_argument("--rosbag", metavar="DIR", default=None, help="also a ROS 2 bag (kse[ros])")
+    _add_performance(p, restart=True)
+    p.set_defaults(func=_run_localize)
+
+
+def _run_localize(args: argparse.Namespace) -> int:
+    import kse
+    from kse.app.localize import NoFixError, localize, write_outputs
+    from kse.app.nofix import no_fix_diagnosis
+    from kse.frontend.index import ReferenceIndex
+    from kse.frontend.matching import MnnRatioMatcher
+    from kse.frontend.queries import read_query_images
+    from kse.net.predictor import load_model
+
+    model = load_model(args.model)
+    idx = ReferenceIndex.load(args.index, backend=args.backend)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    q = _localize_queries(args, idx, read_query_images)
+    cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
+    note, regime = error_settings(cfg, args, args.model, per_regime=True)
+    print(f"kse localize: {configuration_line(args.filter, args.gating, args.level, note)}")
+    extra: dict[str, Any] = {}
+    if args.heading_sigma is not None:
+        extra["heading_sigma"] = args.heading_sigma
+    verify = _verify(args)
+    min_inliers = _min_inliers(args.min_inliers, verify)
+    try:
+        loc = localize(
+            idx, model, q.paths, q.root, q.t, cfg, q.gps,
+            matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
+            checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
+            verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
+            prior=args.prior, regime_sigma=regime, **extra,
+        )  # fmt: skip
+    except NoFixError as exc:  # say why, as the error line
+        diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled)
+        raise ValueError(diag["line"] if diag is not None else str(exc)) from None
+    diag = no_fix_diagnosis(idx, loc.results, min_inliers, verify.enabled)
+    if diag is not None:
+        print(f"kse localize: {diag['line']}", file=sys.stderr)
+    if q.heading is not None:
+        print("kse localize: the filter starts from the manifest's heading")
+    summary = write_outputs(
+        loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
+    )
+    print(f"kse localize: {json.dumps(summary)} -> {out}")
+    if diag is not None:  # summary.json carries it too
+        from kse.io.atomic import write_json_atomic
+
+        write_json_atomic(out / "summary.json", {**summary, "no_fix_diagnosis": diag})
+    return 0
+
+
+def _has_exif_gps(folder: str) -> bool:
+    """Whether a photo under ``folder`` carries an EXIF GPS position (the first one found ends
+    the search)."""
+    from kse.frontend.exif import EXIF_SUFFIXES, read_exif
+
+    root = Path(folder)
+    if not root.is_dir():
+        raise FileNotFoundError(f"--images: image folder not found: {root}")
+    return any(
+        f.is_file() and f.suffix.lower() in EXIF_SUFFIXES and read_exif(f).lat is not None
+        for f in sorted(root.rglob("*"))
+    )
+
+
+def _localize_queries(args: argparse.Namespace, idx: Any, read_csv_queries: Any) -> Any:
+    """kse localize's one query traversal: --images alone as in kse index / kse match (a folder
+    of EXIF-geotagged photos; one without any GPS: its images in file order at --fps, as
+    ``read_csv_queries`` reads them), a kse manifest (``read_csv_queries``), or any other
+    layout of --manifest."""
+    from kse.frontend.layouts import detect_layout
+    from kse.frontend.queries import QueryImages, check_same_frame, query_traversals
+
+    src = args.manifest
+    if src is None:
+        if args.images is None:
+            raise ValueError(f"{NEED_IMAGES} (the query images; or a dataset, see --layout)")
+        if args.layout == "auto" and not _has_exif_gps(args.images):
+            return read_csv_queries(idx, args.images, None, args.fps)
+    elif (args.layout if args.layout != "auto" else detect_layout(src)) == "csv":
+        return read_csv_queries(idx, args.images, src, args.fps)
+    m = _read_input(args, idx.frame)
+    check_same_frame(idx.frame, m)
+    qs = query_traversals(m)
+    if len(qs) != 1:
+        where = src if src is not None else args.images
+        raise ValueError(f"{where}: kse localize runs one traversal, found {[q.name for q in qs]}")
+    q = qs[0]
+    heading = q.heading if q.heading_source == "manifest" else None
+    return QueryImages(list(q.paths), m.root, q.t, q.xy, heading)
