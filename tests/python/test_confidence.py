@@ -6,7 +6,6 @@ retrieval fields."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -70,7 +69,6 @@ def test_average_precision_and_r100p_match_the_brute_force_oracle(seed: int) -> 
     assert recall_at_full_precision(s, y) == pytest.approx(_oracle_r100p(s, y), abs=1e-12)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("sklearn") is None, reason="scikit-learn absent")
 def test_average_precision_matches_scikit_learn() -> None:
     from sklearn.metrics import average_precision_score
 

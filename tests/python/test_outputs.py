@@ -80,9 +80,8 @@ def test_tum_round_trip(tmp_path: Path, rng: np.random.Generator) -> None:
 
 
 def test_tum_read_by_evo(tmp_path: Path, rng: np.random.Generator) -> None:
-    """evo (optional, GPL: run as a program) reads the file and finds APE 0 against itself."""
-    if shutil.which("evo_ape") is None and not (Path(sys.executable).parent / "evo_ape").exists():
-        pytest.skip("evo is not installed (pip install 'kse[evo]')")
+    """evo (the test extra installs it; GPL: run as a program, never imported) reads the file
+    and finds APE 0 against itself."""
     exe = shutil.which("evo_ape") or str(Path(sys.executable).parent / "evo_ape")
     n = 40
     states = np.c_[np.arange(n) * 1.0, np.sin(np.arange(n)), np.linspace(0, 1, n), np.zeros((n, 2))]
