@@ -32,11 +32,12 @@ if(KSE_SANITIZE)
 endif()
 
 # ---- libkse ------------------------------------------------------------------------------------
-# sr_ukf / gsf: the filters; track, track_init, track_eval, track_filter: run_track; gmm, hpd:
-# the mixtures; ctrv, dkpm, names, semantics, version. Private headers: cpp/src/detail.
+# sr_ukf / gsf: the filters; tracker, track_init, track_eval, track_filter: the online runner
+# (kse::Tracker), track: run_track over it; gmm, hpd: the mixtures; ctrv, dkpm, names,
+# semantics, version. Private headers: cpp/src/detail.
 set(KSE_SOURCES
   ctrv.cc dkpm.cc gmm.cc gsf.cc hpd.cc names.cc semantics.cc sr_ukf.cc track.cc track_eval.cc
-  track_filter.cc track_init.cc version.cc)
+  track_filter.cc track_init.cc tracker.cc version.cc)
 list(TRANSFORM KSE_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/)
 add_library(kse ${KSE_SOURCES})
 add_library(kse::kse ALIAS kse)

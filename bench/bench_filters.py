@@ -1,7 +1,9 @@
 # SPDX-License-Identifier: Apache-2.0
 """Filters: us per step of kse's SPF (square-root UKF) and GSF (K = 3, cap 3) through the
 whole-traversal runner, a 10,000-step traversal from Python, against FilterPy's
-UnscentedKalmanFilter on the same CTRV problem, in the same run."""
+UnscentedKalmanFilter on the same CTRV problem, in the same run; and the online kse.Tracker's
+step() latency (p50 / p99 per call through the Python binding) against FilterPy's UKF
+predict + update step."""
 
 from __future__ import annotations
 
@@ -37,34 +39,10 @@ def _best(fn, repeats: int) -> float:
 
 
 def _filterpy_us_per_step(t, fixes, mix, steps: int) -> float:
-    def fx(s, dt):
-        x, y, h, v, w = s
-        if abs(w) > 1e-9:
-            return np.array(
-                [
-                    x + v / w * (np.sin(h + w * dt) - np.sin(h)),
-                    y + v / w * (np.cos(h) - np.cos(h + w * dt)),
-                    h + w * dt,
-                    v,
-                    w,
-                ]
-            )
-        return np.array([x + v * dt * np.cos(h), y + v * dt * np.sin(h), h, v, w])
-
-    pts = MerweScaledSigmaPoints(5, alpha=0.5, beta=2.0, kappa=0.0)
-    ukf = UnscentedKalmanFilter(dim_x=5, dim_z=2, dt=0.1, fx=fx, hx=lambda s: s[:2], points=pts)
-    ukf.x = np.array([fixes[0, 0], fixes[0, 1], 0.3, 8.0, 0.0])
-    ukf.P = np.diag([4.0, 4.0, 0.25, 4.0, 0.01])
-    noise = kse.CtrvNoise()
+    step = _filterpy_step(fixes, mix)
     t0 = time.perf_counter()
     for i in range(1, steps):
-        ukf.Q = kse.ctrv_process_noise(ukf.x[2], 0.1, noise)
-        ukf.predict()
-        _, sx, sy, rho = mix[i, 0]
-        c, s = np.cos(ukf.x[2]), np.sin(ukf.x[2])
-        m = np.array([[s, c], [-c, s]])
-        rc = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
-        ukf.update(fixes[i], R=m @ rc @ m.T)
+        step(i)
     return (time.perf_counter() - t0) / (steps - 1) * 1e6
 
 
@@ -169,8 +147,90 @@ def run(quick: bool) -> str:
         "|---|---|---|---|---|---|",
     ]
     out += ["| " + " | ".join(r) + " |" for r in rows]
+    out += ["", *_tracker_step(t, fixes, mix1, mix3, 2000 if quick else n)]
     out += ["", *_stop_and_go(3 if quick else 10)]
     return "\n".join(out) + "\n"
+
+
+def _step_latencies(step, n: int) -> np.ndarray:
+    """us per call of step(i) for i in 1..n-1 (perf_counter_ns around each call)."""
+    out = np.empty(n - 1)
+    clock = time.perf_counter_ns
+    for i in range(1, n):
+        t0 = clock()
+        step(i)
+        out[i - 1] = clock() - t0
+    return out / 1e3
+
+
+def _filterpy_step(fixes, mix):  # type: ignore[no-untyped-def]
+    """FilterPy's UKF on the CTRV problem: step(i) is one predict + update with fix i."""
+
+    def fx(s, dt):
+        x, y, h, v, w = s
+        if abs(w) > 1e-9:
+            return np.array(
+                [
+                    x + v / w * (np.sin(h + w * dt) - np.sin(h)),
+                    y + v / w * (np.cos(h) - np.cos(h + w * dt)),
+                    h + w * dt,
+                    v,
+                    w,
+                ]
+            )
+        return np.array([x + v * dt * np.cos(h), y + v * dt * np.sin(h), h, v, w])
+
+    pts = MerweScaledSigmaPoints(5, alpha=0.5, beta=2.0, kappa=0.0)
+    ukf = UnscentedKalmanFilter(dim_x=5, dim_z=2, dt=0.1, fx=fx, hx=lambda s: s[:2], points=pts)
+    ukf.x = np.array([fixes[0, 0], fixes[0, 1], 0.3, 8.0, 0.0])
+    ukf.P = np.diag([4.0, 4.0, 0.25, 4.0, 0.01])
+    noise = kse.CtrvNoise()
+
+    def step(i: int) -> None:
+        ukf.Q = kse.ctrv_process_noise(ukf.x[2], 0.1, noise)
+        ukf.predict()
+        _, sx, sy, rho = mix[i, 0]
+        c, s = np.cos(ukf.x[2]), np.sin(ukf.x[2])
+        m = np.array([[s, c], [-c, s]])
+        rc = np.array([[sx * sx, rho * sx * sy], [rho * sx * sy, sy * sy]])
+        ukf.update(fixes[i], R=m @ rc @ m.T)
+
+    return step
+
+
+def _tracker_step(t, fixes, mix1, mix3, n: int) -> list[str]:  # type: ignore[no-untyped-def]
+    """p50 / p99 of Tracker.step over a drive (the start and its replay included) for the GSF
+    with the correlated state (K = 3, cap 3) and the SPF (K = 1), against FilterPy's step."""
+    cases = [
+        (
+            "Tracker.step, GSF + correlated fix-error state, K = 3, cap 3",
+            kse.TrackConfig(filter="gsf", gsf={"max_components": 3}, error_share=0.5),
+            mix3,
+            20.0,
+        ),
+        ("Tracker.step, SPF, K = 1", kse.TrackConfig(filter="spf"), mix1, 5.0),
+    ]
+    lines = [
+        f"Online steps through the Python binding (kse.Tracker.step(t, fix, mixture), one call per "
+        f"frame of a {n:,}-step drive, every call timed; the rows popped outside the timing): "
+        "p50 / p99 per call.",
+        "",
+        "| case | p50 (us) | p99 (us) | FilterPy UKF p50 / p99 (us) | target (p50, p99) | met |",
+        "|---|---|---|---|---|---|",
+    ]
+    fp = _step_latencies(_filterpy_step(fixes, mix1), min(n, 3000))
+    fp50, fp99 = np.percentile(fp, [50, 99])
+    for name, cfg, mix, target in cases:
+        tr = kse.Tracker(cfg)
+        tr.step(t[0], fixes[0], mix[0])
+        lat = _step_latencies(lambda i, tr=tr, mix=mix: tr.step(t[i], fixes[i], mix[i]), n)
+        tr.pop_final()
+        p50, p99 = np.percentile(lat, [50, 99])
+        lines.append(
+            f"| {name} | {p50:.2f} | {p99:.2f} | {fp50:.1f} / {fp99:.1f} | <= {target:.0f} us | "
+            f"{'yes' if p99 <= target else 'no'} |"
+        )
+    return lines
 
 
 def _car_drive(rng: np.random.Generator, stop_frames: bool):

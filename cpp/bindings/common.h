@@ -162,6 +162,7 @@ void bind_ctrv(py::module_& m);
 void bind_sr_ukf(py::module_& m);
 void bind_gsf(py::module_& m);
 void bind_track(py::module_& m);
+void bind_tracker(py::module_& m);
 void bind_semantics(py::module_& m);
 void bind_dkpm(py::module_& m);
 }  // namespace kse::py

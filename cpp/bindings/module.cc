@@ -14,6 +14,7 @@ PYBIND11_MODULE(_core, m) {
   kse::py::bind_sr_ukf(m);
   kse::py::bind_gsf(m);
   kse::py::bind_track(m);
+  kse::py::bind_tracker(m);
   kse::py::bind_semantics(m);
   kse::py::bind_dkpm(m);
 }

@@ -7,6 +7,7 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
+#include <limits>
 
 #include "kse/errors.h"
 
@@ -35,6 +36,14 @@ Gaussian2 vehicle_position(const VecN<N>& x, const MatN<N>& s) {
 
 double nis_of(const Vec2& nu, const Mat2& s) { return nu.dot(s.ldlt().solve(nu)); }
 
+// A factor's lower triangle with +0 above (what from_factor keeps: a checkpoint of the factor
+// then reads back to the same bytes; the upper part may hold -0 from the QR).
+template <int N>
+Eigen::MatrixXd lower_part(const MatN<N>& s) {
+  MatN<N> l = s.template triangularView<Eigen::Lower>();
+  return l;
+}
+
 // f's position covariance plus q (2 x 2, positive semi-definite): an unscented step through the
 // identity (exact: it reproduces the mean and factor) with the additive factor of q on the
 // measured position (for N = 7, m = p + b: the vehicle position moves with it).
@@ -52,6 +61,7 @@ template <int N>
 class SpfAdapter final : public TrackFilter {
  public:
   SpfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp) : f_(s0, p0, sp) {}
+  explicit SpfAdapter(const BasicSquareRootUkf<N>& f) : f_(f) {}
   void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov) override {
     if constexpr (N == 7) {
       f_.predict(dt, noise, phi, b_cov);
@@ -100,6 +110,15 @@ class SpfAdapter final : public TrackFilter {
     q_ = position_cross_terms<N>(f_.state(), f_.factor(), dt, tau);
   }
   void apply_cross_terms() override { add_position_cov(f_, q_); }
+  [[nodiscard]] std::unique_ptr<TrackFilter> clone() const override {
+    return std::make_unique<SpfAdapter>(*this);
+  }
+  [[nodiscard]] FilterBank bank() const override {
+    return FilterBank{{1.0}, {f_.state()}, {lower_part<N>(f_.factor())}};
+  }
+  [[nodiscard]] Gmm2 position_mixture() const override {
+    return Gmm2::from_gaussian(vehicle_position<N>(f_.state(), f_.factor()));
+  }
 
  private:
   BasicSquareRootUkf<N> f_, saved_ = f_;
@@ -111,6 +130,11 @@ class GsfAdapter final : public TrackFilter {
  public:
   GsfAdapter(const VecN<N>& s0, const MatN<N>& p0, const SigmaPointParams& sp, const GsfOptions& o)
       : f_(s0, p0, sp, o) {}
+  GsfAdapter(const std::vector<BasicGsfComponent<N>>& bank, const SigmaPointParams& sp,
+             const GsfOptions& o)
+      : f_(VecN<N>::Zero(), MatN<N>::Identity(), sp, o) {
+    f_.restore_components(bank);
+  }
   void predict(double dt, const CtrvNoise& noise, double phi, const Mat2& b_cov) override {
     if constexpr (N == 7) {
       f_.predict(dt, noise, phi, b_cov);
@@ -167,10 +191,20 @@ class GsfAdapter final : public TrackFilter {
     for (std::size_t k = 0; k < bank.size(); ++k) add_position_cov(bank[k].filter, qs_[k]);
     f_.restore_components(bank);
   }
-
- private:
+  [[nodiscard]] std::unique_ptr<TrackFilter> clone() const override {
+    return std::make_unique<GsfAdapter>(*this);
+  }
+  [[nodiscard]] FilterBank bank() const override {
+    FilterBank b;
+    for (const auto& c : f_.components()) {
+      b.weight.push_back(c.weight);
+      b.mean.emplace_back(c.filter.state());
+      b.factor.emplace_back(lower_part<N>(c.filter.factor()));
+    }
+    return b;
+  }
   // The mixture of the vehicle position over the bank (the measured position for N = 5).
-  [[nodiscard]] Gmm2 position_mixture() const {
+  [[nodiscard]] Gmm2 position_mixture() const override {
     if constexpr (N == 5) {
       return f_.position_mixture();
     } else {
@@ -186,6 +220,8 @@ class GsfAdapter final : public TrackFilter {
       return Gmm2(std::move(w), std::move(means), std::move(covs));
     }
   }
+
+ private:
   BasicGaussianSumFilter<N> f_;
   std::vector<BasicGsfComponent<N>> saved_;
   std::vector<Mat2> qs_;
@@ -239,21 +275,57 @@ std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Vec5&
   return std::make_unique<SpfAdapter<7>>(x, p, c.sigma_points);
 }
 
+template <int N>
+std::unique_ptr<TrackFilter> filter_from_bank(const TrackConfig& c, const FilterBank& b) {
+  KSE_CHECK(
+      !b.weight.empty() && b.mean.size() == b.weight.size() && b.factor.size() == b.weight.size(),
+      "bytes: a filter bank needs at least one component");
+  std::vector<BasicGsfComponent<N>> bank;
+  for (std::size_t k = 0; k < b.weight.size(); ++k) {
+    KSE_CHECK(b.mean[k].size() == N && b.factor[k].rows() == N && b.factor[k].cols() == N,
+              "bytes: a filter component must have " << N << " states");
+    const VecN<N> x = b.mean[k];
+    const MatN<N> s = b.factor[k];
+    bank.push_back({b.weight[k], BasicSquareRootUkf<N>::from_factor(x, s, c.sigma_points)});
+  }
+  if (c.filter == FilterKind::kGsf)
+    return std::make_unique<GsfAdapter<N>>(bank, c.sigma_points, c.gsf);
+  KSE_CHECK(bank.size() == 1, "bytes: the SPF has one component, got " << bank.size());
+  return std::make_unique<SpfAdapter<N>>(bank[0].filter);
+}
+
+std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const FilterBank& bank,
+                                               bool correlated) {
+  return correlated ? filter_from_bank<7>(c, bank) : filter_from_bank<5>(c, bank);
+}
+
 bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNoise& noise,
-                  const TrackFilter& filter) {
+                  const TrackFilter& filter, double* statistic) {
+  double unused = 0.0;
+  double& stat = statistic ? *statistic : unused;
+  stat = std::numeric_limits<double>::quiet_NaN();
   if (c.gating == GatingMode::kNone || !(c.reject_level > 0.0)) return false;
   if (c.gating == GatingMode::kChi2) {
+    stat = nis;
     // A non-finite NIS (an absurd fix) is rejected, never accepted.
     return !(nis <= chi2_quantile(1.0 - c.reject_level, 2));
   }
-  if (!nu.allFinite() || !(nu.squaredNorm() < 1e300)) return true;
+  if (!nu.allFinite() || !(nu.squaredNorm() < 1e300)) {
+    stat = std::numeric_limits<double>::infinity();
+    return true;
+  }
   const Gmm2 meas(noise.w, noise.cov_inertial);
   const MeasurementPrior prior = filter.measurement_prior();
   return std::visit(
       [&](const auto& pred) {
-        return c.gating == GatingMode::kGm
-                   ? gm_gate(nu, meas, pred, c.reject_level).reject
-                   : mixture_chi2_gate(nu, meas, pred, c.reject_level).reject;
+        if (c.gating == GatingMode::kGm) {
+          const GmGateResult r = gm_gate(nu, meas, pred, c.reject_level);
+          stat = r.distance / (r.beta_meas + r.beta_pred);
+          return r.reject;
+        }
+        const Chi2GateResult r = mixture_chi2_gate(nu, meas, pred, c.reject_level);
+        stat = r.d2;
+        return r.reject;
       },
       prior);
 }

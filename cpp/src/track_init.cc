@@ -113,11 +113,13 @@ struct Anchor {
 // the fit; three such fixes in a row end this anchor (the anchor itself may be the outlier).
 // Weights come from the dominant (heaviest) noise component, not the condensed mixture, whose
 // outlier component would make every fix look uninformative.
-Eigen::Index grow_line_fit(const TrackInputs& in, Eigen::Index i, const TrackConfig& c) {
+Eigen::Index grow_line_fit(const TrackInputs& in, Eigen::Index i, const TrackConfig& c,
+                           bool& limited) {
   const Eigen::Index n = in.t.size();
   LineSums ls;
   int count = 0, misses = 0;
-  for (Eigen::Index j = i; j < n && in.t(j) - in.t(i) <= c.init_window; ++j) {
+  Eigen::Index j = i;
+  for (; j < n && in.t(j) - in.t(i) <= c.init_window; ++j) {
     if (!in.has_fix[j]) continue;
     const double w = 2.0 / car_dominant(in.mix, j, in.k_count).trace();
     const double tau = in.t(j) - in.t(i);
@@ -145,25 +147,43 @@ Eigen::Index grow_line_fit(const TrackInputs& in, Eigen::Index i, const TrackCon
       return j;
     }
   }
+  if (j == n) limited = true;  // the window reaches past the last step: more steps may decide
   return -1;
 }
 
-Anchor find_anchor(const TrackInputs& in, Eigen::Index from, const TrackConfig& c) {
+// limited: set when the answer may change with steps after the last one (the Tracker waits).
+// resume (optional): the candidates before resume->candidate are skipped (they failed before:
+// a failure that was not limited stays one); with stop_when_limited the search ends at the first
+// candidate whose fit is limited (the answer is then limited whatever follows) and
+// resume->candidate becomes that candidate (n when every candidate so far failed).
+Anchor find_anchor(const TrackInputs& in, Eigen::Index from, const TrackConfig& c, bool& limited,
+                   SearchResume* resume) {
   const Eigen::Index n = in.t.size();
   Anchor an;
-  for (Eigen::Index i = from; i < n && an.b < 0; ++i) {
+  for (Eigen::Index j = from; j < n && an.first < 0; ++j)
+    if (in.has_fix[j]) an.first = j;
+  Eigen::Index i = std::max(from, resume ? resume->candidate : from);
+  for (; i < n && an.b < 0; ++i) {
     if (!in.has_fix[i]) continue;
-    if (an.first < 0) an.first = i;
     // Anchors only within init_window of the first fix: with noisy fixes (a wide predicted
     // mixture) no line may qualify for minutes, and waiting that long (coasting after a gap)
     // is worse than the two-fix start below.
     if (in.t(i) - in.t(an.first) > c.init_window) break;
-    const Eigen::Index b = grow_line_fit(in, i, c);
+    bool grow_limited = false;
+    const Eigen::Index b = grow_line_fit(in, i, c, grow_limited);
+    if (grow_limited && resume && resume->stop_when_limited) {
+      limited = true;
+      resume->candidate = i;
+      return Anchor{-1, -1, an.first};
+    }
+    limited = limited || grow_limited;
     if (b >= 0) {
       an.a = i;
       an.b = b;
     }
   }
+  if (i >= n && an.b < 0) limited = true;
+  if (resume && limited) resume->candidate = i;
   return an;
 }
 
@@ -340,10 +360,14 @@ RunFit fit_run(const TrackInputs& in, const std::vector<Eigen::Index>& idx, cons
   return out;
 }
 
-Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c) {
+Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c, bool* data_limited,
+                 SearchResume* resume) {
   const auto& t = in.t;
   const Eigen::Index n = t.size();
-  const Anchor an = find_anchor(in, from, c);
+  bool limited = false;
+  const Anchor an = find_anchor(in, from, c, limited, resume);
+  if (data_limited) *data_limited = limited;
+  if (limited && resume && resume->stop_when_limited) return Start{};
   Eigen::Index a = an.a, b = an.b;
   const bool used_fit = b >= 0;
   if (an.first < 0) return Start{};
@@ -351,10 +375,12 @@ Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c)
   if (fallback) {  // the first fix and the next one that implies a possible speed
     a = an.first;
     const Vec2 z0 = in.fixes.row(a).transpose();
-    for (Eigen::Index j = a + 1; j < n && b < 0 && t(j) - t(a) <= c.init_window; ++j) {
+    Eigen::Index j = a + 1;
+    for (; j < n && b < 0 && t(j) - t(a) <= c.init_window; ++j) {
       if (!in.has_fix[j]) continue;
       if ((in.fixes.row(j).transpose() - z0).norm() <= c.max_speed * (t(j) - t(a))) b = j;
     }
+    if (j >= n && b < 0 && data_limited) *data_limited = true;
   }
   if (b < 0) return single_fix_start(in, a, c);
   // The filter starts at b, from the line fit over a..b about t_ref = t_b. Fallback (no

@@ -10,4 +10,5 @@
 #include "kse/semantics.h"
 #include "kse/sr_ukf.h"
 #include "kse/track.h"
+#include "kse/tracker.h"
 #include "kse/version.h"

@@ -26,6 +26,15 @@ struct StepNoise {
 // The predicted measurement a gate compares the fix with: one Gaussian (SPF) or a mixture (GSF).
 using MeasurementPrior = std::variant<Gaussian2, Gmm2>;
 
+// What a checkpoint keeps of a filter (the Tracker's to_bytes): per component its weight, mean
+// and lower-triangular factor (one component for the SPF). A filter rebuilt from it predicts and
+// updates bit for bit as the original (its repair counters and merges start again at zero).
+struct FilterBank {
+  std::vector<double> weight;
+  std::vector<Eigen::VectorXd> mean;
+  std::vector<Eigen::MatrixXd> factor;
+};
+
 class TrackFilter {
  public:
   virtual ~TrackFilter() = default;
@@ -61,6 +70,11 @@ class TrackFilter {
   // tau), add after it (per GSF component).
   virtual void prepare_cross_terms(double dt, double tau) = 0;
   virtual void apply_cross_terms() = 0;
+  // A copy (the Tracker's value semantics), the checkpoint of the bank, and the mixture of the
+  // vehicle position (the SPF: its one Gaussian).
+  [[nodiscard]] virtual std::unique_ptr<TrackFilter> clone() const = 0;
+  [[nodiscard]] virtual FilterBank bank() const = 0;
+  [[nodiscard]] virtual Gmm2 position_mixture() const = 0;
 };
 
 // The second-order cross terms of the position displacement over dt that the unscented
@@ -79,9 +93,18 @@ Mat2 position_cross_terms(const VecN<N>& x, const MatN<N>& s, double dt, double 
                                                              const Vec5& s0, const Mat5& p0,
                                                              const Mat2& b0, bool correlated);
 
+// The filter of make_track_filter rebuilt from a checkpoint of its bank (bank()).
+[[nodiscard]] std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& config,
+                                                             const FilterBank& bank,
+                                                             bool correlated);
+
 // The gate of TrackConfig::gating at reject_level: true = reject the fix. nis is the
-// filter's NIS of z (chi2 gate); nu is z minus the predicted measurement's centre.
+// filter's NIS of z (chi2 gate); nu is z minus the predicted measurement's centre. statistic
+// (optional): the gate's statistic, rejected when above 1 (GM gate: the distance over the sum
+// of the two thresholds) or above the chi2 quantile (chi2 gate: the NIS; mixture chi2 gate: the
+// least pair d2); NaN without a gate, inf for a non-finite innovation.
 [[nodiscard]] bool gate_rejects(const TrackConfig& config, double nis, const Vec2& nu,
-                                const StepNoise& noise, const TrackFilter& filter);
+                                const StepNoise& noise, const TrackFilter& filter,
+                                double* statistic = nullptr);
 
 }  // namespace kse::detail

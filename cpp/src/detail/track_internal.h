@@ -55,8 +55,18 @@ struct TrackInputs {
 // at least the baseline away within init_window; the covariance of (z_a, heading, speed) is the
 // linearised propagation of the two fixes' noise, plus the model's change over t_b - t_a:
 // the chord's heading is the heading at the midpoint (theta_a + theta_dot dt / 2) and the
-// average speed the speed at the midpoint (v_a + a dt / 2).
-[[nodiscard]] Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c);
+// average speed the speed at the midpoint (v_a + a dt / 2). data_limited (optional): set to
+// whether the answer could change if steps were appended after the last one (a scan ran into the
+// end of the steps rather than out of its window): the Tracker decides a start only once it is
+// false (or at the end of the drive), so that it decides what run_track decides on the whole.
+// resume (optional, the Tracker's retries): where the anchor search goes on (find_anchor in
+// track_init.cc); with stop_when_limited a limited search returns Start{} at once.
+struct SearchResume {
+  Eigen::Index candidate = 0;  // the first anchor candidate to try
+  bool stop_when_limited = false;
+};
+[[nodiscard]] Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c,
+                               bool* data_limited = nullptr, SearchResume* resume = nullptr);
 
 // The constant-velocity line z_j = p + (t_j - t_ref) vel + e_j through the fixes idx (at least
 // two), t_ref the time of the last: generalised least squares with each fix's condensed noise
@@ -75,10 +85,6 @@ struct RunFit {
 [[nodiscard]] RunFit fit_run(const TrackInputs& in, const std::vector<Eigen::Index>& idx,
                              const TrackConfig& c);
 
-// Evaluation of step i against the ground truth g: the error, the levels (paper's and exact),
-// the NEES and the credibility flags, into res (est, pc: the reported position and covariance).
-void evaluate_step(TrackResult& res, Eigen::Index i, const Vec2& g, const Vec2& est, const Mat2& pc,
-                   double level, double level_exact);
 // The summary statistics of res over the initialised steps start..N-1.
 void summarise(TrackResult& res, Eigen::Index start);
 

@@ -8,6 +8,12 @@ Example::
     res = kse.run_track(t, fixes, mixtures, kse.TrackConfig(filter="gsf", gating="gm",
                         reject_level=0.01), ground_truth=gt)
     res.states, res.covs, res.rejected, res.d_err, res.credibility, res.n_r
+
+Online, one step at a time (the same rows as run_track, docs/filters.md "Online")::
+
+    tr = kse.Tracker(kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01))
+    row = tr.step(t, fix, mixture)   # final, or provisional while a start is pending
+    for final_row in tr.pop_final(): ...
 """
 
 from __future__ import annotations
@@ -25,6 +31,9 @@ from kse._core import (
     SigmaPointParams,
     SquareRootUkf,
     TrackConfig,
+    Tracker,
+    TrackerCounters,
+    TrackerRow,
     TrackResult,
     UpdateInfo,
     ctrv_process_noise,
@@ -49,6 +58,9 @@ __all__ = [
     "SquareRootUkf",
     "TrackConfig",
     "TrackResult",
+    "Tracker",
+    "TrackerCounters",
+    "TrackerRow",
     "UpdateInfo",
     "ctrv_process_noise",
     "ctrv_transition",
