@@ -152,6 +152,12 @@ def _graded_nodes(panels: int = 48, order: int = 16) -> tuple[_F64, _F64]:
 _NODES = _graded_nodes()
 
 
+def _logsumexp_rows(a: _F64) -> _F64:
+    """log(sum(exp(a), axis=1)) of a 2-D array, shifted by each row's maximum."""
+    top = a.max(axis=1, keepdims=True)
+    return top[:, 0] + np.log(np.sum(np.exp(a - top), axis=1))
+
+
 def _component_mass(l1: _F64, l2: _F64, tau: float) -> tuple[_F64, _F64]:
     """(P, log(1 - P)) per component: P by the rule itself (accurate relative to P when P is
     small), log(1 - P) by log-sum-exp of the complement's integrand (accurate when it is)."""
@@ -159,9 +165,7 @@ def _component_mass(l1: _F64, l2: _F64, tau: float) -> tuple[_F64, _F64]:
     r2 = l1[:, None] * np.sin(x) ** 2 + l2[:, None] * np.cos(x) ** 2
     e = -(tau * tau) / (2 * r2)
     p = (2 / np.pi) * np.sum(w * -np.expm1(e), axis=1)
-    a = np.log((2 / np.pi) * w) + e
-    top = a.max(axis=1, keepdims=True)
-    return p, top[:, 0] + np.log(np.sum(np.exp(a - top), axis=1))
+    return p, _logsumexp_rows(np.log((2 / np.pi) * w) + e)
 
 
 def _masses(params: npt.ArrayLike, tau: float, chunk: int) -> tuple[_F64, _F64]:
@@ -181,8 +185,7 @@ def _masses(params: npt.ArrayLike, tau: float, chunk: int) -> tuple[_F64, _F64]:
     w = p[..., 0]
     with np.errstate(divide="ignore"):
         lw = np.log(w) + log_out.reshape(w.shape)
-    top = lw.max(axis=1, keepdims=True)
-    log_tail = top[:, 0] + np.log(np.sum(np.exp(lw - top), axis=1))
+    log_tail = _logsumexp_rows(lw)
     return np.clip(np.sum(w * inside.reshape(w.shape), axis=1), 0.0, 1.0), log_tail
 
 

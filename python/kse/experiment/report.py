@@ -233,6 +233,41 @@ def plot_trajectories(
     return files
 
 
+def _vapor_md(vapor: dict[str, Any] | None) -> str:
+    """The report's VAPOR section: its fixes' error per condition and its Table I rows."""
+    if not vapor:
+        return "- (not run: `vapor` is off, or the dataset is not simulated)\n"
+    return "".join(
+        f"- {c}: its fixes' error mean {v['mean']:.1f} m, median {v['median']:.1f} m\n"
+        for c, v in vapor["fix_error"].items()
+    ) + (
+        f"\nTable I row {', '.join(str(r) for r in vapor['rows'])}; Fig. 3's last row. "
+        "Trained on the reference drives' low-resolution renders only (docs/experiment.md, "
+        '"VAPOR").\n'
+    )
+
+
+def _coverage_md(calib: list[dict[str, Any]]) -> str:
+    """Fig. 3's observed coverage per model and condition, a Markdown table."""
+    return "| model | condition | 68.3 % | 95.4 % | 99.7 % |\n|---|---|---|---|---|\n" + "".join(
+        f"| {r['model']} | {r['condition']} | {r['cov_68.3']} | {r['cov_95.4']} | "
+        f"{r['cov_99.7']} |\n"
+        for r in calib
+    )
+
+
+def _confidence_md(confidence: dict[str, Any] | None) -> str:
+    """The report's confidence-score section: confidence_section's table and figures."""
+    if not confidence:
+        return "(not run)\n"
+    figs = "".join(f"![{f}]({f})" + chr(10) for f in confidence["figures"])
+    return (
+        'Does the score tell a right fix ("within tau") from a wrong one? AUC-PR (average '
+        "precision), recall at 100 % precision and ECE per evaluation drive "
+        "(docs/confidence.md):\n\n" + confidence["markdown"] + "\n" + figs
+    )
+
+
 def write_report(
     cfg: ExperimentConfig,
     table_md: str,
@@ -245,35 +280,17 @@ def write_report(
     vapor: dict[str, Any] | None = None,
     confidence: dict[str, Any] | None = None,
 ) -> str:
+    """report.md: Table I (table_md), the confidence scores, Fig. 3 with its coverage table
+    (calib), VAPOR's fixes, Recall@N, the trajectory and consistency figures, the config."""
     from kse.frontend.recall import format_recall
 
-    vap = "- (not run: `vapor` is off, or the dataset is not simulated)\n"
-    if vapor:
-        vap = "".join(
-            f"- {c}: its fixes' error mean {v['mean']:.1f} m, median {v['median']:.1f} m\n"
-            for c, v in vapor["fix_error"].items()
-        ) + (
-            f"\nTable I row {', '.join(str(r) for r in vapor['rows'])}; Fig. 3's last row. "
-            "Trained on the reference drives' low-resolution renders only (docs/experiment.md, "
-            '"VAPOR").\n'
-        )
+    vap = _vapor_md(vapor)
     rec = "".join(f"- {cond}: {format_recall(r)}\n" for cond, r in (recall or {}).items())
     rec = rec or "- (the dataset keeps no retrieval candidates)\n"
-    cal = "| model | condition | 68.3 % | 95.4 % | 99.7 % |\n|---|---|---|---|---|\n" + "".join(
-        f"| {r['model']} | {r['condition']} | {r['cov_68.3']} | {r['cov_95.4']} | "
-        f"{r['cov_99.7']} |\n"
-        for r in calib
-    )
+    cal = _coverage_md(calib)
     cfg_json = json.dumps(asdict(cfg), indent=2)
     timings = ", ".join(f"{k} {v:.0f} s" for k, v in state.d["timings"].items())
-    conf = "(not run)\n"
-    if confidence:
-        figs = "".join(f"![{f}]({f})" + chr(10) for f in confidence["figures"])
-        conf = (
-            'Does the score tell a right fix ("within tau") from a wrong one? AUC-PR (average '
-            "precision), recall at 100 % precision and ECE per evaluation drive "
-            "(docs/confidence.md):\n\n" + confidence["markdown"] + "\n" + figs
-        )
+    conf = _confidence_md(confidence)
     return f"""# kse experiment `{cfg.name}` (seed {cfg.seed})
 
 Dataset: `{ds.root}`. Step timings: {timings}.

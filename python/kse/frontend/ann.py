@@ -25,7 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from kse.frontend.retrieval import GlobalIndex, check_queries, faiss_available, unit_grid
+from kse.frontend.retrieval import (
+    DescriptorDatabase,
+    GlobalIndex,
+    check_queries,
+    faiss_available,
+    unit_grid,
+)
 from kse.io.atomic import atomic_write
 
 __all__ = ["ANN_FILE", "BACKENDS", "IvfConfig", "IvfIndex", "build_ivf", "open_global_index"]
@@ -36,7 +42,7 @@ PQ_MIN_REFERENCES = 10_000  # codes="auto": product quantisation from this many 
 _ADD_CHUNK = 100_000
 
 
-def _faiss() -> Any:
+def import_faiss() -> Any:
     try:
         import faiss
     except ImportError:
@@ -84,7 +90,7 @@ class IvfConfig:
 def build_ivf(db: np.ndarray, path: str | os.PathLike[str], config: IvfConfig) -> dict[str, Any]:
     """Train and fill the IVF index of db (N, D) (L2-normalised rows; may be a memory map) and
     write it to path atomically; returns its settings for index.json."""
-    faiss = _faiss()
+    faiss = import_faiss()
     n, d = db.shape
     cfg = config.resolve(n, d)
     # "np": no polysemous training of the PQ codes (minutes, and only for Hamming filtering)
@@ -102,14 +108,14 @@ def build_ivf(db: np.ndarray, path: str | os.PathLike[str], config: IvfConfig) -
     return {"kind": "faiss-ivf", "file": Path(path).name, "factory": spec, **asdict(cfg)}
 
 
-class IvfIndex:
+class IvfIndex(DescriptorDatabase):
     """The memory-mapped IVF index of a reference index folder (module doc); the same
     ``search`` contract as GlobalIndex."""
 
     backend = "faiss-ivf"
 
     def __init__(self, root: Path, meta: dict[str, Any], nprobe: int | None = None) -> None:
-        faiss = _faiss()
+        faiss = import_faiss()
         self.meta = meta
         self.db = np.load(root / "global.npy", mmap_mode="r")
         path = root / str(meta["file"])
@@ -123,13 +129,6 @@ class IvfIndex:
             )
         faiss.extract_index_ivf(self.index).nprobe = int(nprobe or meta["nprobe"])
         self.rerank = int(meta["rerank"])
-
-    def __len__(self) -> int:
-        return int(self.db.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.db.shape[1])
 
     def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-n by cosine (approximate: IVF candidates re-ranked exactly), best first."""

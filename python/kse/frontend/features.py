@@ -19,7 +19,7 @@ import cv2
 import numpy as np
 
 from kse.frontend.exact import LOCAL_BITS, to_grid
-from kse.frontend.imagefile import image_file_problem
+from kse.frontend.imagefile import decode_checked
 
 __all__ = [
     "Features",
@@ -89,15 +89,9 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"image not found: {p}")
-    data = p.read_bytes()
-    problem = image_file_problem(data)
-    if problem is not None:
-        raise ValueError(f"{problem}: {p}")
-    # decoded from the bytes already read (no second read of the file)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
-    if img is None:
-        raise ValueError(f"unreadable image (not a format OpenCV can decode): {p}")
-    return img
+    return decode_checked(
+        p, cv2.IMREAD_COLOR, "", "unreadable image (not a format OpenCV can decode)"
+    )
 
 
 def _grey(image: np.ndarray) -> np.ndarray:

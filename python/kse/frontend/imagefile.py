@@ -20,8 +20,10 @@ data (JPEG has no checksum).
 from __future__ import annotations
 
 import zlib
+from pathlib import Path
+from typing import Any
 
-__all__ = ["image_file_problem"]
+__all__ = ["decode_checked", "image_file_problem"]
 
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _JPEG_TRUNCATED = "truncated JPEG: the file ends before its end-of-image marker (FF D9)"
@@ -106,3 +108,20 @@ def image_file_problem(data: bytes) -> str | None:
     if data[:8] == _PNG_SIGNATURE:
         return _png_problem(data)
     return None
+
+
+def decode_checked(path: Path, flags: int, what: str, unreadable: str) -> Any:
+    """The image file at ``path`` decoded by OpenCV with ``flags``, its bytes read once and
+    checked first (image_file_problem); ValueError ``"{what}{problem}: {path}"`` for a
+    truncated or corrupt file and ``"{unreadable}: {path}"`` when OpenCV cannot decode it."""
+    import cv2
+    import numpy as np
+
+    data = path.read_bytes()
+    problem = image_file_problem(data)
+    if problem is not None:
+        raise ValueError(f"{what}{problem}: {path}")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags) if data else None
+    if img is None:
+        raise ValueError(f"{unreadable}: {path}")
+    return img

@@ -221,6 +221,54 @@ def _open_checkpoint(checkpoint: Path | None, plan: dict[str, Any]) -> None:
     write_json_atomic(pf, plan)
 
 
+def _check_query_args(
+    index: ReferenceIndex,
+    paths: Sequence[str],
+    top_n: int,
+    min_inliers: int,
+    global_descriptors: np.ndarray | None,
+) -> None:
+    """Check localize_images' settings against the index and the query paths."""
+    if top_n < 1:
+        raise ValueError(f"top_n must be >= 1, got {top_n}")
+    if min_inliers < 0:
+        raise ValueError(f"min_inliers must be >= 0, got {min_inliers}")
+    if global_descriptors is not None and len(global_descriptors) != len(paths):
+        raise ValueError(
+            f"global_descriptors has {len(global_descriptors)} rows for {len(paths)} images"
+        )
+    if index.vlad is None and global_descriptors is None:
+        raise ValueError(
+            "the index holds user-supplied global descriptors: give the queries' as well"
+        )
+
+
+def _localize_chunk(
+    job: _Job,
+    paths: Sequence[str],
+    rows: range,
+    global_descriptors: np.ndarray | None,
+    pmap: Callable[..., Any],
+    on_query: Callable[[str, Any, int, Any], None] | None,
+    bar: Any,
+) -> QueryResults:
+    """The results of the queries paths[i] for i in rows, processed through pmap (an
+    ordered_map), on_query called for each in input order."""
+
+    def one(i: int) -> tuple[QueryResults, Features, int, Matches]:
+        g = None if global_descriptors is None else global_descriptors[i]
+        return _one_query(job, paths[i], g)
+
+    outs = pmap(one, rows)
+    parts = []
+    for i, (row, fq, j, m) in zip(rows, outs, strict=True):
+        if on_query is not None:
+            on_query(paths[i], fq, j, m)
+        parts.append(row)
+        bar.update(1)
+    return QueryResults.concat(parts)
+
+
 def localize_images(
     index: ReferenceIndex,
     paths: Sequence[str],
@@ -254,18 +302,7 @@ def localize_images(
     if min_inliers is None:
         min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
     jobs = check_jobs(jobs)
-    if top_n < 1:
-        raise ValueError(f"top_n must be >= 1, got {top_n}")
-    if min_inliers < 0:
-        raise ValueError(f"min_inliers must be >= 0, got {min_inliers}")
-    if global_descriptors is not None and len(global_descriptors) != len(paths):
-        raise ValueError(
-            f"global_descriptors has {len(global_descriptors)} rows for {len(paths)} images"
-        )
-    if index.vlad is None and global_descriptors is None:
-        raise ValueError(
-            "the index holds user-supplied global descriptors: give the queries' as well"
-        )
+    _check_query_args(index, paths, top_n, min_inliers, global_descriptors)
     job = _Job(
         index, Path(root), index_extractor(index, extractor), matcher or MnnRatioMatcher(),
         labels or NoLabels(), top_n, verify, int(min_inliers),
@@ -281,19 +318,7 @@ def localize_images(
                 parts.append(QueryResults.load(cf))
                 bar.update(b - a)
                 continue
-
-            def one(i: int) -> tuple[QueryResults, Features, int, Matches]:
-                g = None if global_descriptors is None else global_descriptors[i]
-                return _one_query(job, paths[i], g)
-
-            outs = pmap(one, range(a, b))
-            rows = []
-            for i, (row, fq, j, m) in zip(range(a, b), outs, strict=True):
-                if on_query is not None:
-                    on_query(paths[i], fq, j, m)
-                rows.append(row)
-                bar.update(1)
-            part = QueryResults.concat(rows)
+            part = _localize_chunk(job, paths, range(a, b), global_descriptors, pmap, on_query, bar)
             if cf is not None:
                 part.save(cf)
             parts.append(part)
@@ -498,6 +523,65 @@ def write_dataset(
     return ds
 
 
+def _hloc_candidates(
+    query_paths: Sequence[str], row: dict[str, int], pairs: Sequence[tuple[str, str]]
+) -> dict[str, list[str]]:
+    """Per query, the reference images it is paired with, in the order of the pairs (either
+    order of a pair's names; pairs of two queries or two references are left out)."""
+    cands: dict[str, list[str]] = {q: [] for q in query_paths}
+    for a, b in pairs:
+        if a in cands and b in row:
+            cands[a].append(b)
+        elif b in cands and a in row:
+            cands[b].append(a)
+    return cands
+
+
+def _hloc_classes(feat: Any, name: str, maps: dict[str, np.ndarray] | None) -> np.ndarray:
+    """The keypoint classes of one image: its ``semantic_class`` dataset, else looked up in its
+    label map (maps[name]), else 255."""
+    from kse.frontend.semantics import keypoint_classes
+
+    if feat.classes is not None:
+        return np.asarray(feat.classes, np.uint8)
+    lab = maps.get(name) if maps is not None else None
+    return keypoint_classes(lab, feat.keypoints, feat.image_size)
+
+
+def _hloc_best(
+    matches: str | os.PathLike[str], q: str, cands: list[str], n0: int
+) -> tuple[str, Any] | None:
+    """(reference, Matches) of the candidate with the most matches with query q (ties: the
+    first listed), None without candidates; every pair must have its matches."""
+    from kse.frontend.hloc import read_matches
+
+    best: tuple[str, Any] | None = None
+    for r in cands:
+        m = read_matches(matches, q, r, n0=n0)
+        if m is None:
+            raise ValueError(f"{matches}: no matches for the pair {q} {r}")
+        if best is None or len(m) > len(best[1]):
+            best = (r, m)
+    return best
+
+
+def _no_fix(image_size: Any) -> QueryResults:
+    """The results row of a query without a fix (and without matches)."""
+    return QueryResults(
+        fix_xy=np.full((1, 2), np.nan),
+        ref=np.array([-1], np.int64),
+        n_kpm=np.zeros(1, np.int64),
+        similarity=np.zeros(1, np.float32),
+        image_size=np.array([image_size], np.int32),
+        offsets=np.zeros(2, np.int64),
+        kp_q=np.zeros((0, 2), np.float32),
+        kp_r=np.zeros((0, 2), np.float32),
+        scores=np.zeros(0, np.float32),
+        class_q=np.zeros(0, np.uint8),
+        class_r=np.zeros(0, np.uint8),
+    )
+
+
 def results_from_hloc(
     query_paths: Sequence[str],
     refs: ReferenceTable,
@@ -512,59 +596,26 @@ def results_from_hloc(
     name is a reference image), the reference with the most matches is the closest (ties: the
     first listed). Classes come from the ``semantic_class`` datasets where present, else from
     the label maps given per image name, else 255. A query without pairs gets no fix."""
-    from kse.frontend.hloc import read_features, read_matches
-    from kse.frontend.semantics import keypoint_classes
+    from kse.frontend.hloc import read_features
 
     features_r = features_r if features_r is not None else features_q
     row = refs.row_of()
-    cands: dict[str, list[str]] = {q: [] for q in query_paths}
-    for a, b in pairs:
-        if a in cands and b in row:
-            cands[a].append(b)
-        elif b in cands and a in row:
-            cands[b].append(a)
+    cands = _hloc_candidates(query_paths, row, pairs)
     fq_all = read_features(features_q, list(query_paths))
     needed = sorted({r for v in cands.values() for r in v})
     fr_all = read_features(features_r, needed)
-
-    def classes(feat: Any, name: str, maps: dict[str, np.ndarray] | None) -> np.ndarray:
-        if feat.classes is not None:
-            return np.asarray(feat.classes, np.uint8)
-        lab = maps.get(name) if maps is not None else None
-        return keypoint_classes(lab, feat.keypoints, feat.image_size)
-
     rows = []
     for q in query_paths:
         fq = fq_all[q]
-        best: tuple[str, Any] | None = None
-        for r in cands[q]:
-            m = read_matches(matches, q, r, n0=len(fq))
-            if m is None:
-                raise ValueError(f"{matches}: no matches for the pair {q} {r}")
-            if best is None or len(m) > len(best[1]):
-                best = (r, m)
+        best = _hloc_best(matches, q, cands[q], len(fq))
         if best is None:
-            rows.append(
-                QueryResults(
-                    fix_xy=np.full((1, 2), np.nan),
-                    ref=np.array([-1], np.int64),
-                    n_kpm=np.zeros(1, np.int64),
-                    similarity=np.zeros(1, np.float32),
-                    image_size=np.array([fq.image_size], np.int32),
-                    offsets=np.zeros(2, np.int64),
-                    kp_q=np.zeros((0, 2), np.float32),
-                    kp_r=np.zeros((0, 2), np.float32),
-                    scores=np.zeros(0, np.float32),
-                    class_q=np.zeros(0, np.uint8),
-                    class_r=np.zeros(0, np.uint8),
-                )
-            )
+            rows.append(_no_fix(fq.image_size))
             continue
         r, m = best
         fr = fr_all[r]
         if len(m) and int(m.idx_r.max()) >= len(fr):
             raise ValueError(f"{matches}: pair {q} {r} indexes past {r}'s {len(fr)} keypoints")
-        cq, cr = classes(fq, q, labels_q), classes(fr, r, labels_r)
+        cq, cr = _hloc_classes(fq, q, labels_q), _hloc_classes(fr, r, labels_r)
         j = row[r]
         n = len(m)
         rows.append(

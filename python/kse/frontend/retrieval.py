@@ -38,6 +38,7 @@ __all__ = [
     "VladConfig",
     "Vlad",
     "VladPcaWarning",
+    "DescriptorDatabase",
     "GlobalIndex",
     "check_queries",
     "l2_normalize",
@@ -292,7 +293,21 @@ def faiss_available() -> bool:
     return True
 
 
-class GlobalIndex:
+class DescriptorDatabase:
+    """The (N, D) unit-norm database rows that a global index searches: its size and width
+    (shared by GlobalIndex and kse.frontend.ann.IvfIndex)."""
+
+    db: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.db.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.db.shape[1])
+
+
+class GlobalIndex(DescriptorDatabase):
     """Exact cosine top-n over N database descriptors (rows L2-normalised on entry).
 
     backend: ``"numpy"`` (chunked matrix products + argpartition), ``"faiss"`` (IndexFlatIP;
@@ -322,13 +337,6 @@ class GlobalIndex:
                 ) from None
             self._faiss = faiss.IndexFlatIP(self.db.shape[1])
             self._faiss.add(self.db)
-
-    def __len__(self) -> int:
-        return int(self.db.shape[0])
-
-    @property
-    def dim(self) -> int:
-        return int(self.db.shape[1])
 
     def search(self, queries: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
         """Top-n by cosine for (M, D) queries: (indices (M, n) int64, similarities (M, n)),

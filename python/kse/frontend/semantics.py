@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from kse.frontend.imagefile import image_file_problem
+from kse.frontend.imagefile import decode_checked
 
 __all__ = [
     "LabelSource",
@@ -81,13 +81,7 @@ class PngLabels:
         p = self.path_for(rel_path)
         if not p.is_file():
             raise FileNotFoundError(f"label map not found for {rel_path}: {p}")
-        data = p.read_bytes()
-        problem = image_file_problem(data)
-        if problem is not None:
-            raise ValueError(f"label map: {problem}: {p}")
-        lab = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-        if lab is None:
-            raise ValueError(f"unreadable label map: {p}")
+        lab = decode_checked(p, cv2.IMREAD_UNCHANGED, "label map: ", "unreadable label map")
         if lab.ndim != 2 or lab.dtype != np.uint8:
             raise ValueError(
                 f"label map {p} must be a single-channel 8-bit PNG of trainIds, got "

@@ -98,6 +98,69 @@ def _error_panel(
     ax.legend(loc="upper right", fontsize=8)
 
 
+def _check_track(
+    t: npt.ArrayLike, states: npt.ArrayLike, covs: npt.ArrayLike, every: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """plot_track's t (N,), states and covs as float arrays, their shapes and every checked."""
+    s = np.asarray(states, dtype=np.float64)
+    p = np.asarray(covs, dtype=np.float64)
+    tt = np.asarray(t, dtype=np.float64)
+    if s.ndim != 2 or s.shape[1] < 2:
+        raise ValueError(f"states: must have shape (N, 5) or (N, 2), got {s.shape}")
+    n = s.shape[0]
+    if tt.shape != (n,):
+        raise ValueError(f"t: must have shape ({n},), got {tt.shape}")
+    if p.ndim != 3 or p.shape[0] != n or p.shape[1] < 2 or p.shape[2] < 2:
+        raise ValueError(f"covs: must have shape ({n}, 5, 5) or ({n}, 2, 2), got {p.shape}")
+    if every < 1:
+        raise ValueError(f"every: must be >= 1, got {every}")
+    return tt, s, p
+
+
+def _track_figure(error_panel: bool) -> tuple[Any, Any, Any]:
+    """(figure, track Axes, error Axes or None) of a written plot (matplotlib Agg)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not error_panel:
+        fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
+        return fig, ax, None
+    fig, (ax, ax_err) = plt.subplots(
+        2, 1, figsize=(8, 10.5), dpi=120, gridspec_kw={"height_ratios": [3, 1]}
+    )
+    return fig, ax, ax_err
+
+
+def _draw_fixes(
+    ax: Any, fixes: npt.ArrayLike | None, rejected: npt.ArrayLike | None, n: int
+) -> npt.NDArray[np.float64] | None:
+    """Draws the accepted fixes (finite rows) as dots and the rejected ones as red crosses;
+    returns the fixes as a float array (None without fixes)."""
+    if fixes is None:
+        return None
+    f = np.asarray(fixes, dtype=np.float64)
+    ok = np.isfinite(f).all(axis=1)
+    rej = np.zeros(n, bool) if rejected is None else np.asarray(rejected, dtype=bool)
+    acc = ok & ~rej
+    ax.plot(f[acc, 0], f[acc, 1], ".", ms=3, color="tab:orange", alpha=0.6, label="fixes")
+    if rej.any():
+        ax.plot(f[rej, 0], f[rej, 1], "x", ms=5, color="tab:red", label="rejected fixes")
+    return f
+
+
+def _draw_states(
+    ax: Any, s: npt.NDArray[np.float64], p: npt.NDArray[np.float64], every: int, level: float
+) -> None:
+    """Draws the track and the level-p ellipses of its covariances every ``every`` steps."""
+    ax.plot(s[:, 0], s[:, 1], "-", color="tab:blue", lw=1.5, label="track")
+    for i in range(0, s.shape[0], every):
+        e = ellipse_points(s[i], p[i], level)
+        ax.plot(e[:, 0], e[:, 1], "-", color="tab:blue", lw=0.6, alpha=0.6)
+    ax.plot([], [], "-", color="tab:blue", lw=0.6, alpha=0.6, label=f"{100 * level:.1f}% ellipses")
+
+
 def plot_track(
     ax_or_path: Any,
     t: npt.ArrayLike,
@@ -115,50 +178,17 @@ def plot_track(
     the ground truth (N, 2). The view is ``track_limits`` of the track and the ground truth.
     ax_or_path: a matplotlib Axes (returned) or a path: the figure is written there as PNG
     (atomically; with an error-over-time panel below when gt is given) and the path returned."""
-    s = np.asarray(states, dtype=np.float64)
-    p = np.asarray(covs, dtype=np.float64)
-    tt = np.asarray(t, dtype=np.float64)
-    if s.ndim != 2 or s.shape[1] < 2:
-        raise ValueError(f"states: must have shape (N, 5) or (N, 2), got {s.shape}")
-    n = s.shape[0]
-    if tt.shape != (n,):
-        raise ValueError(f"t: must have shape ({n},), got {tt.shape}")
-    if p.ndim != 3 or p.shape[0] != n or p.shape[1] < 2 or p.shape[2] < 2:
-        raise ValueError(f"covs: must have shape ({n}, 5, 5) or ({n}, 2, 2), got {p.shape}")
-    if every < 1:
-        raise ValueError(f"every: must be >= 1, got {every}")
+    tt, s, p = _check_track(t, states, covs, every)
     own_figure = not hasattr(ax_or_path, "plot")
     if own_figure:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        if gt is None:
-            fig, ax = plt.subplots(figsize=(8, 8), dpi=120)
-        else:
-            fig, (ax, ax_err) = plt.subplots(
-                2, 1, figsize=(8, 10.5), dpi=120, gridspec_kw={"height_ratios": [3, 1]}
-            )
+        fig, ax, ax_err = _track_figure(gt is not None)
     else:
         ax = ax_or_path
     g = None if gt is None else np.asarray(gt, dtype=np.float64)
     if g is not None:
         ax.plot(g[:, 0], g[:, 1], "-", color="0.3", lw=1.0, label="ground truth")
-    f = None
-    if fixes is not None:
-        f = np.asarray(fixes, dtype=np.float64)
-        ok = np.isfinite(f).all(axis=1)
-        rej = np.zeros(n, bool) if rejected is None else np.asarray(rejected, dtype=bool)
-        acc = ok & ~rej
-        ax.plot(f[acc, 0], f[acc, 1], ".", ms=3, color="tab:orange", alpha=0.6, label="fixes")
-        if rej.any():
-            ax.plot(f[rej, 0], f[rej, 1], "x", ms=5, color="tab:red", label="rejected fixes")
-    ax.plot(s[:, 0], s[:, 1], "-", color="tab:blue", lw=1.5, label="track")
-    for i in range(0, n, every):
-        e = ellipse_points(s[i], p[i], level)
-        ax.plot(e[:, 0], e[:, 1], "-", color="tab:blue", lw=0.6, alpha=0.6)
-    ax.plot([], [], "-", color="tab:blue", lw=0.6, alpha=0.6, label=f"{100 * level:.1f}% ellipses")
+    f = _draw_fixes(ax, fixes, rejected, s.shape[0])
+    _draw_states(ax, s, p, every, level)
     (x0, x1), (y0, y1) = track_limits(s, g)
     ax.set_xlim(x0, x1)
     ax.set_ylim(y0, y1)

@@ -494,6 +494,76 @@ def _fit_one(
     return tau_c[0], _fit_scale(levels_of, lv, tau_c[0])[0]
 
 
+def _check_fit_args(
+    p: np.ndarray,
+    errors: np.ndarray,
+    dkpm: np.ndarray | None,
+    mask: np.ndarray | None,
+    regimes: int | None,
+    levels: Sequence[float],
+    min_fixes: int,
+    floors: Sequence[float],
+    samples: int,
+    max_fixes: int,
+    method: str,
+) -> tuple[np.ndarray, np.ndarray, list[float], bool]:
+    """Check fit_recalibration's arguments (p: the checked params); returns the errors and the
+    levels as float arrays, the floors as floats, and whether the inputs were given."""
+    e = np.asarray(errors, np.float64)
+    if e.shape != (p.shape[0], 2):
+        raise ValueError(f"errors must have shape ({p.shape[0]}, 2), got {e.shape}")
+    if not np.all(np.isfinite(e)):
+        raise ValueError("errors must be finite (drop fixes without an error)")
+    lv = np.asarray(levels, np.float64)
+    if lv.ndim != 1 or lv.size < 1 or np.any(lv <= 0) or np.any(lv >= 1):
+        raise ValueError(f"levels must be values in (0, 1), got {list(levels)}")
+    _check_fit_sizes(min_fixes, samples, max_fixes, method)
+    if p.shape[0] < min_fixes:
+        raise ValueError(f"params: need at least min_fixes = {min_fixes} fixes, got {p.shape[0]}")
+    fl = [float(v) for v in floors]
+    if not fl or any(not (math.isfinite(v) and v >= 0) for v in fl):
+        raise ValueError(f"floors must be finite values >= 0, got {list(floors)}")
+    have_inputs = dkpm is not None or mask is not None
+    if have_inputs and (dkpm is None or mask is None):
+        raise ValueError("give both dkpm and mask (or neither)")
+    if regimes is not None and regimes < 1:
+        raise ValueError(f"regimes must be >= 1, got {regimes}")
+    return e, lv, fl, have_inputs
+
+
+def _regime_rows(
+    n: int,
+    refs: list[str],
+    names: np.ndarray,
+    k: int,
+    dkpm: np.ndarray | None,
+    mask: np.ndarray | None,
+    min_fixes: int,
+    seed: int,
+) -> tuple[list[np.ndarray], dict[str, Any]]:
+    """The fixes (rows into the n) of each regime and the Recalibration fields that say how the
+    regimes are chosen: by reference (refs; the last, "*", fitted on a seeded subset of at most
+    POOLED_MAX_FIXES of all fixes), k-means on the inputs (k > 1), or one regime of all."""
+    fields: dict[str, Any] = {}
+    rows: list[np.ndarray] = [np.arange(n)]
+    if refs:
+        rows = [np.flatnonzero(names == r) for r in refs[:-1]]
+        rng = np.random.default_rng(seed)
+        pooled = np.arange(n)
+        if len(pooled) > POOLED_MAX_FIXES:
+            pooled = np.sort(rng.choice(len(pooled), size=POOLED_MAX_FIXES, replace=False))
+        rows.append(pooled)
+        fields.update(by="reference", references=refs)
+    elif k > 1:
+        assert dkpm is not None and mask is not None
+        _check_inputs(dkpm, mask, n)
+        assign, regime_fields = _input_regimes(dkpm, mask, k, min_fixes)
+        fields.update(regime_fields)
+        if regime_fields:
+            rows = [np.flatnonzero(assign == j) for j in range(len(regime_fields["centroids"]))]
+    return rows, fields
+
+
 def fit_recalibration(
     params: np.ndarray,
     errors: np.ndarray,
@@ -528,47 +598,17 @@ def fit_recalibration(
     on a seeded subset of at most POOLED_MAX_FIXES of all fixes. Never fit on the data you
     evaluate on."""
     p = _check_params(params)
-    e = np.asarray(errors, np.float64)
-    if e.shape != (p.shape[0], 2):
-        raise ValueError(f"errors must have shape ({p.shape[0]}, 2), got {e.shape}")
-    if not np.all(np.isfinite(e)):
-        raise ValueError("errors must be finite (drop fixes without an error)")
-    lv = np.asarray(levels, np.float64)
-    if lv.ndim != 1 or lv.size < 1 or np.any(lv <= 0) or np.any(lv >= 1):
-        raise ValueError(f"levels must be values in (0, 1), got {list(levels)}")
-    _check_fit_sizes(min_fixes, samples, max_fixes, method)
-    if p.shape[0] < min_fixes:
-        raise ValueError(f"params: need at least min_fixes = {min_fixes} fixes, got {p.shape[0]}")
-    fl = [float(v) for v in floors]
-    if not fl or any(not (math.isfinite(v) and v >= 0) for v in fl):
-        raise ValueError(f"floors must be finite values >= 0, got {list(floors)}")
-    have_inputs = dkpm is not None or mask is not None
-    if have_inputs and (dkpm is None or mask is None):
-        raise ValueError("give both dkpm and mask (or neither)")
-    if regimes is not None and regimes < 1:
-        raise ValueError(f"regimes must be >= 1, got {regimes}")
+    e, lv, fl, have_inputs = _check_fit_args(
+        p, errors, dkpm, mask, regimes, levels, min_fixes, floors, samples, max_fixes, method
+    )
     refs, names = _choose_by(by, references, p.shape[0], regimes, min_fixes)
     k = regimes if regimes is not None else (3 if have_inputs else 1)
     if not refs and k > 1 and not have_inputs:
         raise ValueError("regimes > 1 need dkpm and mask (the regimes are chosen from them)")
 
     common: dict[str, Any] = {"levels": list(lv)}
-    rows: list[np.ndarray] = [np.arange(p.shape[0])]
-    if refs:
-        rows = [np.flatnonzero(names == r) for r in refs[:-1]]
-        rng = np.random.default_rng(seed)
-        pooled = np.arange(p.shape[0])
-        if len(pooled) > POOLED_MAX_FIXES:
-            pooled = np.sort(rng.choice(len(pooled), size=POOLED_MAX_FIXES, replace=False))
-        rows.append(pooled)
-        common.update(by="reference", references=refs)
-    elif k > 1:
-        assert dkpm is not None and mask is not None
-        _check_inputs(dkpm, mask, p.shape[0])
-        assign, fields = _input_regimes(dkpm, mask, k, min_fixes)
-        common.update(fields)
-        if fields:
-            rows = [np.flatnonzero(assign == j) for j in range(len(fields["centroids"]))]
+    rows, fields = _regime_rows(p.shape[0], refs, names, k, dkpm, mask, min_fixes, seed)
+    common.update(fields)
     # The floor (what no input shows: label noise, lane offsets) and the scale, per regime
     # (floor_per_regime; fitted on whole held-out drives, docs/kse-net.md) or one floor for all
     # fixes, fitted with one global scale, with a scale per regime under it.

@@ -159,14 +159,22 @@ class Renderer:
         if condition not in _STYLES:
             raise ValueError(f"condition must be one of {sorted(_STYLES)}, got {condition!r}")
         st = _STYLES[condition]
-        w, h = self.width, self.height
         xy = np.asarray(xy, np.float64).reshape(2)
         heading = float(heading)
+        img, lab, zbuf, obj = self._ground_and_sky(st)
+        self._boxes(img, lab, zbuf, obj, xy, heading, condition, traversal)
+        self._patches(img, lab, zbuf, obj, xy, heading, condition, traversal)
+        return self._finish(img, st, seed), lab
+
+    def _ground_and_sky(self, st: _Style) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The empty scene, only the ground plane and the sky: image (float BGR), label map,
+        depth buffer (1/Z, 0 = infinitely far) and object map (-1 = no object)."""
+        w, h = self.width, self.height
         img = np.empty((h, w, 3), np.float32)
         lab = np.empty((h, w), np.uint8)
         zbuf = np.zeros((h, w), np.float32)  # 1/Z, 0 = infinitely far
         obj = np.full((h, w), -1, np.int32)
-        # ground and sky: ground 1/Z = (cos p (v - cy)/fy + sin p) / h_cam (camera frame)
+        # ground 1/Z = (cos p (v - cy)/fy + sin p) / h_cam (camera frame)
         p = self.cam.pitch
         vv = np.arange(h, dtype=np.float64)
         g = (np.cos(p) * (vv - self.cy) / self.fy + np.sin(p)) / self.cam.height_m
@@ -176,74 +184,114 @@ class Renderer:
         img[ground] = np.asarray(st.ground, np.float32)
         lab[ground] = 0
         zbuf[ground] = g[ground].astype(np.float32)[:, None]
+        return img, lab, zbuf, obj
 
+    def _boxes_in_view(self, xy: np.ndarray, heading: float, traversal: int) -> np.ndarray:
+        """Indices of the objects drawn from this pose: static or of this traversal, within
+        range, and not wholly behind the camera."""
         wd = self.world
         visible_obj = (wd.obj_traversal == -1) | (wd.obj_traversal == traversal)
-        cam_pos = np.array([xy[0], xy[1], self.cam.height_m])
         d2 = ((wd.obj_center[:, :2] - xy) ** 2).sum(1)
         near = visible_obj & (d2 < (self.max_depth + self._radius) ** 2)
         ids = np.flatnonzero(near)
         zc = self._to_cam(wd.obj_center[ids], xy, heading)[:, 2]
-        ids = ids[zc > -self._radius[ids]]
-        uu = np.arange(w, dtype=np.float32)
-        vf = vv.astype(np.float32)
+        return ids[zc > -self._radius[ids]]
+
+    def _face_colours(
+        self, ids: np.ndarray, polys: np.ndarray, normals_w: np.ndarray, condition: str
+    ) -> np.ndarray:
+        """(n, 5, 3) float BGR colour of each face of objects ids: sun-shaded, or lit by the
+        headlights at night (polys: the faces in camera coordinates); snow on top when snowy."""
+        if condition == "night":
+            stn = _STYLES["night"]
+            shade = stn.ambient + stn.headlight * np.exp(-polys[..., 2].mean(2) / 10.0)
+        else:
+            shade = 0.55 + 0.45 * np.maximum(0.0, normals_w @ _SUN)
+        cols = self._obj_colour[ids][:, None, :] * shade[..., None]  # (n, 5, 3)
+        if condition == "snowy":
+            cols[:, 4] = (236.0, 236.0, 240.0)
+        return cols
+
+    def _boxes(
+        self,
+        img: np.ndarray,
+        lab: np.ndarray,
+        zbuf: np.ndarray,
+        obj: np.ndarray,
+        xy: np.ndarray,
+        heading: float,
+        condition: str,
+        traversal: int,
+    ) -> None:
+        """Draw the faces of the object boxes in view that face the camera (flat objects: only
+        their top), clipped to the near plane, into the scene buffers."""
+        wd = self.world
+        ids = self._boxes_in_view(xy, heading, traversal)
         n_o = len(ids)
-        if n_o:
-            verts = self._to_cam(self._verts[ids], xy, heading).reshape(n_o, 8, 3)
-            normals_w = self._normals[ids]  # (n, 5, 3)
-            normals = self._dir_to_cam(normals_w, heading).reshape(n_o, 5, 3)
-            quad = np.array([f[0] for f in _FACES])  # (5, 4)
-            centre_w = self._verts[ids][:, quad].mean(2)  # (n, 5, 3)
-            front = np.einsum("nfk,nfk->nf", centre_w - cam_pos, normals_w) < 0
-            flat = wd.obj_size[ids, 2] < 0.3
-            front[flat, :4] = False  # flat things: only their top
-            polys = verts[:, quad]  # (n, 5, 4, 3)
-            front &= polys[..., 2].max(2) >= _NEAR
-            if condition == "night":
-                stn = _STYLES["night"]
-                shade = stn.ambient + stn.headlight * np.exp(-polys[..., 2].mean(2) / 10.0)
-            else:
-                shade = 0.55 + 0.45 * np.maximum(0.0, normals_w @ _SUN)
-            cols = self._obj_colour[ids][:, None, :] * shade[..., None]  # (n, 5, 3)
-            if condition == "snowy":
-                cols[:, 4] = (236.0, 236.0, 240.0)
-            for oi, k in zip(*np.nonzero(front), strict=True):
-                poly = polys[oi, k]
-                if poly[:, 2].min() < _NEAR:
-                    poly = _clip_near(poly, _NEAR)
-                    if len(poly) < 3:
-                        continue
-                n = normals[oi, k]
-                dd = float(n @ poly[0])
-                if abs(dd) < 1e-9:
+        if not n_o:
+            return
+        cam_pos = np.array([xy[0], xy[1], self.cam.height_m])
+        verts = self._to_cam(self._verts[ids], xy, heading).reshape(n_o, 8, 3)
+        normals_w = self._normals[ids]  # (n, 5, 3)
+        normals = self._dir_to_cam(normals_w, heading).reshape(n_o, 5, 3)
+        quad = np.array([f[0] for f in _FACES])  # (5, 4)
+        centre_w = self._verts[ids][:, quad].mean(2)  # (n, 5, 3)
+        front = np.einsum("nfk,nfk->nf", centre_w - cam_pos, normals_w) < 0
+        flat = wd.obj_size[ids, 2] < 0.3
+        front[flat, :4] = False  # flat things: only their top
+        polys = verts[:, quad]  # (n, 5, 4, 3)
+        front &= polys[..., 2].max(2) >= _NEAR
+        cols = self._face_colours(ids, polys, normals_w, condition)
+        for oi, k in zip(*np.nonzero(front), strict=True):
+            poly = polys[oi, k]
+            if poly[:, 2].min() < _NEAR:
+                poly = _clip_near(poly, _NEAR)
+                if len(poly) < 3:
                     continue
-                u = self.fx * poly[:, 0] / poly[:, 2] + self.cx
-                v = self.fy * poly[:, 1] / poly[:, 2] + self.cy
-                x0, x1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())), w - 1)
-                y0, y1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())), h - 1)
-                if x1 < x0 or y1 < y0:
-                    continue
-                pts = np.round(np.clip(np.stack([u - x0, v - y0], 1), -1e5, 1e5) * 16).astype(
-                    np.int32
-                )
-                mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.uint8)
-                cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
-                zi = (
-                    n[0] * (uu[x0 : x1 + 1][None, :] - self.cx) / self.fx
-                    + n[1] * (vf[y0 : y1 + 1, None] - self.cy) / self.fy
-                    + n[2]
-                ) / dd
-                sub = zbuf[y0 : y1 + 1, x0 : x1 + 1]
-                m = (mask > 0) & (zi > sub)
-                if not m.any():
-                    continue
-                o = int(ids[oi])
-                sub[m] = zi[m]
-                img[y0 : y1 + 1, x0 : x1 + 1][m] = cols[oi, k]
-                lab[y0 : y1 + 1, x0 : x1 + 1][m] = wd.obj_class[o]
-                obj[y0 : y1 + 1, x0 : x1 + 1][m] = o
-        self._patches(img, lab, zbuf, obj, xy, heading, condition, traversal)
-        return self._finish(img, st, seed), lab
+            self._fill_face(img, lab, zbuf, obj, poly, normals[oi, k], cols[oi, k], int(ids[oi]))
+
+    def _fill_face(
+        self,
+        img: np.ndarray,
+        lab: np.ndarray,
+        zbuf: np.ndarray,
+        obj: np.ndarray,
+        poly: np.ndarray,
+        n: np.ndarray,
+        colour: np.ndarray,
+        o: int,
+    ) -> None:
+        """Rasterise one planar face of object o (poly: its (k, 3) corners in camera
+        coordinates, in front of the near plane; n: its normal): where it is nearer than the
+        depth buffer, write its colour, its object's class, its 1/Z and o."""
+        w, h = self.width, self.height
+        dd = float(n @ poly[0])
+        if abs(dd) < 1e-9:
+            return
+        u = self.fx * poly[:, 0] / poly[:, 2] + self.cx
+        v = self.fy * poly[:, 1] / poly[:, 2] + self.cy
+        x0, x1 = max(int(np.floor(u.min())), 0), min(int(np.ceil(u.max())), w - 1)
+        y0, y1 = max(int(np.floor(v.min())), 0), min(int(np.ceil(v.max())), h - 1)
+        if x1 < x0 or y1 < y0:
+            return
+        pts = np.round(np.clip(np.stack([u - x0, v - y0], 1), -1e5, 1e5) * 16).astype(np.int32)
+        mask = np.zeros((y1 - y0 + 1, x1 - x0 + 1), np.uint8)
+        cv2.fillConvexPoly(mask, pts, 1, lineType=cv2.LINE_8, shift=4)
+        uu = np.arange(x0, x1 + 1, dtype=np.float32)
+        vf = np.arange(y0, y1 + 1, dtype=np.float32)
+        zi = (
+            n[0] * (uu[None, :] - self.cx) / self.fx
+            + n[1] * (vf[:, None] - self.cy) / self.fy
+            + n[2]
+        ) / dd
+        sub = zbuf[y0 : y1 + 1, x0 : x1 + 1]
+        m = (mask > 0) & (zi > sub)
+        if not m.any():
+            return
+        sub[m] = zi[m]
+        img[y0 : y1 + 1, x0 : x1 + 1][m] = colour
+        lab[y0 : y1 + 1, x0 : x1 + 1][m] = self.world.obj_class[o]
+        obj[y0 : y1 + 1, x0 : x1 + 1][m] = o
 
     def _patches(
         self,

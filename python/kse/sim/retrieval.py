@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from kse.sim.camera import Camera
-from kse.sim.config import CLASS_ID, SimConfig
+from kse.sim.config import CLASS_ID, RetrievalConfig, SimConfig
 from kse.sim.world import TraversalPlan, World
 
 
@@ -220,6 +220,97 @@ def _ranges(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return owner, np.arange(int(cnt.sum())) - start + np.repeat(lo, cnt)
 
 
+def _shared_appearance(
+    q_obs: Observations, q_frames: np.ndarray, r_obs: Observations, r_frames: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """Candidate correspondences: every (query, reference) keypoint pair of an image pair that
+    shares an appearance id. Returns (pair, cq, cr, gq, gr): the image pair, the rows in the
+    query and reference keypoint expansions, and the keypoints' rows in q_obs and r_obs."""
+    qo, qi = _ranges(q_obs.offsets[q_frames], q_obs.offsets[q_frames + 1])
+    ro, ri = _ranges(r_obs.offsets[r_frames], r_obs.offsets[r_frames + 1])
+    A = np.int64(
+        max(int(q_obs.appearance.max(initial=0)), int(r_obs.appearance.max(initial=0))) + 1
+    )
+    kq = qo.astype(np.int64) * A + q_obs.appearance[qi]
+    kr = ro.astype(np.int64) * A + r_obs.appearance[ri]
+    order = np.argsort(kr, kind="stable")
+    kr_s = kr[order]
+    lo = np.searchsorted(kr_s, kq, "left")
+    hi = np.searchsorted(kr_s, kq, "right")
+    cq, pos = _ranges(lo, hi)  # cq: row in the q expansion; pos: position in sorted r
+    cr = order[pos]  # row in the r expansion
+    return qo[cq], cq, cr, qi[cq], ri[cr]
+
+
+def _scored(
+    cand: tuple[np.ndarray, ...],
+    q_obs: Observations,
+    r_obs: Observations,
+    cross: np.ndarray,
+    rc: RetrievalConfig,
+    score_noise: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, ...]:
+    """The candidates (pair, cq, cr, gq, gr) whose noisy score reaches the match threshold,
+    with that score appended (one normal draw per candidate that could reach it)."""
+    pair, cq, cr, gq, gr = cand
+    # deterministic part of the score; rows that cannot reach the threshold even with +6 sd
+    # of noise are dropped first (a dropped row can never be a kept mutual best: the best of a
+    # keypoint scores at least as much as any kept row containing it)
+    du = q_obs.uv[:, 0][gq] - r_obs.uv[:, 0][gr]
+    dv = q_obs.uv[:, 1][gq] - r_obs.uv[:, 1][gr]
+    dl = np.log(q_obs.depth)[gq] - np.log(r_obs.depth)[gr]
+    expo = (du * du + dv * dv) / (2 * rc.geometric_sigma_px**2) + dl * dl / (2 * rc.scale_sigma**2)
+    det = np.sqrt(q_obs.quality)[gq] * np.sqrt(r_obs.quality)[gr] * cross[pair] * np.exp(-expo)
+    live = det >= rc.match_threshold - 6.0 * score_noise
+    pair, cq, cr, gq, gr = pair[live], cq[live], cr[live], gq[live], gr[live]
+    score = np.clip(det[live] + rng.normal(0, score_noise, int(live.sum())), 0.0, 1.0)
+    ok = score >= rc.match_threshold
+    return pair[ok], cq[ok], cr[ok], gq[ok], gr[ok], score[ok]
+
+
+def _mutual_best(cq: np.ndarray, cr: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """Mask of the mutual best rows: the best r for its q keypoint (cq) and the best q for its
+    r keypoint (cr); ties go to the first row."""
+    keep = np.zeros(len(score), bool)
+    if len(score):
+        o1 = np.argsort(cq + 0.5 * (1.0 - score), kind="stable")
+        first_q = np.ones(len(o1), bool)
+        first_q[1:] = cq[o1][1:] != cq[o1][:-1]
+        best_q = np.zeros(len(score), bool)
+        best_q[o1[first_q]] = True
+        o2 = np.argsort(cr + 0.5 * (1.0 - score), kind="stable")
+        first_r = np.ones(len(o2), bool)
+        first_r[1:] = cr[o2][1:] != cr[o2][:-1]
+        best_r = np.zeros(len(score), bool)
+        best_r[o2[first_r]] = True
+        keep = best_q & best_r
+    return keep
+
+
+def _outliers(
+    q_obs: Observations,
+    q_frames: np.ndarray,
+    r_obs: Observations,
+    r_frames: np.ndarray,
+    outlier_rate: float,
+    threshold: float,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, ...]:
+    """Random wrong matches: Poisson(outlier_rate) per image pair with keypoints on both sides,
+    between uniformly drawn keypoints of the pair, scored uniformly in [threshold,
+    min(1, threshold + 0.35)). Returns (pair, gq, gr, score)."""
+    npair = len(q_frames)
+    nq = q_obs.offsets[q_frames + 1] - q_obs.offsets[q_frames]
+    nr = r_obs.offsets[r_frames + 1] - r_obs.offsets[r_frames]
+    n_out = rng.poisson(outlier_rate, npair) * ((nq > 0) & (nr > 0))
+    op = np.repeat(np.arange(npair), n_out)
+    oq = q_obs.offsets[q_frames][op] + (rng.random(len(op)) * nq[op]).astype(np.int64)
+    orr = r_obs.offsets[r_frames][op] + (rng.random(len(op)) * nr[op]).astype(np.int64)
+    osc = rng.uniform(threshold, min(1.0, threshold + 0.35), len(op))
+    return op, oq, orr, osc
+
+
 def match_pairs(
     q_obs: Observations,
     q_frames: np.ndarray,
@@ -239,58 +330,14 @@ def match_pairs(
     plus Poisson(outlier_rate) random wrong matches per pair. Returns rows sorted by pair."""
     rc = cfg.retrieval
     npair = len(q_frames)
-    qo, qi = _ranges(q_obs.offsets[q_frames], q_obs.offsets[q_frames + 1])
-    ro, ri = _ranges(r_obs.offsets[r_frames], r_obs.offsets[r_frames + 1])
-    A = np.int64(
-        max(int(q_obs.appearance.max(initial=0)), int(r_obs.appearance.max(initial=0))) + 1
-    )
-    kq = qo.astype(np.int64) * A + q_obs.appearance[qi]
-    kr = ro.astype(np.int64) * A + r_obs.appearance[ri]
-    order = np.argsort(kr, kind="stable")
-    kr_s = kr[order]
-    lo = np.searchsorted(kr_s, kq, "left")
-    hi = np.searchsorted(kr_s, kq, "right")
-    cq, pos = _ranges(lo, hi)  # cq: row in the q expansion; pos: position in sorted r
-    cr = order[pos]  # row in the r expansion
-    pair = qo[cq]
-    gq, gr = qi[cq], ri[cr]
-    # deterministic part of the score; rows that cannot reach the threshold even with +6 sd
-    # of noise are dropped first (a dropped row can never be a kept mutual best: the best of a
-    # keypoint scores at least as much as any kept row containing it)
-    du = q_obs.uv[:, 0][gq] - r_obs.uv[:, 0][gr]
-    dv = q_obs.uv[:, 1][gq] - r_obs.uv[:, 1][gr]
-    dl = np.log(q_obs.depth)[gq] - np.log(r_obs.depth)[gr]
-    expo = (du * du + dv * dv) / (2 * rc.geometric_sigma_px**2) + dl * dl / (2 * rc.scale_sigma**2)
-    det = np.sqrt(q_obs.quality)[gq] * np.sqrt(r_obs.quality)[gr] * cross[pair] * np.exp(-expo)
-    live = det >= rc.match_threshold - 6.0 * score_noise
-    pair, cq, cr, gq, gr = pair[live], cq[live], cr[live], gq[live], gr[live]
-    score = np.clip(det[live] + rng.normal(0, score_noise, int(live.sum())), 0.0, 1.0)
-    ok = score >= rc.match_threshold
-    pair, cq, cr, gq, gr, score = pair[ok], cq[ok], cr[ok], gq[ok], gr[ok], score[ok]
-    # mutual best: the best r for each q keypoint and the best q for each r keypoint
-    keep = np.zeros(len(score), bool)
-    if len(score):
-        o1 = np.argsort(cq + 0.5 * (1.0 - score), kind="stable")
-        first_q = np.ones(len(o1), bool)
-        first_q[1:] = cq[o1][1:] != cq[o1][:-1]
-        best_q = np.zeros(len(score), bool)
-        best_q[o1[first_q]] = True
-        o2 = np.argsort(cr + 0.5 * (1.0 - score), kind="stable")
-        first_r = np.ones(len(o2), bool)
-        first_r[1:] = cr[o2][1:] != cr[o2][:-1]
-        best_r = np.zeros(len(score), bool)
-        best_r[o2[first_r]] = True
-        keep = best_q & best_r
+    cand = _shared_appearance(q_obs, q_frames, r_obs, r_frames)
+    pair, cq, cr, gq, gr, score = _scored(cand, q_obs, r_obs, cross, rc, score_noise, rng)
+    keep = _mutual_best(cq, cr, score)
     pair, gq, gr, score = pair[keep], gq[keep], gr[keep], score[keep]
     lmq, lmr = q_obs.landmark[gq], r_obs.landmark[gr]
-    # outliers: random wrong pairs of keypoints within the same image pair
-    nq = q_obs.offsets[q_frames + 1] - q_obs.offsets[q_frames]
-    nr = r_obs.offsets[r_frames + 1] - r_obs.offsets[r_frames]
-    n_out = rng.poisson(outlier_rate, npair) * ((nq > 0) & (nr > 0))
-    op = np.repeat(np.arange(npair), n_out)
-    oq = q_obs.offsets[q_frames][op] + (rng.random(len(op)) * nq[op]).astype(np.int64)
-    orr = r_obs.offsets[r_frames][op] + (rng.random(len(op)) * nr[op]).astype(np.int64)
-    osc = rng.uniform(rc.match_threshold, min(1.0, rc.match_threshold + 0.35), len(op))
+    op, oq, orr, osc = _outliers(
+        q_obs, q_frames, r_obs, r_frames, outlier_rate, rc.match_threshold, rng
+    )
     pair = np.concatenate([pair, op])
     gq = np.concatenate([gq, oq])
     gr = np.concatenate([gr, orr])

@@ -20,7 +20,7 @@ import numpy.typing as npt
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial import cKDTree
 
-from kse.sim.config import CLASS_ID, STRETCH_TYPES, SimConfig
+from kse.sim.config import CLASS_ID, STRETCH_TYPES, SimConfig, TraversalsConfig
 
 C = CLASS_ID
 
@@ -590,13 +590,9 @@ def _smooth_noise(
     return x * (std / sd) if sd > 0 else x
 
 
-def _plan_traversals(
-    cfg: SimConfig, rt: dict[str, Any], pose: Any, rng: np.random.Generator
-) -> list[TraversalPlan]:
-    tv = cfg.traversals
-    s_grid, stretch = rt["s"], rt["stretch"]
-    g = cfg.route.grid_m
-    L = float(s_grid[-1])
+def _traversal_specs(tv: TraversalsConfig) -> list[tuple[str, str, str, str]]:
+    """(name, role, condition, split) of every drive: the references, then the train, eval and
+    val queries. Raises ValueError on a duplicate name."""
     specs = [(f"ref_{c}", "reference", c, "db") for c in tv.reference_conditions]
     specs += [(f"train_{c}", "query", c, "train") for c in tv.train_conditions]
     specs += [(f"eval_{c}", "query", c, "eval") for c in tv.eval_conditions]
@@ -609,48 +605,108 @@ def _plan_traversals(
     names = [s[0] for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f"traversals: duplicate traversal names {names}")
+    return specs
+
+
+def _speed_and_lane(
+    cfg: SimConfig, rt: dict[str, Any], cond: str, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Speed (m/s) and lane offset on the route grid: per stretch a speed level and lanes held
+    for exponential lengths (lane_change_per_km), both smoothed."""
+    tv = cfg.traversals
+    s_grid = rt["s"]
+    g = cfg.route.grid_m
+    v = np.zeros(len(s_grid))
+    lane = np.zeros(len(s_grid))
+    for a, e, typ in rt["st"]:
+        m = (s_grid >= a) & (s_grid <= e)
+        v[m] = _u(rng, tv.speed_mps[typ]) * (0.85 if cond == "snowy" else 1.0)
+        lanes = cfg.route.lane_offsets_m[typ]
+        pos = a
+        while pos < e:
+            ln = rng.exponential(1000.0 / max(tv.lane_change_per_km, 1e-6))
+            mm = (s_grid >= pos) & (s_grid < min(pos + ln, e)) & m
+            lane[mm] = lanes[int(rng.integers(len(lanes)))]
+            pos += ln
+    v = gaussian_filter1d(v, 40.0 / g, mode="nearest")
+    lane = gaussian_filter1d(lane, 15.0 / g, mode="nearest")
+    return v, lane
+
+
+def _stops(
+    cfg: SimConfig, rt: dict[str, Any], v: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Stops off the highway (Poisson, stops_per_km): the speed v slowed down to each stop and
+    the time (s) spent stopped at each grid point."""
+    tv = cfg.traversals
+    s_grid, stretch = rt["s"], rt["stretch"]
+    stop_t = np.zeros(len(s_grid))
+    cityish = stretch != STRETCH_TYPES.index("highway")
+    n_stops = rng.poisson(tv.stops_per_km * cityish.sum() * cfg.route.grid_m / 1000.0)
+    if n_stops and cityish.any():
+        where = rng.choice(np.flatnonzero(cityish), n_stops)
+        for w in where:
+            d = np.abs(s_grid - s_grid[w])
+            brake = 25.0
+            v = np.minimum(v, np.maximum(v * np.sqrt(np.minimum(d / brake, 1.0)), 0.3))
+            stop_t[w] += _u(rng, tv.stop_duration_s)
+    return v, stop_t
+
+
+def _frame_positions(
+    tv: TraversalsConfig, rt: dict[str, Any], role: str, rng: np.random.Generator
+) -> np.ndarray:
+    """Arc lengths of the frames: from a uniform start in [0, 1) m, steps of the reference
+    spacing (references) or the stretch's query spacing, jittered, up to the route's end."""
+    s_grid, stretch = rt["s"], rt["stretch"]
+    L = float(s_grid[-1])
+    if role == "reference":
+        sp = np.full(len(s_grid), tv.reference_spacing_m)
+    else:
+        sp = np.array([tv.query_spacing_m[STRETCH_TYPES[k]] for k in stretch])
+    ss = [rng.uniform(0, 1.0)]
+    while True:
+        step = np.interp(ss[-1], s_grid, sp)
+        nxt = ss[-1] + step * (1 + rng.uniform(-tv.spacing_jitter, tv.spacing_jitter))
+        if nxt >= L:
+            break
+        ss.append(nxt)
+    return np.asarray(ss)
+
+
+def _gps_labels(
+    tv: TraversalsConfig, xy: np.ndarray, t: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Noisy GPS labels of positions xy at times t: an AR(1) bias over time (time constant
+    gps_bias_time_s, stationary sd gps_bias_m) plus white noise (gps_white_m)."""
+    n = len(t)
+    dtt = np.diff(t, prepend=t[0])
+    phi = np.exp(-dtt / max(tv.gps_bias_time_s, 1e-6))
+    bias = np.zeros((n, 2))
+    bias[0] = rng.normal(0, tv.gps_bias_m, 2)
+    innov = rng.standard_normal((n, 2))
+    for i in range(1, n):
+        bias[i] = phi[i] * bias[i - 1] + np.sqrt(1 - phi[i] ** 2) * tv.gps_bias_m * innov[i]
+    return xy + bias + rng.normal(0, tv.gps_white_m, (n, 2))
+
+
+def _plan_traversals(
+    cfg: SimConfig, rt: dict[str, Any], pose: Any, rng: np.random.Generator
+) -> list[TraversalPlan]:
+    """The drives through the route rt, in _traversal_specs order, drawn one after the other
+    from rng: speed, lanes and stops give the timing; frames are sampled along the route with
+    lateral wander and yaw jitter; references get GPS labels. pose(s, lateral) -> (xy,
+    heading)."""
+    tv = cfg.traversals
+    s_grid = rt["s"]
+    g = cfg.route.grid_m
     plans = []
-    for idx, (name, role, cond, split) in enumerate(specs):
-        # speed profile on the grid: per stretch a level, smoothed; stops decelerate to 0
-        v = np.zeros(len(s_grid))
-        lane = np.zeros(len(s_grid))
-        for a, e, typ in rt["st"]:
-            m = (s_grid >= a) & (s_grid <= e)
-            v[m] = _u(rng, tv.speed_mps[typ]) * (0.85 if cond == "snowy" else 1.0)
-            lanes = cfg.route.lane_offsets_m[typ]
-            pos = a
-            while pos < e:
-                ln = rng.exponential(1000.0 / max(tv.lane_change_per_km, 1e-6))
-                mm = (s_grid >= pos) & (s_grid < min(pos + ln, e)) & m
-                lane[mm] = lanes[int(rng.integers(len(lanes)))]
-                pos += ln
-        v = gaussian_filter1d(v, 40.0 / g, mode="nearest")
-        lane = gaussian_filter1d(lane, 15.0 / g, mode="nearest")
-        stop_t = np.zeros(len(s_grid))
-        cityish = stretch != STRETCH_TYPES.index("highway")
-        n_stops = rng.poisson(tv.stops_per_km * cityish.sum() * g / 1000.0)
-        if n_stops and cityish.any():
-            where = rng.choice(np.flatnonzero(cityish), n_stops)
-            for w in where:
-                d = np.abs(s_grid - s_grid[w])
-                brake = 25.0
-                v = np.minimum(v, np.maximum(v * np.sqrt(np.minimum(d / brake, 1.0)), 0.3))
-                stop_t[w] += _u(rng, tv.stop_duration_s)
+    for idx, (name, role, cond, split) in enumerate(_traversal_specs(tv)):
+        v, lane = _speed_and_lane(cfg, rt, cond, rng)
+        v, stop_t = _stops(cfg, rt, v, rng)
         dt = g / np.maximum(0.5 * (v[1:] + v[:-1]), 0.3)
         t_grid = np.concatenate([[0.0], np.cumsum(dt)]) + np.cumsum(stop_t)
-        # sampling along s
-        if role == "reference":
-            sp = np.full(len(s_grid), tv.reference_spacing_m)
-        else:
-            sp = np.array([tv.query_spacing_m[STRETCH_TYPES[k]] for k in stretch])
-        ss = [rng.uniform(0, 1.0)]
-        while True:
-            step = np.interp(ss[-1], s_grid, sp)
-            nxt = ss[-1] + step * (1 + rng.uniform(-tv.spacing_jitter, tv.spacing_jitter))
-            if nxt >= L:
-                break
-            ss.append(nxt)
-        s = np.asarray(ss)
+        s = _frame_positions(tv, rt, role, rng)
         wander = _smooth_noise(len(s_grid), tv.lateral_wander_m, tv.lateral_wander_length_m, g, rng)
         lat_grid = lane + wander
         lat = np.interp(s, s_grid, lat_grid)
@@ -662,17 +718,7 @@ def _plan_traversals(
         heading = np.angle(np.exp(1j * (th - np.arctan(dlat) + yaw_j)))
         t = np.interp(s, s_grid, t_grid) + rng.uniform(0, 1000.0)
         speed = np.interp(s, s_grid, v)
-        gps = None
-        if role == "reference":
-            # AR(1) bias over time (time constant gps_bias_time_s) + white noise
-            dtt = np.diff(t, prepend=t[0])
-            phi = np.exp(-dtt / max(tv.gps_bias_time_s, 1e-6))
-            bias = np.zeros((len(s), 2))
-            bias[0] = rng.normal(0, tv.gps_bias_m, 2)
-            innov = rng.standard_normal((len(s), 2))
-            for i in range(1, len(s)):
-                bias[i] = phi[i] * bias[i - 1] + np.sqrt(1 - phi[i] ** 2) * tv.gps_bias_m * innov[i]
-            gps = xy + bias + rng.normal(0, tv.gps_white_m, (len(s), 2))
+        gps = _gps_labels(tv, xy, t, rng) if role == "reference" else None
         plans.append(
             TraversalPlan(name, role, cond, split, idx, s, lat, t, xy, heading, speed, gps)
         )

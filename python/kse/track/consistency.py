@@ -355,36 +355,13 @@ def plot_consistency(
         row = _summary_row(p, radii, LEVELS)
         clip_top = _draw_errors(axes[0, j], p, radii)
         clip_bottom = _draw_nees(axes[1, j], p, w, band, prob)
-        if row["steps"]:
-            inside = "/".join(f"{100 * row[f'inside_{100 * lv:.1f}']:.1f}" for lv in LEVELS)
-            lines = [f"inside 68.3/95.4/99.7 % radii: {inside} % of {_count(row['steps'], 'step')}"]
-        else:
-            lines = ["no step with an estimate"]
-        head = textwrap.wrap(f"{p.label} — {p.condition}", width=60)  # panels side by side
-        top_title = "\n".join([*head, *lines, *clip_top])
-        axes[0, j].set_title(top_title, fontsize=9)
-        anees = f"{row['anees']:.3g}" if row["nees_steps"] else "–"
-        lines = [f"ANEES {anees} over {_count(row['nees_steps'], 'step')}"]
-        n_inf = int(np.sum(np.isinf(p.nees)))
-        if n_inf:
-            lines[0] += f" ({n_inf} inf: singular P met an error)"
-        axes[1, j].set_title("\n".join(lines + clip_bottom), fontsize=9)
+        axes[0, j].set_title(_errors_title(p, row, clip_top), fontsize=9)
+        axes[1, j].set_title(_nees_title(p, row, clip_bottom), fontsize=9)
         axes[1, j].set_xlabel("time [s]")
     axes[0, 0].set_ylabel("position error |e| [m]")
     axes[1, 0].set_ylabel(f"NEES, centred mean over {w} steps")
     for r in range(2):  # one legend per row, right of the last column: no data hidden
-        handles: dict[str, Any] = {}
-        for ax in axes[r]:
-            for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
-                handles.setdefault(lab, h)
-        axes[r, -1].legend(
-            handles.values(),
-            handles.keys(),
-            loc="upper left",
-            bbox_to_anchor=(1.02, 1.0),
-            fontsize=8,
-            frameon=False,
-        )
+        _row_legend(axes[r])
     if title:
         fig.suptitle(title)
     fig.tight_layout()
@@ -395,6 +372,45 @@ def plot_consistency(
     finally:
         plt.close(fig)
     return path
+
+
+def _errors_title(p: _Checked, row: dict[str, Any], clip: list[str]) -> str:
+    """The top panel's title: label and condition (wrapped), the fraction of errors inside
+    each radius, and the clipping notes."""
+    if row["steps"]:
+        inside = "/".join(f"{100 * row[f'inside_{100 * lv:.1f}']:.1f}" for lv in LEVELS)
+        lines = [f"inside 68.3/95.4/99.7 % radii: {inside} % of {_count(row['steps'], 'step')}"]
+    else:
+        lines = ["no step with an estimate"]
+    head = textwrap.wrap(f"{p.label} — {p.condition}", width=60)  # panels side by side
+    return "\n".join([*head, *lines, *clip])
+
+
+def _nees_title(p: _Checked, row: dict[str, Any], clip: list[str]) -> str:
+    """The bottom panel's title: the ANEES and its steps (and how many NEES are infinite),
+    then the clipping notes."""
+    anees = f"{row['anees']:.3g}" if row["nees_steps"] else "–"
+    lines = [f"ANEES {anees} over {_count(row['nees_steps'], 'step')}"]
+    n_inf = int(np.sum(np.isinf(p.nees)))
+    if n_inf:
+        lines[0] += f" ({n_inf} inf: singular P met an error)"
+    return "\n".join(lines + clip)
+
+
+def _row_legend(axes_row: Any) -> None:
+    """One legend for a row of panels (each label once), right of its last panel."""
+    handles: dict[str, Any] = {}
+    for ax in axes_row:
+        for h, lab in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(lab, h)
+    axes_row[-1].legend(
+        handles.values(),
+        handles.keys(),
+        loc="upper left",
+        bbox_to_anchor=(1.02, 1.0),
+        fontsize=8,
+        frameon=False,
+    )
 
 
 def _mark_events(ax: Any, p: _Checked, rug: bool) -> None:

@@ -279,6 +279,57 @@ def _fit_share_rate(
     return fit, model
 
 
+def _gate(
+    checked: list[tuple[np.ndarray, np.ndarray]], inlier_d2: float, n_fixes: int
+) -> tuple[list[np.ndarray], int]:
+    """Per traversal the inlier mask (|eta|^2 < inlier_d2) and the number of inliers in all;
+    raises ValueError with fewer than MIN_INLIERS."""
+    inlier = [np.einsum("ni,ni->n", eta, eta) < inlier_d2 for _, eta in checked]
+    n_in = int(sum(np.count_nonzero(m) for m in inlier))
+    if n_in < MIN_INLIERS:
+        raise ValueError(
+            f"segments: only {n_in} inlier fixes (d2 < {inlier_d2:.3g}) of {n_fixes}; "
+            f"need at least {MIN_INLIERS}"
+        )
+    return inlier, n_in
+
+
+def _lag_edges(
+    checked: list[tuple[np.ndarray, np.ndarray]], max_lag: float, n_bins: int
+) -> np.ndarray:
+    """The n_bins + 1 log-spaced lag bin edges, from half the median fix spacing to max_lag."""
+    steps = np.concatenate([np.diff(t) for t, _ in checked])
+    if steps.size == 0:
+        raise ValueError("segments: need at least two fixes in one traversal")
+    lo = 0.5 * float(np.median(steps))
+    if not lo < max_lag:
+        raise ValueError(f"max_lag ({max_lag} s) must exceed half the median fix spacing ({lo} s)")
+    return np.geomspace(lo, max_lag, n_bins + 1)
+
+
+def _binned_rho(
+    checked: list[tuple[np.ndarray, np.ndarray]],
+    inlier: list[np.ndarray],
+    edges: np.ndarray,
+    stride: int,
+    variance: float,
+    max_lag: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The empirical lag correlation: (filled, lag, rho, count), filled the mask of the bins
+    with pairs (at least 3 needed), lag and rho the mean dt and correlation in each filled bin,
+    count the pairs of every bin."""
+    sum_p, sum_dt, count = _lag_sums(checked, inlier, edges, stride)
+    filled = count > 0
+    if np.count_nonzero(filled) < 3:
+        raise ValueError(
+            f"segments: pairs of inlier fixes within {max_lag} s fill only "
+            f"{np.count_nonzero(filled)} lag bins; need at least 3"
+        )
+    lag = sum_dt[filled] / count[filled]
+    rho = sum_p[filled] / count[filled] / variance
+    return filled, lag, rho, count
+
+
 @overload
 def estimate_error_correlation(
     segments: Sequence[Segment],
@@ -342,33 +393,13 @@ def estimate_error_correlation(
     _check_options(segments, max_lag, inlier_d2, n_bins, max_pairs_per_bin)
     checked = [_check_segment(i, seg) for i, seg in enumerate(segments)]
     n_fixes = sum(t.shape[0] for t, _ in checked)
-    inlier = [np.einsum("ni,ni->n", eta, eta) < inlier_d2 for _, eta in checked]
-    n_in = int(sum(np.count_nonzero(m) for m in inlier))
-    if n_in < MIN_INLIERS:
-        raise ValueError(
-            f"segments: only {n_in} inlier fixes (d2 < {inlier_d2:.3g}) of {n_fixes}; "
-            f"need at least {MIN_INLIERS}"
-        )
-    steps = np.concatenate([np.diff(t) for t, _ in checked])
-    if steps.size == 0:
-        raise ValueError("segments: need at least two fixes in one traversal")
-    lo = 0.5 * float(np.median(steps))
-    if not lo < max_lag:
-        raise ValueError(f"max_lag ({max_lag} s) must exceed half the median fix spacing ({lo} s)")
-    edges = np.geomspace(lo, max_lag, n_bins + 1)
+    inlier, n_in = _gate(checked, inlier_d2, n_fixes)
+    edges = _lag_edges(checked, max_lag, n_bins)
     variance = float(sum(np.sum(eta[m] ** 2) for (_, eta), m in zip(checked, inlier, strict=True)))
     variance /= 2.0 * n_in
     stride = max(1, -(-n_in // max_pairs_per_bin))
 
-    sum_p, sum_dt, count = _lag_sums(checked, inlier, edges, stride)
-    filled = count > 0
-    if np.count_nonzero(filled) < 3:
-        raise ValueError(
-            f"segments: pairs of inlier fixes within {max_lag} s fill only "
-            f"{np.count_nonzero(filled)} lag bins; need at least 3"
-        )
-    lag = sum_dt[filled] / count[filled]
-    rho = sum_p[filled] / count[filled] / variance
+    filled, lag, rho, count = _binned_rho(checked, inlier, edges, stride, variance, max_lag)
     w = np.sqrt(count[filled].astype(np.float64))
 
     fit, model = _fit_share_rate(lag, rho, w, inlier_d2, max_lag)
