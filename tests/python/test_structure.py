@@ -1,6 +1,6 @@
 # SPDX-License-Identifier: Apache-2.0
 """Structure of the kse package, read from its source with ast: no import cycle (top-level and
-function-level imports alike), no function over 100 lines, and `import kse` without torch."""
+function-level imports alike), no function over 80 lines, and `import kse` without torch."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 PKG = Path(__file__).resolve().parents[2] / "python" / "kse"
-MAX_FUNCTION_LINES = 100
+MAX_FUNCTION_LINES = 80
 
 
 def _modules() -> dict[str, tuple[Path, bool]]:
@@ -118,7 +118,7 @@ def test_no_import_cycle() -> None:
     assert _cycles(_import_graph()) == []
 
 
-def test_no_function_over_100_lines() -> None:
+def test_no_function_over_80_lines() -> None:
     long = []
     for p in sorted(PKG.rglob("*.py")):
         for node in ast.walk(ast.parse(p.read_text(), str(p))):

@@ -122,8 +122,8 @@ def test_resume_names_every_differing_setting_and_ignores_progress_and_threads(
     with pytest.raises(ValueError, match=r"setting 'model.k' differs: checkpoint 1, now 2; "
                        r"setting 'seed' differs: checkpoint 1, now 2"):  # fmt: skip
         train(other, data, out_dir=tmp_path / "cut", resume=True)
-    # progress bar and thread count cannot change the result: resuming with others is allowed
-    # (num_threads 0 leaves torch at the 1 thread the first call set) and ends bit-identical
+    # a resumed run may change the progress bar and the thread count setting (num_threads 0 is
+    # kse.net.repro.TRAIN_THREADS, the first call's 1 thread): it ends bit-identical
     shown = TrainConfig(model=SMALL, batch_size=16, epochs=3, seed=1, progress=True, num_threads=0)
     resumed = train(shown, data, out_dir=tmp_path / "cut", resume=True)
     assert resumed.history == full.history

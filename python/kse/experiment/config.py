@@ -57,7 +57,10 @@ class ExperimentConfig:
     # torch threads of the run (0: one per core, as before this key existed). On a 2-core machine
     # that another job shares, 1 is the safe choice: 2 threads then wait on each other at every
     # parallel region (measured on the shared dev box: KSE-Net training 5-45x slower than on
-    # 1 thread). Changes results only within float rounding; a resumed run may change it.
+    # 1 thread). KSE-Net's training runs on this many threads too, 0 meaning
+    # kse.net.repro.TRAIN_THREADS (1), so that it gives the same bits on any machine; the bits
+    # depend on the thread count (docs/kse-net.md, "Reproducible training"). A resumed run may
+    # change it.
     threads: int = 0
 
     @classmethod

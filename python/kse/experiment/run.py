@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -46,6 +47,7 @@ from kse.experiment.table import (
 from kse.experiment.vapor import VaporModel
 from kse.io.atomic import write_json_atomic, write_text_atomic
 from kse.io.dataset import Dataset, Traversal
+from kse.net.repro import pin_cpu_kernels, record
 
 __all__ = ["run_experiment"]
 
@@ -134,11 +136,106 @@ def _vapor_summary(
     }
 
 
+def _uncertainty_models(
+    cfg: ExperimentConfig,
+    data: Any,
+    val_q: list[Query],
+    queries: list[Query],
+    out: Path,
+    state: State,
+    progress: bool,
+) -> tuple[list[KseNetModel], ConstantCovariance, dict[str, UncertaintyModel]]:
+    """Steps 2.-4.: KSE-Net per K (trained, recalibrated on the held-out drives val_q, then
+    predicted on all queries in one step), the constant covariance and the n_kpm baseline.
+    Returns the nets, the constant covariance and every model by its key."""
+    nets = [KseNetModel(k, cfg, out, state, progress) for k in cfg.components]
+    for net in nets:
+        net.fit(data, val_q)
+    predict_all(nets, queries, state, out)
+    const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
+    every: list[UncertaintyModel] = [*nets, const, nkpm]
+    models = {m.key: m for m in every}
+    const.fit(data)
+    nkpm.fit(data)
+    return nets, const, models
+
+
+def _lookups(
+    models: dict[str, UncertaintyModel], vapor: VaporModel | None
+) -> tuple[Callable[[Query, str], np.ndarray], Callable[[Query, str], np.ndarray]]:
+    """(mixtures, fixes): a query's mixtures and its fixes by method; method "vapor" gives
+    VAPOR's own when it ran, the others the dataset's fixes."""
+
+    def mixtures(q: Query, method: str) -> np.ndarray:
+        if method == "vapor" and vapor is not None:
+            return vapor.params(q)
+        return models[method].params(q)
+
+    def fixes(q: Query, method: str) -> np.ndarray:
+        if method == "vapor" and vapor is not None:
+            return vapor.fixes(q)
+        assert q.tr.fix_xy is not None
+        return q.tr.fix_xy
+
+    return mixtures, fixes
+
+
+def _write_table1(
+    out: Path,
+    table: list[dict[str, Any]],
+    conditions: list[str],
+    eval_q: list[Query],
+    const_cov: np.ndarray,
+    vapor_info: dict[str, Any] | None,
+) -> str:
+    """Write table1.md (returned) and table1.csv; VAPOR's rows carry its own fixes' mean
+    error per condition."""
+    own = (
+        {"vapor": {c: v["mean"] for c, v in vapor_info["fix_error"].items()}} if vapor_info else {}
+    )
+    md = format_table(table, conditions, eval_q, const_cov, own)
+    write_text_atomic(out / "table1.md", md)
+    write_text_atomic(out / "table1.csv", table_csv(table, conditions))
+    return md
+
+
+def _summary(
+    cfg: ExperimentConfig, state: State, t_start: float, ds_dir: Path, refs: list[Traversal],
+    eval_q: list[Query], conditions: list[str], table: list[dict[str, Any]],
+    calib_rows: list[dict[str, Any]], corr: dict[str, Any], vapor_info: dict[str, Any] | None,
+    confidence: dict[str, Any], traj: list[str], consistency: list[str],
+) -> dict[str, Any]:  # fmt: skip
+    """summary.json's contents: the config, Recall@N, Table I, Fig. 3's coverage, the error
+    correlations, the recommended row, VAPOR, the confidence scores, the figures, the step
+    timings and the wall time since t_start."""
+    return {
+        "config": asdict(cfg),
+        "recall": _recall(refs, eval_q),
+        "conditions": conditions,
+        "table1": table,
+        "calibration": calib_rows,
+        "error_correlation": corr,
+        "recommended_row": recommended_row(table, corr),
+        "vapor": vapor_info,
+        "confidence": {k: v for k, v in confidence.items() if k != "markdown"},
+        "figures": {
+            "fig3": "fig3_calibration.png",
+            "trajectories": traj,
+            "consistency": consistency,
+        },
+        "timings": state.d["timings"],
+        "wall_s": round(time.time() - t_start, 1),
+        "dataset": str(ds_dir),
+        "numerics": record(cfg.threads),  # kse.net.repro: versions, CPU kernels, threads
+    }
+
+
 def run_experiment(
     cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True
 ) -> dict[str, Any]:
     """Run (or resume) the experiment into out_dir; returns the summary written to
     out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time)."""
+    pin_cpu_kernels()  # applies when torch is not loaded yet (kse.net.repro)
     import torch
 
     cfg.validate()
@@ -159,31 +256,13 @@ def run_experiment(
     conditions = [q.tr.condition for q in eval_q]
     data = fit_data(train_q, cfg)
 
-    # 2.-4. the uncertainty models: KSE-Net per K (trained, recalibrated on the held-out drives,
-    # then predicted in one step), the constant covariance and the n_kpm baseline
-    nets = [KseNetModel(k, cfg, out, state, progress) for k in cfg.components]
-    for net in nets:
-        net.fit(data, val_q)
-    predict_all(nets, eval_q + train_q + val_q, state, out)
-    const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
-    every: list[UncertaintyModel] = [*nets, const, nkpm]
-    models = {m.key: m for m in every}
-    const.fit(data)
-    nkpm.fit(data)
+    # 2.-4. the uncertainty models
+    queries = eval_q + train_q + val_q
+    nets, const, models = _uncertainty_models(cfg, data, val_q, queries, out, state, progress)
 
     # 4a. Table I's row 1: the VAPOR-style pose regressor (fixes of its own)
     vapor = _vapor(cfg, ds, refs, eval_q, out, state, progress)
-
-    def mixtures(q: Query, method: str) -> np.ndarray:
-        if method == "vapor" and vapor is not None:
-            return vapor.params(q)
-        return models[method].params(q)
-
-    def fixes(q: Query, method: str) -> np.ndarray:
-        if method == "vapor" and vapor is not None:
-            return vapor.fixes(q)
-        assert q.tr.fix_xy is not None
-        return q.tr.fix_xy
+    mixtures, fixes = _lookups(models, vapor)
 
     # 4b.-c. time correlation of the fix errors per uncertainty model, and the correlated part's
     # size per recalibration regime, on the held-out drives (the training drives without them)
@@ -199,36 +278,16 @@ def run_experiment(
         eval_q, mixtures, corr, cfg, state, out, progress, fixes, vapor is not None, sigmas
     )
     vapor_info = _vapor_summary(vapor, table, eval_q)
-    own = (
-        {"vapor": {c: v["mean"] for c, v in vapor_info["fix_error"].items()}} if vapor_info else {}
-    )
-    md = format_table(table, conditions, eval_q, const.cov, own)
-    write_text_atomic(out / "table1.md", md)
-    write_text_atomic(out / "table1.csv", table_csv(table, conditions))
+    md = _write_table1(out, table, conditions, eval_q, const.cov, vapor_info)
     confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)  # kse.eval
     # 7. trajectories + report
     kfig = max(cfg.components)
     traj = plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
     consistency = plot_consistency_panels(table, eval_q, mixtures, corr, cfg, out, sigmas)
-    summary = {
-        "config": asdict(cfg),
-        "recall": _recall(refs, eval_q),
-        "conditions": conditions,
-        "table1": table,
-        "calibration": calib_rows,
-        "error_correlation": corr,
-        "recommended_row": recommended_row(table, corr),
-        "vapor": vapor_info,
-        "confidence": {k: v for k, v in confidence.items() if k != "markdown"},
-        "figures": {
-            "fig3": "fig3_calibration.png",
-            "trajectories": traj,
-            "consistency": consistency,
-        },
-        "timings": state.d["timings"],
-        "wall_s": round(time.time() - t_start, 1),
-        "dataset": str(ds_dir),
-    }
+    summary = _summary(
+        cfg, state, t_start, ds_dir, refs, eval_q, conditions, table, calib_rows, corr,
+        vapor_info, confidence, traj, consistency,
+    )  # fmt: skip
     write_json_atomic(out / "summary.json", summary)
     report = write_report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
                      vapor_info, confidence)  # fmt: skip

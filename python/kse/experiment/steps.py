@@ -285,6 +285,7 @@ class KseNetModel:
             progress=self.progress,
             device=cfg.device,
             packed=cfg.packed_training,
+            num_threads=cfg.threads,  # 0: kse.net.repro.TRAIN_THREADS, the same on every machine
         )
         resume = (self.dir / "checkpoint.pt").is_file()
         res = train(tcfg, data.data_tr, val=data.data_va, out_dir=self.dir, resume=resume)

@@ -53,6 +53,7 @@ from kse.net.checkpoint import (
 )
 from kse.net.device import module_device, resolve_device
 from kse.net.model import KseNet, ModelConfig, flush_denormals, l2_penalty, mixture_log_prob
+from kse.net.repro import pin_cpu_kernels, record, seed_all, training_numerics
 
 __all__ = [
     "TrainConfig",
@@ -66,7 +67,8 @@ __all__ = [
 ]
 
 
-# TrainConfig keys that cannot change the trained model: a resumed run may change them.
+# TrainConfig keys that a resumed run may change. The thread count changes the bits (the order of
+# a reduction: docs/kse-net.md, "Reproducible training"), not what is learnt.
 # The device is one of them: results agree within float tolerance, not bit for bit, across devices;
 # so does the packed training path (TrainConfig.packed), against the padded one.
 RESUME_IGNORED = ("progress", "num_threads", "device", "packed")
@@ -84,7 +86,9 @@ class TrainConfig:
     val_fraction: float = 0.1  # held out from the training rows when no validation set is given
     seed: int = 0
     progress: bool = True  # tqdm bar (rank 0)
-    num_threads: int = 0  # > 0: torch.set_num_threads(num_threads) for the run (0: leave as is)
+    # intra-op torch threads during the run (0: kse.net.repro.TRAIN_THREADS, 1); the bits depend
+    # on it, so a run that names none trains alike on every machine
+    num_threads: int = 0
     grad_clip: float = 0.0  # > 0: clip the global gradient norm to this (0: off, as the paper)
     device: str = "cpu"  # torch device of the run: cpu, cuda, cuda:N or auto (kse.net.device)
     # True: the per-row MLP runs on the valid D_kpm rows only (KseNet.forward_packed), in
@@ -101,6 +105,10 @@ class TrainConfig:
             raise ValueError(f"val_fraction must lie in [0, 1), got {self.val_fraction}")
         if not self.grad_clip >= 0:
             raise ValueError(f"grad_clip must be >= 0, got {self.grad_clip}")
+        if isinstance(self.num_threads, bool) or not isinstance(self.num_threads, int):
+            raise ValueError(f"num_threads must be an integer, got {self.num_threads!r}")
+        if self.num_threads < 0:
+            raise ValueError(f"num_threads must be >= 0 (0: 1 thread), got {self.num_threads}")
         resolve_device(self.device, "device")
 
     def to_dict(self) -> dict[str, Any]:
@@ -333,8 +341,11 @@ def train(
 ) -> TrainResult:
     """Train KSE-Net; see the module doc. ``stop_after`` ends the run after that many epochs in
     this call (as an interruption would); ``resume`` continues from out_dir/checkpoint.pt.
-    Denormals are flushed to zero during training only (kse.net.model.flush_denormals)."""
-    with flush_denormals():
+    Denormals are flushed to zero during training only (kse.net.model.flush_denormals); the
+    numeric environment (CPU kernels, threads, deterministic algorithms) is kse.net.repro's."""
+    pin_cpu_kernels()  # applies unless torch already ran a kernel (then it warns)
+    warn_only = resolve_device(config.device, "device").type != "cpu"
+    with flush_denormals(), training_numerics(config.num_threads, warn_only=warn_only):
         return _train(config, data, val, out_dir, resume, stop_after)
 
 
@@ -346,38 +357,19 @@ def _train(
     resume: bool,
     stop_after: int | None,
 ) -> TrainResult:
+    """train's body: check and split the data, seed, set up (or resume) the model and its
+    optimiser, then one epoch after the other, checkpointing each in out_dir."""
     rank, world = _dist()
     out = Path(out_dir) if out_dir is not None else None
     if out is not None and rank == 0:
         out.mkdir(parents=True, exist_ok=True)
-    if data.dkpm.shape[1] != config.model.len:
-        raise ValueError(f"data has Len = {data.dkpm.shape[1]}, model len = {config.model.len}")
-    if val is None:
-        perm = np.random.default_rng(config.seed).permutation(len(data))
-        n_val = int(round(config.val_fraction * len(data)))
-        val, data = data.subset(np.sort(perm[:n_val])), data.subset(np.sort(perm[n_val:]))
-    if len(data) == 0:
-        raise ValueError("no training rows")
-    if config.batch_size < world:
-        raise ValueError(f"batch_size {config.batch_size} < number of processes {world}")
-
-    if config.num_threads > 0:
-        torch.set_num_threads(config.num_threads)
+    data, val = _split_rows(config, data, val, world)
     device = _run_device(config, world)
-    torch.manual_seed(config.seed)
-    np.random.seed(config.seed % 2**32)
-    random.seed(config.seed)
+    seed_all(config.seed)
     model = KseNet(config.model).to(device)  # initialised on the CPU, then moved
     optim = torch.optim.Adam(model.parameters(), lr=config.lr)
-    history: dict[str, list[float]] = {"train": [], "val": []}
-    best_val, best_epoch, start = math.inf, -1, 0
     ck = _resume_state(out, config, rank) if resume else None
-    if ck is not None:
-        model.load_state_dict(ck["model"])
-        optim.load_state_dict(ck["optimizer"])
-        history = ck["history"]
-        best_val, best_epoch, start = ck["best_val"], ck["best_epoch"], ck["epoch"]
-        _set_rng_state(ck["rng"], device)
+    history, best_val, best_epoch, start = _start_from(ck, model, optim, device)
     net: torch.nn.Module = _Packed(model) if config.packed else model
     if world > 1:
         ids = [device.index] if device.type == "cuda" else None
@@ -402,27 +394,9 @@ def _train(
         improved = val_nll < best_val
         if improved:
             best_val, best_epoch = val_nll, epoch + 1
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "kse_version": __version__,
-            "config": config.to_dict(),
-            "model": model.state_dict(),
-            "optimizer": optim.state_dict(),
-            "epoch": epoch + 1,
-            "history": history,
-            "best_val": best_val,
-            "best_epoch": best_epoch,
-            "rng": _rng_state(device),
-        }
+        state = _epoch_state(config, model, optim, epoch + 1, history, best_val, best_epoch, device)
         if out is not None and rank == 0:
-            if improved:
-                save_checkpoint(out / "best.pt", state)
-            save_checkpoint(out / "checkpoint.pt", state)
-            write_json_atomic(
-                out / "history.json",
-                {**history, "best_epoch": best_epoch, "best_val": best_val},
-            )
+            _save_epoch(out, state, improved)
         bar.set_postfix(train=f"{train_loss:.3f}", val=f"{val_nll:.3f}")
     if out is not None and rank == 0 and history["train"]:
         _plot(history, out / "loss.png")
@@ -430,6 +404,82 @@ def _train(
         dist.barrier()
     model.eval()
     return TrainResult(model, history, best_epoch, best_val, out)
+
+
+def _split_rows(
+    config: TrainConfig, data: TrainData, val: TrainData | None, world: int
+) -> tuple[TrainData, TrainData]:
+    """(train rows, validation rows), checked: without val, a seeded val_fraction of data is
+    held out for validation."""
+    if data.dkpm.shape[1] != config.model.len:
+        raise ValueError(f"data has Len = {data.dkpm.shape[1]}, model len = {config.model.len}")
+    if val is None:
+        perm = np.random.default_rng(config.seed).permutation(len(data))
+        n_val = int(round(config.val_fraction * len(data)))
+        val, data = data.subset(np.sort(perm[:n_val])), data.subset(np.sort(perm[n_val:]))
+    if len(data) == 0:
+        raise ValueError("no training rows")
+    if config.batch_size < world:
+        raise ValueError(f"batch_size {config.batch_size} < number of processes {world}")
+    return data, val
+
+
+def _start_from(
+    ck: dict[str, Any] | None,
+    model: KseNet,
+    optim: torch.optim.Optimizer,
+    device: torch.device,
+) -> tuple[dict[str, list[float]], float, int, int]:
+    """(history, best_val, best_epoch, first epoch) to start from: a fresh run's, or those of
+    checkpoint ck, whose model, optimiser and RNG states are then restored."""
+    history: dict[str, list[float]] = {"train": [], "val": []}
+    best_val, best_epoch, start = math.inf, -1, 0
+    if ck is not None:
+        model.load_state_dict(ck["model"])
+        optim.load_state_dict(ck["optimizer"])
+        history = ck["history"]
+        best_val, best_epoch, start = ck["best_val"], ck["best_epoch"], ck["epoch"]
+        _set_rng_state(ck["rng"], device)
+    return history, best_val, best_epoch, start
+
+
+def _epoch_state(
+    config: TrainConfig,
+    model: KseNet,
+    optim: torch.optim.Optimizer,
+    epoch: int,
+    history: dict[str, list[float]],
+    best_val: float,
+    best_epoch: int,
+    device: torch.device,
+) -> dict[str, Any]:
+    """The checkpoint after ``epoch`` epochs: settings, model, optimiser, history, best epoch
+    so far and the RNG states."""
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "kse_version": __version__,
+        "config": config.to_dict(),
+        "model": model.state_dict(),
+        "optimizer": optim.state_dict(),
+        "epoch": epoch,
+        "history": history,
+        "best_val": best_val,
+        "best_epoch": best_epoch,
+        "rng": _rng_state(device),
+        "numerics": record(config.num_threads),  # kse.net.repro: kernels, threads, versions
+    }
+
+
+def _save_epoch(out: Path, state: dict[str, Any], improved: bool) -> None:
+    """Write an epoch's state: best.pt (when it improved), checkpoint.pt and history.json."""
+    if improved:
+        save_checkpoint(out / "best.pt", state)
+    save_checkpoint(out / "checkpoint.pt", state)
+    write_json_atomic(
+        out / "history.json",
+        {**state["history"], "best_epoch": state["best_epoch"], "best_val": state["best_val"]},
+    )
 
 
 def _run_device(config: TrainConfig, world: int) -> torch.device:
