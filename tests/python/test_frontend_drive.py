@@ -950,3 +950,135 @@ def test_low_resolution_drive_gets_right_fixes(drive: dict[str, Any], tmp_path: 
         assert not np.any(fixed & (err > 25.0)), err[fixed]  # no wrong fix (25 m, as VPR)
         rights[policy] = float(np.mean(fixed & (err <= 25.0)))
     assert rights[480] >= 0.75 and rights[480] >= rights[None] + 0.3, rights
+
+
+def _localizer_run(drive: dict[str, Any], model: Any, cfg: Any) -> tuple[Any, list[Any], Any]:
+    """kse.Localizer over eval_sunny frame by frame: (the query traversal, the FrameResults,
+    the final tracker rows in frame order)."""
+    from kse.app.localizer import Localizer
+
+    q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
+    idx = ReferenceIndex.load(drive["out"] / "index", backend="numpy")
+    loc = Localizer(idx, model, cfg, top_n=TOP_N, labels=PngLabels(drive["out"] / "labels"))
+    frames, final = [], []
+    for rel, t in zip(q.paths, q.t, strict=True):
+        frames.append(loc.localize(rel, float(t), root=drive["m"].root))
+        final += loc.final_rows()
+    final += loc.finish()
+    return q, frames, final
+
+
+def test_localizer_frame_by_frame_equals_kse_localize(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """kse.app.localizer.Localizer (one image at a time, kse.Tracker) against the offline
+    kse.app.localize.localize on the same drive: the same fixes and references (exact), the same
+    gate decisions (exact), mixtures and tracks equal up to float rounding (KSE-Net on a batch of
+    one and on the whole traversal may round differently: 1e-5 relative), every frame's final
+    row exactly once and in order, and no frame's state before the filter starts."""
+    import kse
+    from kse.app.localize import localize
+    from kse.net.predictor import load_model
+
+    model = load_model(_tiny_kse_net(tmp_path / "net.pt"))
+    cfg = kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01)
+    q, frames, final = _localizer_run(drive, model, cfg)
+    idx = ReferenceIndex.load(drive["out"] / "index", backend="numpy")
+    off = localize(idx, model, list(q.paths), drive["m"].root, q.t, cfg,
+                   labels=PngLabels(drive["out"] / "labels"), top_n=TOP_N,
+                   progress=False)  # fmt: skip
+    fix = np.array([f.fix if f.fix is not None else [np.nan, np.nan] for f in frames])
+    np.testing.assert_array_equal(fix, off.results.fix_xy)
+    refs = [f.reference for f in frames]
+    assert refs == [idx.refs.paths[j] if j >= 0 else None for j in off.results.ref]
+    has = np.isfinite(fix[:, 0])
+    mix = np.stack([f.mixture_car for f in frames if f.mixture_car is not None])
+    np.testing.assert_allclose(mix, off.mixtures[has], rtol=1e-5, atol=1e-7)
+    assert [int(r.index) for r in final] == list(range(len(q)))
+    assert all(r.final for r in final)
+    np.testing.assert_array_equal([r.rejected for r in final], off.track.rejected)
+    np.testing.assert_array_equal([r.initialized for r in final], off.track.initialized)
+    states = np.array([r.state for r in final])
+    np.testing.assert_allclose(states, off.track.states, rtol=1e-5, atol=1e-4)
+    for f in frames:  # the step's own row: final, or provisional while the start is pending
+        assert f.track.index == f.frame and (f.no_fix_reason is None) == (f.fix is not None)
+        if f.mixture_enu is not None:  # rotated with the filter's predicted heading
+            assert f.mixture_enu.shape == (len(f.mixture_car), 2, 2)
+    line = json.loads(json.dumps(frames[-1].to_json()))
+    assert line["track"]["final"] and len(line["track"]["state"]) == 5
+
+
+def test_kse_follow_streams_ndjson_and_survives_a_bad_image(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """kse follow over the drive piped in line by line (PATH,T): one frame line per good image,
+    with the fixes of the library's Localizer; a missing image gets an error line and the stream
+    goes on; every provisional frame gets one final line."""
+    import subprocess
+    import sys
+
+    import kse
+
+    model = _tiny_kse_net(tmp_path / "net.pt")
+    from kse.net.predictor import load_model
+
+    cfg = kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01)
+    q, frames, _ = _localizer_run(drive, load_model(model), cfg)
+    lines = [f"{p},{float(t)!r}" for p, t in zip(q.paths, q.t, strict=True)]
+    lines.insert(3, f"no_such_image.png,{float(q.t[2] + q.t[3]) / 2!r}")
+    out = subprocess.run(
+        [sys.executable, "-m", "kse", "follow", "--index", str(drive["out"] / "index"),
+         "--model", str(model), "--root", str(drive["m"].root), "--top-n", str(TOP_N),
+         "--labels", str(drive["out"] / "labels"), "--error-share", "0"],
+        input="\n".join(lines) + "\n", capture_output=True, text=True, check=True,
+    )  # fmt: skip
+    rows = [json.loads(s) for s in out.stdout.splitlines()]
+    kinds = [r["type"] for r in rows]
+    assert kinds.count("error") == 1 and kinds.count("frame") == len(q), rows[:2]
+    err = rows[kinds.index("error")]
+    assert err["image"] == "no_such_image.png" and "no_such_image.png" in err["error"]
+    got = [r for r in rows if r["type"] == "frame"]
+    assert [r["fix"] for r in got] == [None if f.fix is None else list(f.fix) for f in frames]
+    provisional = [r["frame"] for r in got if not r["track"]["final"]]
+    finals = [r["frame"] for r in rows if r["type"] == "final"]
+    assert finals == provisional  # each provisional frame's final row, in order
+    assert [r["line"] for r in got] == [i + (i >= 3) for i in range(len(q))]
+    assert "configuration: gsf, mixture_chi2 gate at 1 %" in out.stderr
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_cli_localize_writes_a_rerun_recording(drive: dict[str, Any], tmp_path: Path) -> None:
+    """kse localize --rerun: the recording, read back through the SDK's reader, has a row per
+    query, the fixes of fixes.csv marked as track.csv's gate marked them, the manifest's GPS as
+    the ground truth, and the query's own image file with a match line per verified match."""
+    from test_rerun import blob, cleared, read_rrd
+
+    model = _tiny_kse_net(tmp_path / "net.pt")
+    qcsv = tmp_path / "q.csv"
+    q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
+    write_manifest(qcsv, [q], frame=drive["m"].frame)
+    loc, rrd = tmp_path / "loc", tmp_path / "run.rrd"
+    rc = kse_main(
+        ["localize", "--index", str(drive["out"] / "index"), "--manifest", str(qcsv), "--images",
+         str(drive["out"]), "--model", str(model), "--out", str(loc), "--labels",
+         str(drive["out"] / "labels"), "--top-n", str(TOP_N), "--no-progress", "--rerun", str(rrd)]
+    )  # fmt: skip
+    assert rc == 0
+    rows = read_rrd(rrd)
+    fx = np.genfromtxt(loc / "fixes.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    rejected = np.genfromtxt(loc / "track.csv", delimiter=",", names=True)["rejected"] > 0
+    assert [r["frame"] for r in rows["/world/track/pose"]] == list(range(len(q)))
+    for i, row in enumerate(rows["/world/fix"]):
+        if not np.isfinite(fx["x"][i]):
+            assert cleared(row)
+            continue
+        np.testing.assert_allclose(row["Points3D:positions"], [[fx["x"][i], fx["y"][i], 0.0]])
+        assert row["Points3D:labels"] == (["rejected"] if rejected[i] else ["fix"])
+        lines = [r for r in rows["/camera/matches/lines"] if r["frame"] == i]
+        assert len(lines[0]["LineStrips2D:strips"]) == fx["n_kpm"][i]
+        (ref,) = [r for r in rows["/camera/reference"] if r["frame"] == i]
+        assert blob(ref) == (drive["m"].root / fx["reference"][i]).read_bytes()
+    assert np.isfinite(fx["x"]).sum() >= len(q) // 2  # the loop above saw fixes
+    gt = np.array([r["Points3D:positions"][0][:2] for r in rows["/world/ground_truth/position"]])
+    np.testing.assert_allclose(gt, q.xy, atol=1e-6)  # the manifest's GPS (lat/lon round trip)
+    assert blob(rows["/camera/query"][0]) == (drive["m"].root / q.paths[0]).read_bytes()

@@ -5,7 +5,8 @@ and the filtered track (docs/frontend.md).
 ``localize(index, model, paths, root, t)`` returns a :class:`Localization` (the query results,
 D_kpm match counts, the (N, K, 4) mixtures and kse.run_track's result); ``write_outputs`` writes
 what the CLI writes (fixes.csv, mixtures.csv, track.csv, track.tum, track.geojson, track.png,
-summary.json; a ROS 2 bag on request). The query images come from kse.frontend.queries.
+summary.json; a ROS 2 bag and a Rerun recording on request). The query images come from
+kse.frontend.queries.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ class Localization:
     mixtures: np.ndarray  # (N, K, 4) KSE-Net mixtures, car frame
     track: Any  # kse.TrackResult
     index: ReferenceIndex
+    root: Path | None = None  # the query images' root (paths are relative to it)
 
     @property
     def states(self) -> np.ndarray:
@@ -189,8 +191,9 @@ def localize(
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.net.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
-    GSF with GM gating at 1 %). ``checkpoint``: a folder for partial results (``restart``
-    removes it first). ``gps`` (N, 2), if given, is the ground truth of the track's d_err.
+    the recommended GSF with the mixture chi2 gate at 1 %). ``checkpoint``: a folder for
+    partial results (``restart`` removes it first). ``gps`` (N, 2), if given, is the ground
+    truth of the track's d_err.
     ``verify``, ``min_inliers``, ``jobs``: as kse.frontend.localize_images. ``heading`` (N,)
     (a manifest's heading column): the filter starts from heading[0] (spread
     ``heading_sigma``) at the first fix. ``prior``: the location prior (kse.frontend.prior).
@@ -217,8 +220,14 @@ def localize(
     rows, mask, n_kpm = _dkpm(index, res, model)
     refs = fix_references(index, res)
     mix = model.predict(rows, mask, references=refs)  # (N, K, 4) car frame
-    if track_config is None:
-        track_config = kse.TrackConfig(filter="gsf", gating="gm", reject_level=0.01)
+    if track_config is None:  # the recommended filter and gate (white fix errors)
+        from kse.track.configure import RECOMMENDED
+
+        track_config = kse.TrackConfig(
+            filter=RECOMMENDED["filter"],
+            gating=RECOMMENDED["gating"],
+            reject_level=RECOMMENDED["level"],
+        )
     cfg = _track_config(track_config, res.fix_xy, heading, heading_sigma)
     if prior:
         res, rows, mask, n_kpm, mix = _apply_prior(
@@ -230,7 +239,7 @@ def localize(
     if regime_sigma is not None:
         sigma = regime_error_sigma(model, rows, mask, res.fix_xy, regime_sigma, refs)
     track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
-    return Localization(list(paths), t, gps, res, n_kpm, mix, track, index)
+    return Localization(list(paths), t, gps, res, n_kpm, mix, track, index, Path(root))
 
 
 def _apply_prior(
@@ -337,6 +346,36 @@ def _write_interchange(
     write_rosbag(rosbag, loc.t, loc.states, loc.covs, ok, track.rejected, ll, fc)
 
 
+def _images_or_none(paths: list[Path | None]) -> tuple[list[str | None], int]:
+    """The paths that are files (None for the others) and how many were not."""
+    got = [str(p) if p is not None and p.is_file() else None for p in paths]
+    return got, sum(1 for p, g in zip(paths, got, strict=True) if p is not None and g is None)
+
+
+def _write_rerun(loc: Localization, path: str | os.PathLike[str]) -> None:
+    """The Rerun recording (kse.io.rerun) of the run: the query and reference images (from the
+    index's image root; those not there are left out, said once), the verified matches, the
+    fixes with their mixtures, the track and the manifest's GPS."""
+    from kse.io.rerun import write_rerun
+
+    res, idx, track = loc.results, loc.index, loc.track
+    queries, n_q = _images_or_none([loc.root / p if loc.root is not None else None
+                                    for p in loc.paths])  # fmt: skip
+    ref_paths = [idx.image_root / idx.refs.paths[j] if j >= 0 else None for j in res.ref]
+    refs, n_r = _images_or_none(ref_paths)
+    if n_q or loc.root is None:
+        print(f"kse localize: --rerun: {n_q or len(loc.paths)} query images not found: left out")
+    if n_r:
+        print(f"kse localize: --rerun: {n_r} reference images not under {idx.image_root} (moved?):"
+              " the recording shows the query side only there")  # fmt: skip
+    write_rerun(
+        path, loc.t, loc.states, loc.covs, res.fix_xy, loc.mixtures,
+        np.asarray(track.rejected, bool), initialized=np.asarray(track.initialized, bool),
+        gt=loc.gps, query_images=queries, reference_images=refs, offsets=res.offsets,
+        kp_q=res.kp_q, kp_r=res.kp_r,
+    )  # fmt: skip
+
+
 def write_outputs(
     loc: Localization,
     out: str | os.PathLike[str],
@@ -344,10 +383,12 @@ def write_outputs(
     gating: str,
     every: int = 5,
     rosbag: str | os.PathLike[str] | None = None,
+    rerun: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Write the CLI's files into out (see the module doc); returns summary.json's content.
     ``filt`` / ``gating`` label the outputs (the names the track configuration was made with).
-    ``rosbag``: a folder for the ROS 2 bag (kse.io.rosbag; needs the optional package rosbags)."""
+    ``rosbag``: a folder for the ROS 2 bag (kse.io.rosbag; needs the optional package rosbags).
+    ``rerun``: a file for the Rerun recording (kse.io.rerun; needs the optional rerun-sdk)."""
     from kse.io.plotting import plot_track
 
     out = Path(out)
@@ -358,6 +399,8 @@ def write_outputs(
     else:
         print("kse localize: no geodetic origin (x/y manifest): track.geojson not written")
     _write_interchange(loc, out, ll, rosbag)
+    if rerun is not None:
+        _write_rerun(loc, rerun)
     track = loc.track
     plot_track(
         out / "track.png",

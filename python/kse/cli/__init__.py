@@ -35,6 +35,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "index": ("kse.cli.frontend", "build the reference index from an image folder"),
     "match": ("kse.cli.frontend", "localise query images: fixes + D_kpm dataset"),
     "localize": ("kse.cli.frontend", "images + KSE-Net -> fixes, mixtures, filtered track"),
+    "follow": ("kse.cli.follow", "the same, online: image paths in, one NDJSON line per frame"),
     "evaluate": ("kse.cli.evaluate", "is this fix right? confidence scores' AUC-PR, ECE"),
     "doctor": ("kse.cli.doctor", "print versions, thread settings and optional extras"),
 }
@@ -43,7 +44,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 NO_CONFIG = {"experiment", "demo", "doctor"}
 
 EXIT_USER_ERROR = 2
-DEBUG_HELP = "Python's tracebacks and warnings, as they are (bug reports)"
+DEBUG_HELP = "tracebacks and raw warnings (bug reports)"
 
 
 class _Parser(argparse.ArgumentParser):

@@ -19,10 +19,7 @@ from typing import Any
 
 __all__ = ["CONFIG_HELP", "apply_config", "config_path"]
 
-CONFIG_HELP = (
-    "TOML file of options: its [COMMAND] section, keys = long option names; options given "
-    "here win (docs/cli.md)"
-)
+CONFIG_HELP = "TOML options file, section [COMMAND]; flags win"
 
 
 def config_path(argv: list[str]) -> str | None:

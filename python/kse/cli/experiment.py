@@ -81,6 +81,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, object]:
 
 
 def _go(config: str | None, profile: str, args: argparse.Namespace) -> int:
+    from kse.net.repro import pin_cpu_kernels
+
+    pin_cpu_kernels()  # before anything imports torch (docs/kse-net.md, "Reproducible training")
     from kse.experiment import ExperimentConfig, run_experiment
 
     cfg = ExperimentConfig.load(config, profile=profile, overrides=_overrides(args))

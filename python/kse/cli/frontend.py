@@ -23,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from kse.cli.track import add_error_args, error_settings
+from kse.cli.track import add_error_args, add_filter_args, error_settings
 from kse.frontend.geodesy import parse_origin
-from kse.track.configure import RECOMMENDED, configuration_line
+from kse.track.configure import configuration_line
 
 
 def _extractor(args: argparse.Namespace) -> Any:
@@ -34,13 +34,13 @@ def _extractor(args: argparse.Namespace) -> Any:
     return extractor_from_spec(args.features, max_keypoints=args.max_keypoints, device=args.device)
 
 
-def _labels(args: argparse.Namespace) -> Any:
+def label_source(args: argparse.Namespace) -> Any:
     from kse.frontend.semantics import make_label_source
 
     return make_label_source(args.segmenter, args.labels, device=args.device)
 
 
-def _add_labels(p: Any) -> None:
+def add_label_args(p: Any) -> None:
     p.add_argument(
         "--segmenter", metavar="PT", default=None,
         help="TorchScript segmenter for keypoint classes",
@@ -114,7 +114,7 @@ def _read_input(args: argparse.Namespace, frame: Any) -> Any:
     )  # fmt: skip
 
 
-def _add_verify(p: argparse.ArgumentParser) -> None:
+def add_verify_args(p: argparse.ArgumentParser) -> None:
     from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
     from kse.frontend.verify import METHODS, VerifyConfig
 
@@ -137,7 +137,7 @@ def _add_verify(p: argparse.ArgumentParser) -> None:
     g.add_argument("--verify-seed", type=int, metavar="N", default=d.seed, help="USAC seed")
 
 
-def _verify(args: argparse.Namespace) -> Any:
+def verify_config(args: argparse.Namespace) -> Any:
     from kse.frontend.verify import VerifyConfig
 
     return VerifyConfig(
@@ -153,7 +153,7 @@ def _verify(args: argparse.Namespace) -> Any:
 # -- kse index ---------------------------------------------------------------------------------
 
 
-def _parser(subparsers: Any, name: str, usage: str, description: str) -> Any:
+def command_parser(subparsers: Any, name: str, usage: str, description: str) -> Any:
     from kse.cli._help import HelpFormatter
 
     return subparsers.add_parser(
@@ -163,7 +163,7 @@ def _parser(subparsers: Any, name: str, usage: str, description: str) -> Any:
 
 
 def register_index(subparsers: Any) -> None:
-    p = _parser(
+    p = command_parser(
         subparsers, "index", "(--images DIR | --manifest PATH) --out DIR",
         "build the reference index from an image folder; local features + VLAD",
     )  # fmt: skip
@@ -172,7 +172,7 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--origin", metavar="LAT,LON[,H]", default=None, help="of the local frame")
     p.add_argument("--features", default="sift", help="sift | xfeat | torchscript:MODEL.pt")
     p.add_argument("--max-keypoints", type=int, metavar="N", default=2000, help="per image")
-    _add_labels(p)
+    add_label_args(p)
     g = p.add_argument_group("global descriptors (retrieval)")
     g.add_argument("--clusters", type=int, metavar="N", default=64, help="VLAD codebook size")
     g.add_argument("--pca", type=int, metavar="N", default=256, help="VLAD PCA dim (0: none)")
@@ -186,7 +186,19 @@ def register_index(subparsers: Any) -> None:
     g.add_argument("--nprobe", type=int, metavar="N", default=32, help="IVF cells a query visits")
     _add_layout(p)
     _add_performance(p)
+    _add_engine(p)
     p.set_defaults(func=_run_index)
+
+
+def _add_engine(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scale-out (docs/scale-out.md)")
+    g.add_argument(
+        "--engine", choices=["serial", "ray"], default=None,
+        help="build in shards: serial (this process) or ray (kse[ray]); default: one process",
+    )  # fmt: skip
+    g.add_argument("--address", metavar="ADDR", default=None,
+                   help="Ray cluster to join (default RAY_ADDRESS, else a local one)")  # fmt: skip
+    g.add_argument("--shard-size", type=int, metavar="N", default=256, help="images per shard")
 
 
 def _run_index(args: argparse.Namespace) -> int:
@@ -194,19 +206,25 @@ def _run_index(args: argparse.Namespace) -> int:
     from kse.frontend.index import build_index
     from kse.frontend.retrieval import VladConfig
 
+    if args.engine is None and (args.address is not None or args.shard_size != 256):
+        raise ValueError("--address and --shard-size: only with --engine serial or ray")
     m = _read_input(args, parse_origin(args.origin))
     vc = VladConfig(n_clusters=args.clusters, pca_dim=args.pca or None, seed=args.seed)
-    idx = build_index(
-        m,
-        args.out,
-        _extractor(args),
-        labels=_labels(args),
-        vlad_config=vc,
-        global_descriptors=args.global_descriptors,
-        progress=not args.no_progress,
-        jobs=args.jobs,
-        ivf=IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None,
-    )
+    ivf = IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None
+    if args.engine is not None:
+        idx = _index_sharded(args, m, vc, ivf)
+    else:
+        idx = build_index(
+            m,
+            args.out,
+            _extractor(args),
+            labels=label_source(args),
+            vlad_config=vc,
+            global_descriptors=args.global_descriptors,
+            progress=not args.no_progress,
+            jobs=args.jobs,
+            ivf=ivf,
+        )
     print(
         f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
         f"global descriptors {idx.global_index.dim}-D ({idx.meta['global']['kind']}) -> {args.out}"
@@ -214,11 +232,33 @@ def _run_index(args: argparse.Namespace) -> int:
     return 0
 
 
+def _index_sharded(args: argparse.Namespace, m: Any, vc: Any, ivf: Any) -> Any:
+    from kse.app.engines import WorkerEnvironmentError, make_engine
+    from kse.frontend.shards import build_index_sharded
+
+    try:  # no ray, or workers without this kse: the user's to fix, one line
+        engine = make_engine(args.engine, args.address, progress=not args.no_progress)
+    except (ImportError, WorkerEnvironmentError) as exc:
+        raise ValueError(str(exc)) from exc
+    try:
+        idx = build_index_sharded(
+            m, args.out, _extractor(args), label_source(args), vc, engine, args.shard_size, ivf,
+            args.global_descriptors, args.jobs,
+        )  # fmt: skip
+    finally:
+        close = getattr(engine, "close", None)
+        if close is not None:
+            close()
+    ran = ", ".join(f"{v} {k}" for k, v in sorted(engine.executed.items())) or "none"
+    print(f"kse index: engine {args.engine}: shard tasks run: {ran}")
+    return idx
+
+
 # -- kse match ---------------------------------------------------------------------------------
 
 
 def register_match(subparsers: Any) -> None:
-    p = _parser(
+    p = command_parser(
         subparsers, "match", "--index DIR (--images DIR | --manifest PATH) --out DIR",
         "localise query images: fixes + D_kpm dataset; for kse train / kse experiment",
     )  # fmt: skip
@@ -228,14 +268,14 @@ def register_match(subparsers: Any) -> None:
     p.add_argument("--split", default="eval", choices=["train", "val", "eval"],
                    help="of the query traversals")  # fmt: skip
     p.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
-    _add_labels(p)
+    add_label_args(p)
     g = p.add_argument_group("retrieval and matching")
     g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
     g.add_argument("--global-descriptors", metavar="H5", default=None,
                    help="hloc global descriptors of the queries")  # fmt: skip
     g.add_argument("--backend", default="auto", choices=BACKENDS, metavar="NAME",
                    help=" | ".join(BACKENDS))  # fmt: skip
-    _add_verify(p)
+    add_verify_args(p)
     _add_layout(p, fps=True)
     g = p.add_argument_group("outputs")
     g.add_argument("--export-hloc", metavar="DIR", default=None, help="also hloc files there")
@@ -266,9 +306,9 @@ def _run_match(args: argparse.Namespace) -> int:
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     m = _read_input(args, idx.frame)
     check_same_frame(idx.frame, m)
-    labels = _labels(args)
+    labels = label_source(args)
     matcher = MnnRatioMatcher(ratio=args.ratio)
-    verify = _verify(args)
+    verify = verify_config(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
@@ -336,14 +376,14 @@ def _report_traversal(
         print(f"kse match: {q.name}: {len(tr)} queries, no fix for any")
     entry = _match_summary(idx, q, res, tr)
     print(f"kse match: {q.name}: {entry.pop('recall_line')}")
-    diag = no_fix_diagnosis(idx, res, _min_inliers(min_inliers, verify), verify.enabled, kp)
+    diag = no_fix_diagnosis(idx, res, min_inliers_for(min_inliers, verify), verify.enabled, kp)
     if diag is not None:
         print(f"kse match: {q.name}: {diag['line']}", file=sys.stderr)
     entry["no_fix_diagnosis"] = diag
     return entry
 
 
-def _min_inliers(given: int | None, verify: Any) -> int:
+def min_inliers_for(given: int | None, verify: Any) -> int:
     """The --min-inliers in force (its default depends on --verify)."""
     from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
 
@@ -483,9 +523,7 @@ def _table_from_hloc(ref_travs: list[Any], features: str) -> Any:
 
 
 def register_localize(subparsers: Any) -> None:
-    from kse import _core
-
-    p = _parser(
+    p = command_parser(
         subparsers, "localize", "--index DIR --model PT (--images DIR | --manifest PATH) --out DIR",
         "images + KSE-Net -> fixes, mixtures, filtered track; CSV, TUM, GeoJSON, PNG",
     )  # fmt: skip
@@ -493,16 +531,8 @@ def register_localize(subparsers: Any) -> None:
     p.add_argument("--model", metavar="PT", required=True, help="TorchScript KSE-Net (kse export)")
     _add_images(p, " (GPS optional)")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
-    filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
-    # the defaults are the recommended configuration (kse.track.configure.RECOMMENDED)
-    p.add_argument("--filter", choices=filters, metavar="NAME", default=RECOMMENDED["filter"],
-                   help=" | ".join(filters))  # fmt: skip
-    p.add_argument("--gating", choices=gates, metavar="NAME", default=RECOMMENDED["gating"],
-                   help=" | ".join(gates))  # fmt: skip
-    p.add_argument(
-        "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
-    )
-    _add_labels(p)
+    add_filter_args(p)
+    add_label_args(p)
     g = p.add_argument_group("retrieval and matching")
     g.add_argument("--top-n", type=int, metavar="N", default=10, help="candidates per query")
     g.add_argument("--ratio", type=float, default=0.8, help="Lowe ratio threshold")
@@ -510,18 +540,20 @@ def register_localize(subparsers: Any) -> None:
                    help=" | ".join(BACKENDS))  # fmt: skip
     g.add_argument("--prior", action="store_true",
                    help="only candidates in the filter's 99.7%% region")  # fmt: skip
-    _add_verify(p)
+    add_verify_args(p)
     _add_layout(p)
     g = p.add_argument_group("tracking")
     g.add_argument("--fps", type=float, default=10.0, help="frame rate of photos without times")
     g.add_argument(
         "--heading-sigma", type=float, metavar="RAD", default=None,
-        help="spread of the manifest's first heading (default 0.1)",
+        help="the first manifest heading's spread (default 0.1)",
     )  # fmt: skip
     add_error_args(p, g)
     g = p.add_argument_group("outputs")
     g.add_argument("--every", type=int, metavar="N", default=5, help="an ellipse every N steps")
     g.add_argument("--rosbag", metavar="DIR", default=None, help="also a ROS 2 bag (kse[ros])")
+    g.add_argument("--rerun", metavar="FILE.rrd", default=None,
+                   help="also a Rerun recording, for rerun FILE.rrd (kse[rerun])")  # fmt: skip
     _add_performance(p, restart=True)
     p.set_defaults(func=_run_localize)
 
@@ -535,6 +567,10 @@ def _run_localize(args: argparse.Namespace) -> int:
     from kse.frontend.queries import read_query_images
     from kse.net.predictor import load_model
 
+    if args.rerun is not None:  # before the run: rerun-sdk installed, a file name
+        from kse.io.rerun import check_target
+
+        check_target(args.rerun)
     model = load_model(args.model)
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     out = Path(args.out)
@@ -546,12 +582,12 @@ def _run_localize(args: argparse.Namespace) -> int:
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:
         extra["heading_sigma"] = args.heading_sigma
-    verify = _verify(args)
-    min_inliers = _min_inliers(args.min_inliers, verify)
+    verify = verify_config(args)
+    min_inliers = min_inliers_for(args.min_inliers, verify)
     try:
         loc = localize(
             idx, model, q.paths, q.root, q.t, cfg, q.gps,
-            matcher=MnnRatioMatcher(ratio=args.ratio), labels=_labels(args), top_n=args.top_n,
+            matcher=MnnRatioMatcher(ratio=args.ratio), labels=label_source(args), top_n=args.top_n,
             checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
             verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
             prior=args.prior, regime_sigma=regime, **extra,
@@ -565,8 +601,9 @@ def _run_localize(args: argparse.Namespace) -> int:
     if q.heading is not None:
         print("kse localize: the filter starts from the manifest's heading")
     summary = write_outputs(
-        loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag
-    )
+        loc, out, args.filter, args.gating, every=args.every, rosbag=args.rosbag,
+        rerun=args.rerun,
+    )  # fmt: skip
     print(f"kse localize: {json.dumps(summary)} -> {out}")
     if diag is not None:  # summary.json carries it too
         from kse.io.atomic import write_json_atomic

@@ -15,7 +15,28 @@ import numpy as np
 
 from kse.track.configure import RECOMMENDED, configuration_line
 
-__all__ = ["add_error_args", "apply_error_args", "error_settings", "register_track"]
+__all__ = [
+    "add_error_args",
+    "add_filter_args",
+    "apply_error_args",
+    "error_settings",
+    "register_track",
+]
+
+
+def add_filter_args(p: argparse.ArgumentParser) -> None:
+    """--filter, --gating and --level, whose defaults are the recommended configuration
+    (kse.track.configure.RECOMMENDED), shared by kse track, kse localize and kse follow."""
+    from kse import _core
+
+    filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
+    p.add_argument("--filter", choices=filters, metavar="NAME", default=RECOMMENDED["filter"],
+                   help=" | ".join(filters))  # fmt: skip
+    p.add_argument("--gating", choices=gates, metavar="NAME", default=RECOMMENDED["gating"],
+                   help=" | ".join(gates))  # fmt: skip
+    p.add_argument(
+        "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
+    )
 
 
 def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
@@ -147,14 +168,7 @@ def register_track(subparsers: Any) -> None:
     from kse import _core
 
     # the defaults are the recommended configuration (docs/experiment.md, configuration_line)
-    filters, gates = list(_core.FilterKind.__members__), list(_core.GatingMode.__members__)
-    p.add_argument("--filter", choices=filters, default=RECOMMENDED["filter"],
-                   help="sigma-point or Gaussian-sum filter")  # fmt: skip
-    p.add_argument("--gating", choices=gates, default=RECOMMENDED["gating"],
-                   help="outlier gate of the fixes")  # fmt: skip
-    p.add_argument(
-        "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
-    )
+    add_filter_args(p)
 
     noise = _core.CtrvNoise()  # the library's defaults, so CLI and run_track agree
     p.add_argument("--sigma-accel", type=float, metavar="A", default=noise.sigma_accel,

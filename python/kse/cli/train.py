@@ -32,7 +32,12 @@ def register_train(subparsers: Any) -> None:
     p.add_argument("--val-fraction", type=float, default=0.1)
     p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoint.pt")
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch threads of the training (0: 1; the bits depend on it, docs/kse-net.md)",
+    )
     p.add_argument(
         "--device",
         default="cpu",
@@ -94,6 +99,9 @@ def _widths(s: str) -> tuple[int, ...]:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from kse.net.repro import pin_cpu_kernels
+
+    pin_cpu_kernels()  # before anything imports torch (docs/kse-net.md, "Reproducible training")
     from kse.io.dataset import Dataset
     from kse.net.model import ModelConfig
     from kse.net.train import TrainConfig, load_training_data, train

@@ -41,7 +41,14 @@ from kse.frontend.retrieval import GlobalIndex, Vlad, VladConfig, unit_grid
 from kse.frontend.semantics import LabelSource, NoLabels, keypoint_classes
 from kse.io.atomic import atomic_write, write_json_atomic
 
-__all__ = ["ReferenceIndex", "ReferenceTable", "build_index", "extract_image"]
+__all__ = [
+    "ReferenceIndex",
+    "ReferenceTable",
+    "build_index",
+    "extract_image",
+    "savez_stable",
+    "write_index_files",
+]
 
 INDEX_FORMAT = "kse-index"
 INDEX_VERSION = 2  # 2: aeqd frame (geodesy.PROJECTION), per-image image_size in refs.npz
@@ -348,7 +355,7 @@ def _learn_vlad(
     return vlad, g
 
 
-def _merge_chunks(
+def merge_chunks(
     path: Path, partial: Path, chunks: list[tuple[int, int]], paths: list[str]
 ) -> None:
     """The chunk files merged into one hloc features.h5 (written atomically)."""
@@ -433,17 +440,47 @@ def build_index(
         vlad, g = _learn_vlad(each_descriptors, len(paths), vlad_config, progress)
         meta_global = {"kind": "vlad", "config": vlad.config_json(), "dim": int(g.shape[1])}
 
-    _merge_chunks(out / "features.h5", partial, chunks, paths)
+    merge_chunks(out / "features.h5", partial, chunks, paths)
+    meta_global.update(_write_ann(out, g, ivf))
+    meta = write_index_files(out, manifest, travs, sizes, extractor, labels, g, vlad, meta_global)
+    shutil.rmtree(partial)
+    return ReferenceIndex(out, meta)
+
+
+def savez_stable(fh: Any, **arrays: np.ndarray) -> None:
+    """``np.savez`` with fixed member times (1980-01-01), so the same arrays give the same
+    bytes (numpy stamps each member with the time of writing); ``np.load`` reads it."""
+    import zipfile
+
+    with zipfile.ZipFile(fh, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(arr), allow_pickle=False)
+
+
+def write_index_files(
+    out: Path,
+    manifest: Manifest,
+    travs: list[ManifestTraversal],
+    sizes: np.ndarray,
+    extractor: Extractor,
+    labels: LabelSource,
+    g: np.ndarray,
+    vlad: Vlad | None,
+    meta_global: dict[str, Any],
+) -> dict[str, Any]:
+    """global.npy, vlad.npz, refs.npz and index.json of a built index (features.h5 and the IVF
+    file are the caller's); returns index.json's content. The same inputs give the same bytes."""
     with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
-    meta_global.update(_write_ann(out, g, ivf))
     if vlad is not None:
         with atomic_write(out / "vlad.npz", "wb") as fh:
-            np.savez(fh, **vlad.to_arrays())  # type: ignore[arg-type]
+            savez_stable(fh, **vlad.to_arrays())
     table = ReferenceTable.from_manifest(travs, sizes)
     assert table.image_size is not None
     with atomic_write(out / "refs.npz", "wb") as fh:
-        np.savez(
+        savez_stable(
             fh,
             traversal=table.traversal,
             frame=table.frame,
@@ -456,7 +493,7 @@ def build_index(
     meta = {
         "format": INDEX_FORMAT,
         "version": INDEX_VERSION,
-        "count": len(paths),
+        "count": len(table.paths),
         "extractor": extractor.config(),
         "labels": labels.name,
         "global": meta_global,
@@ -466,5 +503,4 @@ def build_index(
         "traversals": table.traversals,
     }
     write_json_atomic(out / "index.json", meta)
-    shutil.rmtree(partial)
-    return ReferenceIndex(out, meta)
+    return meta
