@@ -298,11 +298,12 @@ def test_kse_net_is_recalibrated_on_the_held_out_drives_only(
             sizes = [ds.load(name).frame_sizes() for name in ds.references()]
             tr = ds.load("eval_sunny")
             rows, mask, _ = dkpm_for_traversal(tr, pred.len, sizes)
-            # the experiment predicted with MKL pinned to its COMPATIBLE branch (kse.net.repro);
-            # this process may run MKL's own branch: float32 rounding, ~1e-6 relative
+            # the experiment predicted under kse.net.repro's settings (MKL's COMPATIBLE branch, one
+            # thread); this process may run another MKL branch or thread count: float32 rounding,
+            # ~1e-6 relative
             np.testing.assert_allclose(best.predict(rows, mask), z[key + "/raw"], rtol=1e-5)
             refs = tr.fix_references(ds.references())
-            np.testing.assert_allclose(pred.predict(rows, mask, references=refs), z[key], rtol=1e-6)
+            np.testing.assert_allclose(pred.predict(rows, mask, references=refs), z[key], rtol=1e-5)
 
 
 def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]) -> None:
