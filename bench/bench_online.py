@@ -33,7 +33,7 @@ def _frames(loc, m, paths) -> tuple[np.ndarray, dict[str, float]]:  # type: igno
     qs = m.select("query")[0]
     per = []
     stages: dict[str, float] = {}
-    for rel, t in zip(paths, qs.t, strict=True):
+    for rel, t in zip(paths, qs.t[: len(paths)], strict=True):
         t0 = time.perf_counter()
         r = loc.localize(rel, float(t), root=m.root)
         per.append(time.perf_counter() - t0)
