@@ -1082,3 +1082,38 @@ def test_cli_localize_writes_a_rerun_recording(drive: dict[str, Any], tmp_path: 
     gt = np.array([r["Points3D:positions"][0][:2] for r in rows["/world/ground_truth/position"]])
     np.testing.assert_allclose(gt, q.xy, atol=1e-6)  # the manifest's GPS (lat/lon round trip)
     assert blob(rows["/camera/query"][0]) == (drive["m"].root / q.paths[0]).read_bytes()
+
+
+def test_localizer_prior_skips_candidates_outside_its_region(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """Localizer.localize(prior=...): a prior at the frame's true position (25 m) keeps the
+    fixes that lie inside it and equals no prior there; a prior 5 km away leaves no candidate
+    (no fix, saying why); 'track' before the filter starts is no prior; a bad prior is a
+    ValueError naming it."""
+    import kse
+    from kse.app.localizer import Localizer
+    from kse.net.predictor import load_model
+
+    model = load_model(_tiny_kse_net(tmp_path / "net.pt"))
+    q = [t for t in drive["m"].select("query") if t.name == "eval_sunny"][0]
+    idx = ReferenceIndex.load(drive["out"] / "index", backend="numpy")
+    kw = {"top_n": TOP_N, "labels": PngLabels(drive["out"] / "labels")}
+    cfg = kse.TrackConfig(filter="gsf", gating="none")
+    plain, near, far = (Localizer(idx, model, cfg, **kw) for _ in range(3))
+    cov = np.diag([25.0**2, 25.0**2])
+    for i in range(6):
+        rel, t, xy = q.paths[i], float(q.t[i]), q.xy[i]
+        a = plain.localize(rel, t, root=drive["m"].root, prior="track" if i == 0 else None)
+        b = near.localize(rel, t, root=drive["m"].root, prior=(xy, cov))
+        c = far.localize(rel, t, root=drive["m"].root, prior=(xy + 5000.0, cov))
+        if a.fix is not None and np.hypot(*(a.fix - xy)) < 25.0:
+            np.testing.assert_array_equal(b.fix, a.fix)
+            assert b.reference == a.reference and b.n_inliers == a.n_inliers
+        if b.fix is not None:  # whatever it chose lies inside the prior's 99.7 % region
+            d = b.fix - xy
+            assert d @ np.linalg.inv(cov) @ d <= 11.62
+        assert c.fix is None and "inside the prior's 99.7 % region" in str(c.no_fix_reason)
+    for bad, msg in [("gps", "prior: must be None, 'track'"), (([0, 0], -cov), "positive def")]:
+        with pytest.raises(ValueError, match=msg):
+            plain.localize(q.paths[6], float(q.t[6]), root=drive["m"].root, prior=bad)

@@ -198,20 +198,90 @@ class Localizer:
         sig = regime_error_sigma(self.model, rows, mask, res.fix_xy, self.regime_sigma, refs)
         return mix, float(sig[0])
 
+    def _prior(self, prior: Any, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mean (2,), cov (2, 2)) of the position prior, or None: ``"track"`` is the tracker's
+        prediction at t (none before the filter has started)."""
+        if prior is None:
+            return None
+        if isinstance(prior, str):
+            if prior != "track":
+                raise ValueError(f"prior: must be None, 'track' or (mean, cov), got {prior!r}")
+            if not self.tracker.steps:
+                return None
+            pred = self.tracker.predict(t)
+            if not np.all(np.isfinite(pred.state[:2])):
+                return None
+            return np.asarray(pred.state[:2]), np.asarray(pred.cov)[:2, :2]
+        try:
+            mean, cov = (np.asarray(v, np.float64) for v in prior)
+        except (TypeError, ValueError):
+            raise ValueError("prior: must be None, 'track' or (mean (2,), cov (2, 2))") from None
+        ok = mean.shape == (2,) and cov.shape == (2, 2) and np.all(np.isfinite(cov))
+        if not (ok and np.all(np.isfinite(mean)) and np.allclose(cov, cov.T)):
+            raise ValueError("prior: mean must be 2 finite numbers, cov a symmetric 2x2 matrix")
+        if not np.all(np.linalg.eigvalsh(cov) > 0):
+            raise ValueError("prior: cov must be positive definite")
+        return mean, cov
+
+    def _apply_prior(
+        self, res: QueryResults, region: tuple[np.ndarray, np.ndarray], image: Any, root: Any
+    ) -> tuple[QueryResults, bool]:
+        """The front end's choice restricted to candidates whose position lies inside the
+        prior's PRIOR_LEVEL region (kse.frontend.prior's rule): (the result, whether the prior
+        left no candidate). A changed choice is matched again with its new reference."""
+        from kse.frontend.index import extract_image
+        from kse.frontend.matching import MnnRatioMatcher
+        from kse.frontend.pipeline import index_extractor, match_pair, pair_result
+        from kse.frontend.prior import PRIOR_LEVEL
+        from kse.frontend.semantics import NoLabels
+        from kse.gmm import chi2_quantile
+
+        mean, cov = region
+        cand = np.asarray(res.cand_ref[0], np.int64)
+        ok = cand >= 0
+        d = self.index.refs.xy[np.clip(cand, 0, None)] - mean
+        inside = ok & (
+            np.einsum("ni,ij,nj->n", d, np.linalg.inv(cov), d) <= chi2_quantile(PRIOR_LEVEL, 2)
+        )
+        inl = np.where(inside, np.asarray(res.cand_inliers[0]), -1)
+        if res.has_fix[0] and inside[int(np.flatnonzero(cand == res.ref[0])[0])]:
+            return res, False
+        if not inside.any() or inl.max() < self.min_inliers:
+            return res.without_fix(), True
+        k = int(np.argmax(inl))  # the first of the most: ties go to the better retrieval rank
+        p = Path(image)
+        rel, base = (p.name, p.parent) if root is None else (str(p), Path(root))
+        labels = self.labels or NoLabels()
+        fq, _ = extract_image(base / rel, rel, index_extractor(self.index, None), labels)
+        m, _, n_raw = match_pair(
+            self.index, fq, int(cand[k]), self.matcher or MnnRatioMatcher(), self.verify
+        )
+        row = pair_result(self.index, fq, int(cand[k]), m, float(res.cand_sim[0][k]), n_raw)
+        row.cand_ref, row.cand_inliers, row.cand_sim = res.cand_ref, res.cand_inliers, res.cand_sim
+        return row, False
+
     def localize(
         self,
         image: str | os.PathLike[str],
         t: float,
         root: str | os.PathLike[str] | None = None,
+        prior: Any = None,
     ) -> FrameResult:
         """One frame: the image file at time t (s, after the previous frame's). ``root``: the
         folder ``image`` is relative to, as in a manifest (label maps mirror the paths under
-        it); default: the image's own folder."""
+        it); default: the image's own folder. ``prior``: a position prior, ``(mean (2,), cov
+        (2, 2))`` in the index's frame (a GNSS fix, say) or ``"track"`` (the tracker's own
+        prediction at t): retrieval candidates outside its 99.7 % region are skipped and the
+        fix is the best remaining one, as ``kse localize --prior`` does (kse.frontend.prior)."""
         from kse.gmm import car_to_inertial_batch, covs_from_params_batch
 
         clock: dict[str, float] = {}
         t0 = time.perf_counter()
+        region = self._prior(prior, float(t))
         res = self._front_end(image, root)
+        outside = False
+        if region is not None:
+            res, outside = self._apply_prior(res, region, image, root)
         clock["front_end"] = time.perf_counter() - t0
         has_fix = bool(res.has_fix[0])
         mix = None
@@ -236,14 +306,19 @@ class Localizer:
         return FrameResult(
             frame=frame, t=float(t), image=str(image),
             fix=None if fix is None else np.array(fix, np.float64),
-            no_fix_reason=None if has_fix else self._no_fix_reason(res),
+            no_fix_reason=None if has_fix else self._no_fix_reason(res, outside),
             reference=self.index.refs.paths[j] if j >= 0 else None,
             n_inliers=int(res.n_inliers[0]), inlier_ratio=float(res.inlier_ratio[0]),
             similarity=float(res.similarity[0]), mixture_car=mix, mixture_enu=enu, track=row,
             timings=clock,
         )  # fmt: skip
 
-    def _no_fix_reason(self, res: QueryResults) -> str:
+    def _no_fix_reason(self, res: QueryResults, outside_prior: bool = False) -> str:
+        if outside_prior:
+            return (
+                f"no candidate with at least min_inliers {self.min_inliers} verified inliers "
+                "lies inside the prior's 99.7 % region"
+            )
         n = int(res.n_inliers[0])
         return (
             f"the best of the top {self.top_n} candidates has {n} verified inliers, fewer than "
