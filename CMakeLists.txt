@@ -33,11 +33,14 @@ endif()
 
 # ---- libkse ------------------------------------------------------------------------------------
 # sr_ukf / gsf: the filters; tracker, track_init, track_eval, track_filter: the online runner
-# (kse::Tracker), track: run_track over it; gmm, hpd: the mixtures; ctrv, dkpm, names,
-# semantics, version. Private headers: cpp/src/detail.
+# (kse::Tracker), track: run_track over it; gmm*, hpd*: the mixtures (gmm: Gmm1/Gmm2, gmm_dist:
+# normal/chi2/tail, gmm_gate: the gates, gmm_batch: the batched calls; hpd: the HPD level,
+# hpd_star/hpd_slice: its two quadratures); ctrv, dkpm, names, semantics, version. Private
+# headers: cpp/src/detail.
 set(KSE_SOURCES
-  ctrv.cc dkpm.cc gmm.cc gsf.cc hpd.cc names.cc semantics.cc sr_ukf.cc track.cc track_eval.cc
-  track_filter.cc track_init.cc tracker.cc version.cc)
+  ctrv.cc dkpm.cc gmm.cc gmm_batch.cc gmm_dist.cc gmm_gate.cc gsf.cc hpd.cc hpd_slice.cc
+  hpd_star.cc names.cc semantics.cc sr_ukf.cc track.cc track_eval.cc track_filter.cc
+  track_init.cc tracker.cc version.cc)
 list(TRANSFORM KSE_SOURCES PREPEND ${CMAKE_CURRENT_SOURCE_DIR}/cpp/src/)
 add_library(kse ${KSE_SOURCES})
 add_library(kse::kse ALIAS kse)

@@ -7,15 +7,22 @@
 // Output CSV: t,x,y,theta,v,theta_dot,p_xx,p_xy,p_yy,rejected,initialized[,error,level]
 // --stream: the same columns, read from standard input line by line (kse::Tracker), each output
 // line written as soon as its step is final.
+// --error-correlation FILE: share, tau (and max_sigma) of the fix-error state from the
+// error_correlation.json that kse experiment writes beside each model (a small JSON reader below;
+// the per-regime keys are read past, as kse track does).
+#include <cctype>
 #include <cmath>
+#include <cstdint>
 #include <cstdlib>
 #include <fstream>
 #include <iomanip>
 #include <iostream>
+#include <iterator>
 #include <limits>
 #include <optional>
 #include <sstream>
 #include <string>
+#include <utility>
 #include <vector>
 
 #include "kse/kse.h"
@@ -32,16 +39,18 @@ std::string usage() {
          "       [--kappa K] [--max-components C] [--prune-weight P] [--merge " +
          kse::join_names(kse::kMergeCriterionNames, "|") +
          "]\n"
-         "       [--error-share S] [--error-tau SEC]\n"
+         "       [--error-correlation FILE] [--error-share S] [--error-tau SEC]\n"
          "       kse_track --stream [options] < INPUT.csv: CSV lines on standard input, one "
          "output\n"
          "       line per step on standard output as soon as it is final (flushed); a bad line\n"
          "       gets an error line on standard error and is skipped (exit status 1).\n"
          "Defaults: the recommended configuration, --filter gsf --gating mixture_chi2 --level "
          "0.01,\n"
-         "with the correlated fix-error state when --error-share / --error-tau are given (the "
-         "share and tau\n"
-         "of the error_correlation.json that kse experiment writes beside the model).\n"
+         "with the correlated fix-error state when --error-correlation FILE (the "
+         "error_correlation.json\n"
+         "that kse experiment writes beside the model: its share, tau and max_sigma) or "
+         "--error-share /\n"
+         "--error-tau are given (these two win over the file).\n"
          "Input columns: t,x,y,w0,sx0,sy0,rho0[,...][,gt_x,gt_y] (empty x,y = no fix).\n";
 }
 
@@ -80,9 +89,255 @@ const char* string_arg(int& i, int argc, char** argv) {
   return argv[++i];
 }
 
-/// Options into cfg, the two file names into pos, --stream into stream; false after --help.
-bool parse_args(int argc, char** argv, kse::TrackConfig& cfg, std::vector<std::string>& pos,
-                bool& stream) {
+// ---- --error-correlation FILE: a small JSON reader ---------------------------------------------
+
+/// One JSON value (RFC 8259, plus Python's NaN / Infinity / -Infinity, which json.dump writes).
+struct Json {
+  enum class Kind { kNull, kBool, kNumber, kString, kArray, kObject } kind = Kind::kNull;
+  double number = 0.0;
+  std::string text;
+  std::vector<Json> items;                            // array
+  std::vector<std::pair<std::string, Json>> members;  // object, in file order
+};
+
+/// Recursive-descent reader of one JSON document; errors name the byte offset.
+class JsonReader {
+ public:
+  explicit JsonReader(const std::string& s) : s_(s) {}
+
+  Json document() {
+    Json v = value(0);
+    space();
+    if (i_ != s_.size()) fail("unexpected text after the JSON value");
+    return v;
+  }
+
+ private:
+  [[noreturn]] void fail(const std::string& what) const {
+    throw kse::InvalidArgument("not valid JSON at byte " + std::to_string(i_) + ": " + what);
+  }
+  void space() {
+    while (i_ < s_.size() && (s_[i_] == ' ' || s_[i_] == '\t' || s_[i_] == '\n' || s_[i_] == '\r'))
+      ++i_;
+  }
+  bool word(const char* w) {
+    const std::string t(w);
+    if (s_.compare(i_, t.size(), t) != 0) return false;
+    i_ += t.size();
+    return true;
+  }
+  Json value(int depth) {
+    if (depth > 64) fail("nested too deeply");
+    space();
+    if (i_ >= s_.size()) fail("a value expected, found the end");
+    Json v;
+    const char c = s_[i_];
+    if (c == '{') return object(depth);
+    if (c == '[') return array(depth);
+    if (c == '"') {
+      v.kind = Json::Kind::kString;
+      v.text = string();
+    } else if (word("null")) {
+      v.kind = Json::Kind::kNull;
+    } else if (word("true") || word("false")) {
+      v.kind = Json::Kind::kBool;
+    } else {
+      v.kind = Json::Kind::kNumber;
+      v.number = number();
+    }
+    return v;
+  }
+  double number() {
+    if (word("NaN")) return std::numeric_limits<double>::quiet_NaN();
+    if (word("Infinity")) return std::numeric_limits<double>::infinity();
+    if (word("-Infinity")) return -std::numeric_limits<double>::infinity();
+    const std::size_t start = i_;
+    while (i_ < s_.size() && std::string("+-.eE0123456789").find(s_[i_]) != std::string::npos) ++i_;
+    const std::string t = s_.substr(start, i_ - start);
+    char* end = nullptr;
+    const double v = t.empty() ? 0.0 : std::strtod(t.c_str(), &end);
+    if (t.empty() || end != t.c_str() + t.size()) {
+      i_ = start;
+      fail("a value expected");
+    }
+    return v;
+  }
+  // The four hex digits after "\\u" as one character: the code point where it is ASCII, else '?'
+  // (the keys read here are ASCII; other strings are only skipped).
+  char unicode_escape() {
+    std::uint32_t cp = 0;
+    for (int k = 0; k < 4; ++k, ++i_) {
+      const char h = i_ < s_.size() ? s_[i_] : '\0';
+      const std::size_t d =
+          std::string("0123456789abcdef").find(static_cast<char>(std::tolower(h)));
+      if (h == '\0' || d == std::string::npos) fail("a bad \\u escape");
+      cp = 16 * cp + static_cast<std::uint32_t>(d);
+    }
+    return cp < 0x80 ? static_cast<char>(cp) : '?';
+  }
+  std::string string() {
+    std::string out;
+    ++i_;  // the opening quote
+    while (i_ < s_.size() && s_[i_] != '"') {
+      char c = s_[i_++];
+      if (c == '\\') {
+        if (i_ >= s_.size()) break;
+        c = s_[i_++];
+        const std::string from = "\"\\/bfnrt", to = "\"\\/\b\f\n\r\t";
+        if (c == 'u') {
+          c = unicode_escape();
+        } else if (from.find(c) != std::string::npos) {
+          c = to[from.find(c)];
+        } else {
+          fail("a bad escape");
+        }
+      }
+      out += c;
+    }
+    if (i_ >= s_.size()) fail("an unterminated string");
+    ++i_;  // the closing quote
+    return out;
+  }
+  Json array(int depth) {
+    Json v;
+    v.kind = Json::Kind::kArray;
+    ++i_;
+    space();
+    if (i_ < s_.size() && s_[i_] == ']') {
+      ++i_;
+      return v;
+    }
+    for (;;) {
+      v.items.push_back(value(depth + 1));
+      space();
+      if (i_ < s_.size() && s_[i_] == ',') {
+        ++i_;
+      } else if (i_ < s_.size() && s_[i_] == ']') {
+        ++i_;
+        return v;
+      } else {
+        fail("',' or ']' expected");
+      }
+    }
+  }
+  Json object(int depth) {
+    Json v;
+    v.kind = Json::Kind::kObject;
+    ++i_;
+    space();
+    if (i_ < s_.size() && s_[i_] == '}') {
+      ++i_;
+      return v;
+    }
+    for (;;) {
+      space();
+      if (i_ >= s_.size() || s_[i_] != '"') fail("a key (a string) expected");
+      std::string key = string();
+      space();
+      if (i_ >= s_.size() || s_[i_] != ':') fail("':' expected");
+      ++i_;
+      v.members.emplace_back(std::move(key), value(depth + 1));
+      space();
+      if (i_ < s_.size() && s_[i_] == ',') {
+        ++i_;
+      } else if (i_ < s_.size() && s_[i_] == '}') {
+        ++i_;
+        return v;
+      } else {
+        fail("',' or '}' expected");
+      }
+    }
+  }
+
+  const std::string& s_;
+  std::size_t i_ = 0;
+};
+
+/// Keys of error_correlation.json beside share, tau and max_sigma: the per-regime sizes and the
+/// experiment's choice of error model, which kse localize reads and kse track (like this
+/// program) reads past (python/kse/track/configure.py, REGIME_KEYS).
+const char* const kRegimeKeys[] = {"regime_sigma", "regime_scale", "regime_fit",
+                                   "share_loss",   "regime_loss",  "error_model"};
+
+/// A number field of the file ("share must be a number, got ...").
+double json_number(const Json& v, const std::string& key, bool null_is_inf) {
+  if (null_is_inf && v.kind == Json::Kind::kNull) return std::numeric_limits<double>::infinity();
+  KSE_CHECK(v.kind == Json::Kind::kNumber,
+            key << " must be a number" << (null_is_inf ? " (or null: infinite)" : ""));
+  return v.number;
+}
+
+/// The file's error_model and regime_sigma checked as kse track checks them.
+void check_regime_keys(const Json& doc) {
+  const Json* model = nullptr;
+  const Json* sizes = nullptr;
+  for (const auto& [key, v] : doc.members) {
+    if (key == "error_model") model = &v;
+    if (key == "regime_sigma") sizes = &v;
+  }
+  const bool ok_model =
+      model == nullptr || (model->kind == Json::Kind::kString &&
+                           (model->text == "regime" || model->text == "correlated"));
+  KSE_CHECK(ok_model, "error_model: must be 'regime' or 'correlated'");
+  if (sizes == nullptr || sizes->kind == Json::Kind::kNull ||
+      (model && model->text == "correlated"))
+    return;
+  bool ok = sizes->kind == Json::Kind::kArray && !sizes->items.empty();
+  for (const Json& s : sizes->items)
+    ok = ok && s.kind == Json::Kind::kNumber && std::isfinite(s.number) && s.number > 0.0;
+  KSE_CHECK(ok, "regime_sigma: must be a list of sizes > 0 m");
+}
+
+/// cfg's error_share, error_tau and (when the file has it) error_max_sigma from the
+/// error_correlation.json at path (docs/filters.md); errors name the flag and the file.
+void read_error_correlation(const std::string& path, kse::TrackConfig& cfg) {
+  const std::string flag = "--error-correlation " + path + ": ";
+  std::ifstream in(path, std::ios::binary);
+  KSE_CHECK(in, flag << "cannot open");
+  const std::string text((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
+  try {
+    const Json doc = JsonReader(text).document();
+    KSE_CHECK(doc.kind == Json::Kind::kObject,
+              "must be a JSON object {\"share\": ..., \"tau\": ...}");
+    check_regime_keys(doc);
+    std::optional<double> share, tau, max_sigma;
+    for (const auto& [key, v] : doc.members) {
+      if (key == "share") {
+        share = json_number(v, key, false);
+      } else if (key == "tau") {
+        tau = json_number(v, key, true);
+      } else if (key == "max_sigma") {
+        if (v.kind != Json::Kind::kNull) max_sigma = json_number(v, key, false);
+      } else {
+        bool regime = false;
+        for (const char* k : kRegimeKeys) regime = regime || key == k;
+        KSE_CHECK(regime, "unknown field '"
+                              << key << "'; expected share, tau, max_sigma (one "
+                              << "model's file, as models/k3/error_correlation.json)");
+      }
+    }
+    KSE_CHECK(share && tau, (share ? "tau" : "share") << " is required");
+    KSE_CHECK(*share >= 0.0 && *share < 1.0, "share must lie in [0, 1), got " << *share);
+    KSE_CHECK(*tau > 0.0, "tau must be > 0 seconds (inf allowed), got " << *tau);
+    cfg.error_share = *share;
+    cfg.error_tau = *tau;
+    if (max_sigma) cfg.error_max_sigma = *max_sigma;
+  } catch (const kse::InvalidArgument& e) {
+    throw kse::InvalidArgument(flag + e.what());
+  }
+}
+
+/// The fix-error options: --error-correlation FILE, and --error-share / --error-tau, which win
+/// over the file (as in kse track).
+struct ErrorArgs {
+  std::string file;
+  std::optional<double> share, tau;
+};
+
+/// Options into cfg and err, the two file names into pos, --stream into stream; false after
+/// --help.
+bool parse_args(int argc, char** argv, kse::TrackConfig& cfg, ErrorArgs& err,
+                std::vector<std::string>& pos, bool& stream) {
   for (int i = 1; i < argc; ++i) {
     const std::string a = argv[i];
     if (a == "-h" || a == "--help") {
@@ -110,10 +365,12 @@ bool parse_args(int argc, char** argv, kse::TrackConfig& cfg, std::vector<std::s
       cfg.gsf.max_components = static_cast<int>(number_arg(i, argc, argv));
     } else if (a == "--prune-weight") {
       cfg.gsf.prune_weight = number_arg(i, argc, argv);
+    } else if (a == "--error-correlation") {
+      err.file = string_arg(i, argc, argv);
     } else if (a == "--error-share") {
-      cfg.error_share = number_arg(i, argc, argv);
+      err.share = number_arg(i, argc, argv);
     } else if (a == "--error-tau") {
-      cfg.error_tau = number_arg(i, argc, argv);
+      err.tau = number_arg(i, argc, argv);
     } else if (a == "--stream") {
       stream = true;
     } else {
@@ -279,6 +536,32 @@ int run_stream(const kse::TrackConfig& cfg) {
   return bad > 0 ? 1 : 0;
 }
 
+/// The first line printed: the configuration and whether it is the recommended one.
+std::string configuration_line(const kse::TrackConfig& cfg, const ErrorArgs& err) {
+  const bool recommended = cfg.filter == kse::FilterKind::kGsf &&
+                           cfg.gating == kse::GatingMode::kMixtureChi2 && cfg.reject_level == 0.01;
+  const bool from_file = !err.file.empty() && !err.share;  // the share is the file's
+  std::ostringstream os;
+  os << "kse_track: configuration: " << kse::to_string(cfg.filter) << ", "
+     << (cfg.gating == kse::GatingMode::kNone
+             ? std::string("no gate")
+             : std::string(kse::to_string(cfg.gating)) + " gate at " +
+                   std::to_string(100.0 * cfg.reject_level) + " %")
+     << ", "
+     << (cfg.error_share > 0.0 ? "fix-error correlation share " + std::to_string(cfg.error_share) +
+                                     ", tau " + std::to_string(cfg.error_tau) + " s" +
+                                     (from_file ? " (from " + err.file + ")" : std::string())
+         : from_file ? "white fix errors (share 0 in " + err.file + ")"
+                     : std::string("white fix errors (no --error-share)"))
+     << " -- "
+     << (recommended ? (cfg.error_share > 0.0 ? "the recommended configuration"
+                                              : "the recommended configuration without "
+                                                "its correlated fix-error state")
+                     : "not the recommended gsf + mixture_chi2 at 1 %")
+     << "\n";
+  return os.str();
+}
+
 int run(int argc, char** argv) {
   std::vector<std::string> pos;
   kse::TrackConfig cfg;
@@ -287,31 +570,17 @@ int run(int argc, char** argv) {
   cfg.gating = kse::GatingMode::kMixtureChi2;
   cfg.reject_level = 0.01;
   bool stream = false;
-  if (!parse_args(argc, argv, cfg, pos, stream)) return 0;
+  ErrorArgs err;
+  if (!parse_args(argc, argv, cfg, err, pos, stream)) return 0;
   if (pos.size() != (stream ? 0u : 2u)) {
     std::cerr << usage();
     return 2;
   }
-  const bool recommended = cfg.filter == kse::FilterKind::kGsf &&
-                           cfg.gating == kse::GatingMode::kMixtureChi2 && cfg.reject_level == 0.01;
+  if (!err.file.empty()) read_error_correlation(err.file, cfg);
+  if (err.share) cfg.error_share = *err.share;
+  if (err.tau) cfg.error_tau = *err.tau;
   // --stream: standard output is the track alone; the configuration line goes to stderr.
-  std::ostream& info = stream ? std::cerr : std::cout;
-  info << "kse_track: configuration: " << kse::to_string(cfg.filter) << ", "
-       << (cfg.gating == kse::GatingMode::kNone
-               ? std::string("no gate")
-               : std::string(kse::to_string(cfg.gating)) + " gate at " +
-                     std::to_string(100.0 * cfg.reject_level) + " %")
-       << ", "
-       << (cfg.error_share > 0.0
-               ? "fix-error correlation share " + std::to_string(cfg.error_share) + ", tau " +
-                     std::to_string(cfg.error_tau) + " s"
-               : std::string("white fix errors (no --error-share)"))
-       << " -- "
-       << (recommended ? (cfg.error_share > 0.0 ? "the recommended configuration"
-                                                : "the recommended configuration without "
-                                                  "its correlated fix-error state")
-                       : "not the recommended gsf + mixture_chi2 at 1 %")
-       << "\n";
+  (stream ? std::cerr : std::cout) << configuration_line(cfg, err);
   if (stream) return run_stream(cfg);
   const Input d = read_input(pos[0]);
   const auto n = static_cast<Eigen::Index>(d.t.size());

@@ -4,6 +4,7 @@ kse.run_track on the same data; the plot helper writes a PNG."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
@@ -110,6 +111,106 @@ def test_cpp_program_rejects_bad_input(tmp_path: Path) -> None:
     )
     assert out.returncode == 2
     assert "t: must be strictly increasing" in out.stderr
+    assert not (tmp_path / "o.csv").exists()
+
+
+# One model's error_correlation.json as kse experiment writes it (models/k*/...): share, tau,
+# max_sigma and the per-regime keys, which kse track and kse_track read past.
+_CORRELATION = {
+    "share": 0.45,
+    "tau": 7.5,
+    "max_sigma": 1.2,
+    "regime_sigma": [2.0, 1.5],
+    "regime_scale": 1.0,
+    "regime_fit": [{"scale": 1.0, "loss": 3.5}],
+    "share_loss": 4.0,
+    "regime_loss": 3.5,
+    "error_model": "regime",
+}
+
+
+@pytest.mark.parametrize("extra", [[], ["--error-share", "0.2", "--error-tau", "3"]])
+def test_cpp_program_reads_error_correlation(
+    tmp_path: Path, rng: np.random.Generator, extra: list[str]
+) -> None:
+    """--error-correlation FILE sets what kse track's --error-correlation sets (share, tau,
+    max_sigma; --error-share / --error-tau win over the file), in file mode and --stream."""
+    from kse.track.configure import error_settings
+
+    exe = _kse_track_binary()
+    d = _write_csv(tmp_path / "in.csv", rng)
+    corr = tmp_path / "error_correlation.json"
+    corr.write_text(json.dumps(_CORRELATION, indent=2))
+    args = ["--error-correlation", str(corr), *extra]
+    out = subprocess.run(
+        [str(exe), str(tmp_path / "in.csv"), str(tmp_path / "out.csv"), *args],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 0, out.stderr
+    cfg = kse.TrackConfig(filter="gsf", gating="mixture_chi2", reject_level=0.01)
+    opts = dict(zip(extra[::2], extra[1::2], strict=True))
+    share = float(opts["--error-share"]) if extra else None
+    tau = float(opts["--error-tau"]) if extra else None
+    error_settings(cfg, corr, share, tau)
+    assert cfg.error_max_sigma == 1.2
+    share_text = f"fix-error correlation share {cfg.error_share:.6f}, tau {cfg.error_tau:.6f} s"
+    assert share_text in out.stdout
+    assert (f"(from {corr})" in out.stdout) == (not extra)
+    ref = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
+    track = np.genfromtxt(tmp_path / "out.csv", delimiter=",", names=True)
+    got = np.c_[[track[c] for c in ("x", "y", "theta", "v", "theta_dot")]].T
+    np.testing.assert_allclose(got, ref.states, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(track["rejected"].astype(bool), ref.rejected)
+    streamed = subprocess.run(
+        [str(exe), "--stream", *args],
+        input=(tmp_path / "in.csv").read_text(),
+        capture_output=True,
+        text=True,
+    )
+    assert streamed.returncode == 0, streamed.stderr
+    assert streamed.stdout == (tmp_path / "out.csv").read_text()
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (None, "cannot open"),
+        ("{not json", "not valid JSON at byte 1"),
+        ('{"share": 0.4, "tau": 5} x', "unexpected text after the JSON value"),
+        ("[0.4, 5]", "must be a JSON object"),
+        ('{"share": 0.4}', "tau is required"),
+        ('{"share": 1.5, "tau": 5}', "share must lie in [0, 1), got 1.5"),
+        ('{"share": 0.4, "tau": 0}', "tau must be > 0 seconds"),
+        ('{"share": "0.4", "tau": 5}', "share must be a number"),
+        ('{"share": 0.4, "tau": 5, "error_model": "white"}', "error_model: must be"),
+        ('{"share": 0.4, "tau": 5, "regime_sigma": [1, -2]}', "regime_sigma: must be a list"),
+        # the experiment's top-level file (one entry per model), not one model's
+        ('{"k3": {"share": 0.4, "tau": 5}}', "unknown field 'k3'"),
+    ],
+)
+def test_cpp_program_rejects_bad_error_correlation(
+    tmp_path: Path, content: str | None, message: str
+) -> None:
+    exe = _kse_track_binary()
+    (tmp_path / "in.csv").write_text("t,x,y,w0,sx0,sy0,rho0\n0,1,2,1,1,1,0\n1,2,2,1,1,1,0\n")
+    corr = tmp_path / "corr.json"
+    if content is not None:
+        corr.write_text(content)
+    out = subprocess.run(
+        [
+            str(exe),
+            str(tmp_path / "in.csv"),
+            str(tmp_path / "o.csv"),
+            "--error-correlation",
+            str(corr),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert out.returncode == 2
+    assert f"kse_track: error: --error-correlation {corr}: " in out.stderr
+    assert message in out.stderr
     assert not (tmp_path / "o.csv").exists()
 
 

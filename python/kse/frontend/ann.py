@@ -87,9 +87,10 @@ class IvfConfig:
         return IvfConfig(min(nlist, n), codes, pq_m, self.nprobe, self.rerank, train, self.seed)
 
 
-def build_ivf(db: np.ndarray, path: str | os.PathLike[str], config: IvfConfig) -> dict[str, Any]:
-    """Train and fill the IVF index of db (N, D) (L2-normalised rows; may be a memory map) and
-    write it to path atomically; returns its settings for index.json."""
+def train_ivf_index(db: np.ndarray, config: IvfConfig) -> tuple[Any, str, IvfConfig]:
+    """The IVF index of db (N, D) (L2-normalised rows; may be a memory map), trained on a seeded
+    sample of at most train_size rows and still empty; with its faiss factory string and the
+    settings resolved for db. build_ivf and kse.frontend.shards.train_ivf both train this way."""
     faiss = import_faiss()
     n, d = db.shape
     cfg = config.resolve(n, d)
@@ -101,6 +102,15 @@ def build_ivf(db: np.ndarray, path: str | os.PathLike[str], config: IvfConfig) -
     train = np.ascontiguousarray(db if sample is None else db[sample], np.float32)
     faiss.extract_index_ivf(index).cp.seed = cfg.seed  # the coarse k-means
     index.train(train)
+    return index, spec, cfg
+
+
+def build_ivf(db: np.ndarray, path: str | os.PathLike[str], config: IvfConfig) -> dict[str, Any]:
+    """Train and fill the IVF index of db (N, D) (L2-normalised rows; may be a memory map) and
+    write it to path atomically; returns its settings for index.json."""
+    faiss = import_faiss()
+    n = db.shape[0]
+    index, spec, cfg = train_ivf_index(db, config)
     for a in range(0, n, _ADD_CHUNK):
         index.add(np.ascontiguousarray(db[a : a + _ADD_CHUNK], np.float32))
     with atomic_write(Path(path), "path") as tmp:

@@ -37,7 +37,7 @@ import h5py
 import numpy as np
 from tqdm import tqdm
 
-from kse.frontend.ann import ANN_FILE, IvfConfig, build_ivf, import_faiss
+from kse.frontend.ann import ANN_FILE, IvfConfig, build_ivf, import_faiss, train_ivf_index
 from kse.frontend.features import Extractor, Features, make_extractor
 from kse.frontend.hloc import read_global_descriptors, write_features
 from kse.frontend.index import (
@@ -435,16 +435,9 @@ def _array_sha(a: np.ndarray) -> str:
 
 def train_ivf(g: np.ndarray, config: IvfConfig) -> tuple[np.ndarray, dict[str, Any]]:
     """The IVF index trained once on a seeded sample of g, empty, serialised; and its
-    settings (as kse.frontend.ann.build_ivf trains it)."""
+    settings (kse.frontend.ann.train_ivf_index, as build_ivf trains it)."""
     faiss = import_faiss()
-    n, d = g.shape
-    cfg = config.resolve(n, d)
-    spec = f"IVF{cfg.nlist},{f'PQ{cfg.pq_m}np' if cfg.codes == 'pq' else 'Flat'}"
-    index = faiss.index_factory(d, spec, faiss.METRIC_INNER_PRODUCT)
-    rng = np.random.default_rng(cfg.seed)
-    sample = np.sort(rng.choice(n, cfg.train_size, replace=False)) if cfg.train_size < n else None
-    faiss.extract_index_ivf(index).cp.seed = cfg.seed
-    index.train(np.ascontiguousarray(g if sample is None else g[sample], np.float32))
+    index, spec, cfg = train_ivf_index(g, config)
     from dataclasses import asdict
 
     meta = {"kind": "faiss-ivf", "file": ANN_FILE, "factory": spec, **asdict(cfg)}
