@@ -90,6 +90,9 @@ const Fields<TrackConfig>& track_config_fields() {
       scalar_field("max_speed", &C::max_speed),
       scalar_field("consistent_fixes", &C::consistent_fixes),
       scalar_field("consistent_span", &C::consistent_span),
+      scalar_field("noise_scale_window", &C::noise_scale_window),
+      scalar_field("noise_scale_min", &C::noise_scale_min),
+      scalar_field("noise_scale_max", &C::noise_scale_max),
   };
   return f;
 }
@@ -121,7 +124,7 @@ void bind_track_config(py::module_& m) {
 /// The Python view of a TrackResult: numpy arrays built once.
 struct PyTrackResult {
   py::object states, covs, has_fix, rejected, initialized, reinit, restarted, coasted, nis, error,
-      level, inside, level_exact, nees, restarted_consistent;
+      level, inside, level_exact, nees, restarted_consistent, noise_scale;
   py::object d_err, credibility, credibility_exact, anees, fix_error;
   std::int64_t n_fixes = 0, n_rejected = 0, merges = 0, n_reinit = 0, n_flips = 0, n_restarts = 0;
   std::int64_t n_consistent_restarts = 0, longest_rejected_run = 0;
@@ -166,6 +169,7 @@ PyTrackResult to_python(const TrackResult& r) {
   p.n_reinit = r.n_reinit;
   p.n_flips = r.n_flips;
   p.nis = to_numpy(r.nis);
+  p.noise_scale = to_numpy(r.noise_scale);
   p.n_fixes = r.n_fixes;
   p.n_rejected = r.n_rejected;
   p.n_r = r.n_r;
@@ -247,6 +251,7 @@ void bind_track_result(py::module_& m) {
       {"nees", &PyTrackResult::nees},
       {"anees", &PyTrackResult::anees},
       {"nis", &PyTrackResult::nis},
+      {"noise_scale", &PyTrackResult::noise_scale},
       {"error", &PyTrackResult::error},
       {"level", &PyTrackResult::level},
       {"inside", &PyTrackResult::inside},
@@ -279,6 +284,46 @@ void bind_track_result(py::module_& m) {
   });
 }
 
+// detail::estimate_noise_scale over fixes z (N, 2) with one predicted-measurement Gaussian each
+// (prior_mean (N, 2), prior_cov (N, 2, 2)) and a noise mixture (noise_weights (N, K),
+// noise_covs (N, K, 2, 2), inertial).
+double noise_scale_py(const py::object& z_obj, const py::object& mean_obj,
+                      const py::object& cov_obj, const py::object& w_obj,
+                      const py::object& r_obj, double lo, double hi) {
+  const Array z = as_array(z_obj, "z"), mu = as_array(mean_obj, "prior_mean");
+  const Array p = as_array(cov_obj, "prior_cov"), w = as_array(w_obj, "noise_weights");
+  const Array r = as_array(r_obj, "noise_covs");
+  KSE_CHECK(z.ndim() == 2 && z.shape(1) == 2, "z: must have shape (N, 2), got " << shape_str(z));
+  const py::ssize_t n = z.shape(0);
+  KSE_CHECK(mu.ndim() == 2 && mu.shape(0) == n && mu.shape(1) == 2,
+            "prior_mean: must have shape (N, 2) with N = " << n << ", got " << shape_str(mu));
+  KSE_CHECK(p.ndim() == 3 && p.shape(0) == n && p.shape(1) == 2 && p.shape(2) == 2,
+            "prior_cov: must have shape (N, 2, 2) with N = " << n << ", got " << shape_str(p));
+  KSE_CHECK(w.ndim() == 2 && w.shape(0) == n && w.shape(1) >= 1,
+            "noise_weights: must have shape (N, K) with N = " << n << ", got " << shape_str(w));
+  const py::ssize_t k = w.shape(1);
+  KSE_CHECK(r.ndim() == 4 && r.shape(0) == n && r.shape(1) == k && r.shape(2) == 2 &&
+                r.shape(3) == 2,
+            "noise_covs: must have shape (N, K, 2, 2) = (" << n << ", " << k << ", 2, 2), got "
+                                                          << shape_str(r));
+  for (const auto* a : {&z, &mu, &p, &w, &r}) check_finite(*a, "inputs");
+  std::vector<Vec2> zs;
+  std::vector<Gmm2> pred, noise;
+  const auto mat = [](const double* d) { return (Mat2() << d[0], d[1], d[2], d[3]).finished(); };
+  for (py::ssize_t i = 0; i < n; ++i) {
+    zs.emplace_back(z.at(i, 0), z.at(i, 1));
+    pred.push_back(Gmm2({1.0}, {Vec2(mu.at(i, 0), mu.at(i, 1))}, {mat(p.data(i, 0, 0))}));
+    std::vector<double> wk;
+    std::vector<Mat2> rk;
+    for (py::ssize_t j = 0; j < k; ++j) {
+      wk.push_back(w.at(i, j));
+      rk.push_back(mat(r.data(i, j, 0, 0)));
+    }
+    noise.push_back(Gmm2(std::move(wk), std::move(rk)));
+  }
+  return noise_scale_estimate(zs, pred, noise, lo, hi);
+}
+
 }  // namespace
 
 void bind_track(py::module_& m) {
@@ -290,6 +335,13 @@ void bind_track(py::module_& m) {
         "Filter a traversal: t (N), fixes (N, 2) NaN = no fix, mixtures (N, K, 4) car frame; "
         "error_sigma (N) m: each fix's time-correlated error part (isotropic), the mixture then "
         "being the white part (error_share must be 0).");
+  m.def("noise_scale_estimate", &noise_scale_py, py::arg("z"), py::arg("prior_mean"),
+        py::arg("prior_cov"), py::arg("noise_weights"), py::arg("noise_covs"),
+        py::arg("lo") = 0.25, py::arg("hi") = 4.0,
+        "The online noise scale's estimate (TrackConfig.noise_scale_window; docs/filters.md, "
+        "'Noise scale'): the MAP s in [lo, hi] of fixes z (N, 2) under N(prior_mean, prior_cov "
+        "+ s^2 R_k) mixed by noise_weights (N, K) over noise_covs (N, K, 2, 2), with 1 % uniform "
+        "outliers over a 1 km disc and a log-normal prior on s (sigma ln 2).");
 }
 
 }  // namespace kse::py

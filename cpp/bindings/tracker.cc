@@ -98,6 +98,7 @@ void bind_row(py::module_& m) {
   for (const auto& [name, member] : flags) r.def_readonly(name, member);
   const std::pair<const char*, double TrackerRow::*> values[] = {
       {"nis", &TrackerRow::nis},
+      {"noise_scale", &TrackerRow::noise_scale},
       {"gate_statistic", &TrackerRow::gate_statistic},
       {"gate_threshold", &TrackerRow::gate_threshold},
       {"error", &TrackerRow::error},

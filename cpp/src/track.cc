@@ -8,14 +8,39 @@
 #include <Eigen/Eigenvalues>
 #include <algorithm>
 #include <cmath>
+#include <deque>
 #include <limits>
 
 #include "detail/mat2.h"
+#include "detail/noise_scale.h"
 #include "detail/track_internal.h"
 #include "kse/errors.h"
 #include "kse/tracker.h"
 
 namespace kse {
+
+double noise_scale_estimate(const std::vector<Vec2>& z, const std::vector<Gmm2>& predicted,
+                            const std::vector<Gmm2>& noise, double lo, double hi) {
+  KSE_CHECK(predicted.size() == z.size(), "predicted: must have one mixture per fix ("
+                                              << z.size() << "), got " << predicted.size());
+  KSE_CHECK(noise.size() == z.size(),
+            "noise: must have one mixture per fix (" << z.size() << "), got " << noise.size());
+  KSE_CHECK(lo > 0.0 && lo <= 1.0, "lo: must lie in (0, 1], got " << lo);
+  KSE_CHECK(hi >= 1.0 && std::isfinite(hi), "hi: must be finite and >= 1, got " << hi);
+  std::deque<detail::ScaleSample> win;
+  for (std::size_t i = 0; i < z.size(); ++i) {
+    KSE_CHECK(z[i].allFinite(), "z[" << i << "]: must be finite");
+    detail::ScaleSample q;
+    q.z = z[i];
+    q.a = predicted[i].weights();
+    q.mu = predicted[i].means();
+    q.p = predicted[i].covs();
+    q.w = noise[i].weights();
+    q.r = noise[i].covs();
+    win.push_back(std::move(q));
+  }
+  return detail::estimate_noise_scale(win, lo, hi);
+}
 
 void TrackConfig::check() const {
   KSE_CHECK(std::isfinite(reject_level) && reject_level >= 0.0 && reject_level < 1.0,
@@ -50,6 +75,12 @@ void TrackConfig::check() const {
                 << consistent_fixes);
   KSE_CHECK(consistent_span >= 0.0,
             "consistent_span: must be >= 0 s (inf = never), got " << consistent_span);
+  KSE_CHECK(noise_scale_window >= 0,
+            "noise_scale_window: must be >= 0 (0 = off), got " << noise_scale_window);
+  KSE_CHECK(noise_scale_min > 0.0 && noise_scale_min <= 1.0,
+            "noise_scale_min: must lie in (0, 1], got " << noise_scale_min);
+  KSE_CHECK(noise_scale_max >= 1.0 && std::isfinite(noise_scale_max),
+            "noise_scale_max: must be finite and >= 1, got " << noise_scale_max);
   KSE_CHECK(!initial_cov || initial_state, "initial_cov: given without initial_state");
   if (initial_state) KSE_CHECK(initial_state->allFinite(), "initial_state: must be finite");
   if (initial_cov) KSE_CHECK(initial_cov->allFinite(), "initial_cov: must be finite");
@@ -177,6 +208,7 @@ void allocate(TrackResult& res, Eigen::Index n, bool has_gt) {
   res.restarted_consistent.assign(n, 0);
   res.coasted.assign(n, 0);
   res.nis = Eigen::VectorXd::Constant(n, std::numeric_limits<double>::quiet_NaN());
+  res.noise_scale = Eigen::VectorXd::Ones(n);
   res.has_ground_truth = has_gt;
   if (has_gt) {
     res.error = Eigen::VectorXd::Zero(n);
@@ -199,6 +231,7 @@ void store(TrackResult& res, const TrackerRow& row) {
   res.restarted_consistent[i] = row.restarted_consistent;
   res.coasted[i] = row.coasted;
   res.nis(i) = row.nis;
+  res.noise_scale(i) = row.noise_scale;
   if (!res.has_ground_truth || !row.initialized) return;
   res.error(i) = row.error;
   res.level(i) = row.level;

@@ -12,6 +12,7 @@
 #include <limits>
 
 #include "detail/mat2.h"
+#include "detail/noise_scale.h"
 #include "detail/track_filter.h"
 #include "detail/track_internal.h"
 #include "detail/tracker_io.h"
@@ -78,9 +79,10 @@ void set_gaussian(TrackerRow& row) {
   row.mixture_covs = {row.cov.topLeftCorner<2, 2>()};
 }
 
-// Contiguous copies of the steps for the detail functions (TrackInputs); f(in) gets them.
+// Contiguous copies of the steps for the detail functions (TrackInputs); f(in) gets them. The
+// fixes' sigmas are multiplied by scale (the online noise scale).
 template <class It, class F>
-auto with_inputs(It first, It last, int k, F&& f) {
+auto with_inputs(It first, It last, int k, double scale, F&& f) {
   const auto n = static_cast<Eigen::Index>(std::distance(first, last));
   const int kk = std::max(k, 1);
   Eigen::VectorXd t(n);
@@ -95,6 +97,7 @@ auto with_inputs(It first, It last, int k, F&& f) {
     has[static_cast<std::size_t>(i)] = s.has_fix ? 1 : 0;
     if (s.has_fix) mx.middleRows(i * kk, kk) = s.total.rows() > 0 ? s.total : s.mix;
   }
+  if (scale != 1.0) mx.middleCols(1, 2) *= scale;
   const Eigen::Ref<const Eigen::VectorXd> tr(t);
   const Eigen::Ref<const RowsX2> fr(fx);
   const Eigen::Ref<const RowsX4> mr(mx);
@@ -167,7 +170,19 @@ class Tracker::Impl {
     final_.push_back(std::move(row));
   }
   [[nodiscard]] TrackerRow provisional();
-  void fill_noise(const StepRecord& s, double heading, StepNoise& out) const;
+  void fill_noise(const StepRecord& s, double heading, StepNoise& out,
+                  bool scaled = true) const;
+  void learn_scale(const StepRecord& s);
+  void add_prior(const Gaussian2& g) {
+    sample_.a = {1.0};
+    sample_.mu = {g.mean};
+    sample_.p = {g.cov};
+  }
+  void add_prior(const Gmm2& g) {
+    sample_.a = g.weights();
+    sample_.mu = g.means();
+    sample_.p = g.covs();
+  }
   bool error_cov_at(std::int64_t from, double heading, bool end, Mat2& out) const;
   Start search(std::int64_t from, bool end, bool& limited);
   [[nodiscard]] bool worth_searching(std::int64_t from) const;
@@ -214,6 +229,11 @@ class Tracker::Impl {
   Mat2 last_b_ = Mat2::Zero();
   double t_prev_ = kNaN;  // the time of the last step run through
   StepNoise noise_;
+  // The online noise scale (TrackConfig::noise_scale_window): the last fixes' innovations and
+  // the scale they give, in force for the next fix.
+  std::deque<detail::ScaleSample> scale_win_;
+  double scale_ = 1.0;
+  detail::ScaleSample sample_;  // the fix being used, before its update
   TrackerCounters n_;       // counts (filter and merges: see counters())
   FilterCounters retired_;  // counters of filters replaced by a restart
   std::int64_t retired_merges_ = 0;
@@ -361,15 +381,33 @@ TrackerRow Tracker::Impl::provisional() {
 // Step s's noise in the inertial frame of `heading`: the white part (the mixture, less the
 // error_share) and the correlated part (error_share of the dominant component, or the per-fix
 // error_sigma^2 I), bounded by error_max_sigma.
-void Tracker::Impl::fill_noise(const StepRecord& s, double heading, StepNoise& out) const {
+// scaled: every covariance times the online noise scale squared.
+void Tracker::Impl::fill_noise(const StepRecord& s, double heading, StepNoise& out,
+                               bool scaled) const {
   const Eigen::Ref<const RowsX4> m(s.mix);
   if (!o_.error_sigma) {
     detail::fill_noise(m, 0, k_, heading, c_.error_share, c_.error_max_sigma, out);
-    return;
+  } else {
+    detail::fill_noise(m, 0, k_, heading, 0.0, out);
+    const double e = std::min(s.sigma, c_.error_max_sigma);
+    out.correlated = e * e * Mat2::Identity();
   }
-  detail::fill_noise(m, 0, k_, heading, 0.0, out);
-  const double e = std::min(s.sigma, c_.error_max_sigma);
-  out.correlated = e * e * Mat2::Identity();
+  if (!scaled || scale_ == 1.0) return;
+  const double s2 = scale_ * scale_;
+  for (Mat2& r : out.cov_inertial) r *= s2;
+  out.condensed *= s2;
+  out.correlated *= s2;
+  out.dominant *= s2;
+}
+
+// The fix of step s into the noise-scale window (its innovation against the prediction it was
+// offered to, sample_), and the scale for the next fix (detail/noise_scale.h).
+void Tracker::Impl::learn_scale(const StepRecord& s) {
+  if (c_.noise_scale_window <= 0) return;
+  sample_.z = s.z;
+  scale_win_.push_back(sample_);
+  while (static_cast<int>(scale_win_.size()) > c_.noise_scale_window) scale_win_.pop_front();
+  scale_ = detail::estimate_noise_scale(scale_win_, c_.noise_scale_min, c_.noise_scale_max);
 }
 
 // The correlated part's covariance of the first fix at or after `from`, rotated with heading;
@@ -397,7 +435,7 @@ Start Tracker::Impl::search(std::int64_t from, bool end, bool& limited) {
       buf_.begin() + static_cast<std::ptrdiff_t>(std::clamp<std::int64_t>(
                          from - buf_.front().index, 0, static_cast<std::int64_t>(buf_.size())));
   detail::SearchResume resume{std::max<std::int64_t>(search_resume_ - from, 0), !end};
-  Start s = with_inputs(first, buf_.end(), k_, [&](const TrackInputs& in) {
+  Start s = with_inputs(first, buf_.end(), k_, scale_, [&](const TrackInputs& in) {
     return detail::initialise(in, 0, c_, &limited, &resume);
   });
   search_resume_ = limited ? from + resume.candidate : -1;
@@ -521,6 +559,7 @@ bool Tracker::Impl::process(std::int64_t i, bool end) {
   row_.final = true;
   row_.has_fix = s.has_fix;
   row_.has_ground_truth = s.has_gt;
+  row_.noise_scale = scale_;
   if (pending_active_) row_.coasted = true;
   if (s.has_fix && !init_step && !pending_active_) use_fix(i);
   record(i);
@@ -572,7 +611,14 @@ void Tracker::Impl::use_fix(std::int64_t i) {
   const StepRecord& s = at(i);
   ++n_.n_fixes;
   const Vec2 z = s.z;
-  fill_noise(s, filter_->heading(), noise_);
+  fill_noise(s, filter_->heading(), noise_, false);
+  if (c_.noise_scale_window > 0) {  // the innovation's sample, before the noise is scaled
+    sample_ = detail::ScaleSample{};
+    sample_.w = noise_.w;
+    sample_.r = noise_.cov_inertial;
+    std::visit([this](const auto& pred) { add_prior(pred); }, filter_->measurement_prior());
+    fill_noise(s, filter_->heading(), noise_);
+  }
   // NIS under the step's noise, and under its dominant component alone (lost track below).
   double nis_dom = 0.0;
   filter_->nis(z, noise_.condensed, (1.0 - c_.error_share) * noise_.dominant, row_.nis, nis_dom);
@@ -602,6 +648,7 @@ void Tracker::Impl::use_fix(std::int64_t i) {
   } else if (c_.canonical_speed && filter_->canonicalize()) {
     ++n_.n_flips;
   }
+  learn_scale(s);
   if (restart_from_consistent_fixes(i)) return;
   if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
 }
@@ -635,9 +682,9 @@ bool Tracker::Impl::restart_from_consistent_fixes(std::int64_t i) {
   for (std::size_t q = first; q < run_tail_.size(); ++q) win.push_back(at(run_tail_[q].first));
   std::vector<Eigen::Index> idx(win.size());
   for (std::size_t q = 0; q < idx.size(); ++q) idx[q] = static_cast<Eigen::Index>(q);
-  const detail::RunFit f = with_inputs(win.begin(), win.end(), k_, [&](const TrackInputs& in) {
-    return detail::fit_run(in, idx, c_);
-  });
+  const detail::RunFit f =
+      with_inputs(win.begin(), win.end(), k_, scale_,
+                  [&](const TrackInputs& in) { return detail::fit_run(in, idx, c_); });
   if (!(f.chi2 <= chi2_quantile(kConsistentLevel, f.dof))) return false;
   if (!(f.start.state(3) <= c_.max_speed) || !f.start.cov.allFinite()) return false;
   double d2 = 0.0, unused = 0.0;
@@ -757,6 +804,8 @@ void Tracker::Impl::write(detail::Writer& w) const {
   w(run_size_);
   w(run_front_t_);
   w(run_tail_);
+  w(scale_win_);
+  w(scale_);
   w(last_b_);
   w(t_prev_);
   w(counters());  // the filter's own counters fold into the retired ones (read())
@@ -790,6 +839,8 @@ void Tracker::Impl::read(detail::Reader& r) {
   r(run_size_);
   r(run_front_t_);
   r(run_tail_);
+  r(scale_win_);
+  r(scale_);
   r(last_b_);
   r(t_prev_);
   detail::io(r, n_);

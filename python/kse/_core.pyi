@@ -339,6 +339,9 @@ class TrackConfig(_Bound):
     max_speed: float
     consistent_fixes: int
     consistent_span: float
+    noise_scale_window: int
+    noise_scale_min: float
+    noise_scale_max: float
     @property
     def filter(self) -> FilterKind: ...
     @filter.setter
@@ -395,6 +398,9 @@ class TrackConfig(_Bound):
         max_speed: float = 60.0,
         consistent_fixes: int = 3,
         consistent_span: float = 2.0,
+        noise_scale_window: int = 0,
+        noise_scale_min: float = 0.25,
+        noise_scale_max: float = 4.0,
     ) -> None: ...
     def with_overrides(
         self, overrides: _filter_Mapping[str, _filter_Any], *, prefix: str = "track"
@@ -447,6 +453,8 @@ class TrackResult(_Bound):
     @property
     def nis(self) -> _FilterF64: ...
     @property
+    def noise_scale(self) -> _FilterF64: ...
+    @property
     def error(self) -> _FilterF64 | None: ...
     @property
     def level(self) -> _FilterF64 | None: ...
@@ -475,6 +483,15 @@ def run_track(
     ground_truth: _FilterArrayLike | None = None,
     error_sigma: _FilterArrayLike | None = None,
 ) -> TrackResult: ...
+def noise_scale_estimate(
+    z: _FilterArrayLike,
+    prior_mean: _FilterArrayLike,
+    prior_cov: _FilterArrayLike,
+    noise_weights: _FilterArrayLike,
+    noise_covs: _FilterArrayLike,
+    lo: float = 0.25,
+    hi: float = 4.0,
+) -> float: ...
 
 # --- end ctrv, sr_ukf, gsf, track ---
 
@@ -529,6 +546,8 @@ class TrackerRow(_Bound):
     def has_ground_truth(self) -> bool: ...
     @property
     def nis(self) -> float: ...
+    @property
+    def noise_scale(self) -> float: ...
     @property
     def gate_statistic(self) -> float: ...
     @property

@@ -82,6 +82,14 @@ struct TrackConfig {
   /// otherwise >= 3 (a line through two fixes always fits).
   int consistent_fixes = 3;
   double consistent_span = 2.0;  ///< s, >= 0
+  /// Online noise scale (docs/filters.md, "Noise scale"): every fix's noise covariance is
+  /// multiplied by s^2, s the maximum a-posteriori scale of the innovations of the last
+  /// noise_scale_window fixes under the predicted measurement (a model from another domain whose
+  /// sigma is 2-3x too small or too large), bounded to [noise_scale_min, noise_scale_max].
+  /// 0 = off: the noise as the model states it (the paper's filters).
+  int noise_scale_window = 0;
+  double noise_scale_min = 0.25;  ///< in (0, 1]
+  double noise_scale_max = 4.0;   ///< in [1, inf)
   /// Throws InvalidArgument naming the field ("reject_level: must lie in [0, 1), got 1") unless
   /// every rule above holds, including process_noise, sigma_points and gsf (their check()).
   /// run_track calls it first.
@@ -111,6 +119,8 @@ struct TrackResult {
   /// also flagged in restarted and counted in n_restarts.
   std::vector<std::uint8_t> restarted_consistent;
   std::int64_t n_consistent_restarts = 0;
+  /// (N) the noise scale s applied at each step (1 with noise_scale_window = 0).
+  Eigen::VectorXd noise_scale;
   /// The guard of the summary: the longest run of consecutive rejected fixes; the median
   /// distance of the track from the fixes (steps with a fix, initialised) and the median
   /// distance of each fix from the time interpolation of its two neighbouring fixes (NaN with
@@ -137,6 +147,17 @@ struct TrackResult {
   Eigen::VectorXd nees;
   double anees = 0.0;
 };
+
+/// The online noise scale's estimate (TrackConfig::noise_scale_window; docs/filters.md, "Noise
+/// scale"): the maximum a-posteriori s in [lo, hi] of the fixes z_i under their predicted
+/// measurements predicted_i (means and covariances, without the fix noise) plus s^2 times their
+/// zero-mean noise mixtures noise_i (inertial), with 1 % of fixes taken as outliers uniform over a
+/// 1 km disc and a log-normal prior on s (sigma ln 2); 1 without fixes. Throws InvalidArgument
+/// unless the sizes agree and 0 < lo <= 1 <= hi < inf.
+[[nodiscard]] double noise_scale_estimate(const std::vector<Vec2>& z,
+                                          const std::vector<Gmm2>& predicted,
+                                          const std::vector<Gmm2>& noise, double lo = 0.25,
+                                          double hi = 4.0);
 
 /// The credibility levels of Table I.
 inline constexpr double kCredibilityLevels[3] = {0.683, 0.954, 0.997};

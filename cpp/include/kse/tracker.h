@@ -53,6 +53,7 @@ struct TrackerRow {
   bool restarted_consistent = false;                      ///< ... from consistent suspect fixes
   bool coasted = false;                                   ///< prediction only, awaiting a restart
   double nis = std::numeric_limits<double>::quiet_NaN();  ///< NaN where no fix was offered
+  double noise_scale = 1.0;  ///< the fixes' noise scale in force (TrackConfig::noise_scale_window)
   /// The gate's statistic (detail: NIS for chi2, least pair d2 for mixture_chi2, distance over
   /// the threshold sum for gm) and the value above which it rejects; NaN without a gate.
   double gate_statistic = std::numeric_limits<double>::quiet_NaN();

@@ -12,6 +12,7 @@
 #include <utility>
 #include <vector>
 
+#include "detail/noise_scale.h"
 #include "detail/track_filter.h"
 #include "detail/track_internal.h"
 #include "kse/errors.h"
@@ -32,7 +33,7 @@ struct StepRecord {
   Vec2 gt = Vec2::Zero();
 };
 
-inline constexpr char kTrackerMagic[8] = {'K', 'S', 'E', 'T', 'R', 'K', '\0', '\1'};
+inline constexpr char kTrackerMagic[8] = {'K', 'S', 'E', 'T', 'R', 'K', '\0', '\2'};
 
 class Writer {
  public:
@@ -197,6 +198,9 @@ void io(Ar& ar, TrackConfig& c) {
   ar(c.max_speed);
   ar(c.consistent_fixes);
   ar(c.consistent_span);
+  ar(c.noise_scale_window);
+  ar(c.noise_scale_min);
+  ar(c.noise_scale_max);
 }
 
 template <class Ar>
@@ -252,6 +256,16 @@ void io(Ar& ar, StepRecord& s) {
 }
 
 template <class Ar>
+void io(Ar& ar, ScaleSample& q) {
+  ar(q.z);
+  ar(q.a);
+  ar(q.mu);
+  ar(q.p);
+  ar(q.w);
+  ar(q.r);
+}
+
+template <class Ar>
 void io(Ar& ar, TrackerRow& r) {
   ar(r.index);
   ar(r.t);
@@ -262,7 +276,7 @@ void io(Ar& ar, TrackerRow& r) {
                   &r.restarted_consistent, &r.coasted, &r.has_ground_truth})
     ar(*b);
   for (double* d :
-       {&r.nis, &r.gate_statistic, &r.gate_threshold, &r.error, &r.level, &r.level_exact, &r.nees})
+       {&r.nis, &r.noise_scale, &r.gate_statistic, &r.gate_threshold, &r.error, &r.level, &r.level_exact, &r.nees})
     ar(*d);
   ar(r.mixture_weights);
   ar(r.mixture_means);

@@ -102,12 +102,15 @@ def _localizer(args: argparse.Namespace) -> Any:
     from kse.cli.frontend import label_source, min_inliers_for, verify_config
     from kse.frontend.matching import MnnRatioMatcher
 
-    cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
-    note, regime = error_settings(cfg, args, args.model, per_regime=True)
-    print(
-        f"kse follow: {configuration_line(args.filter, args.gating, args.level, note)}",
-        file=sys.stderr,
+    cfg = kse.TrackConfig(
+        filter=args.filter,
+        gating=args.gating,
+        reject_level=args.level,
+        noise_scale_window=args.noise_scale,
     )
+    note, regime = error_settings(cfg, args, args.model, per_regime=True)
+    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    print(f"kse follow: {line}", file=sys.stderr)
     verify = verify_config(args)
     return Localizer(
         args.index, args.model, cfg, top_n=args.top_n, matcher=MnnRatioMatcher(ratio=args.ratio),

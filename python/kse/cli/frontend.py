@@ -576,9 +576,15 @@ def _run_localize(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     q = _localize_queries(args, idx, read_query_images)
-    cfg = kse.TrackConfig(filter=args.filter, gating=args.gating, reject_level=args.level)
+    cfg = kse.TrackConfig(
+        filter=args.filter,
+        gating=args.gating,
+        reject_level=args.level,
+        noise_scale_window=args.noise_scale,
+    )
     note, regime = error_settings(cfg, args, args.model, per_regime=True)
-    print(f"kse localize: {configuration_line(args.filter, args.gating, args.level, note)}")
+    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    print(f"kse localize: {line}")
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:
         extra["heading_sigma"] = args.heading_sigma

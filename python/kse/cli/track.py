@@ -24,6 +24,17 @@ __all__ = [
 ]
 
 
+def _window(text: str) -> int:
+    """--noise-scale: a whole number of fixes >= 0."""
+    try:
+        w = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number of fixes, got {text!r}") from None
+    if w < 0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 (0 = off), got {w}")
+    return w
+
+
 def add_filter_args(p: argparse.ArgumentParser) -> None:
     """--filter, --gating and --level, whose defaults are the recommended configuration
     (kse.track.configure.RECOMMENDED), shared by kse track, kse localize and kse follow."""
@@ -33,10 +44,16 @@ def add_filter_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--filter", choices=filters, metavar="NAME", default=RECOMMENDED["filter"],
                    help=" | ".join(filters))  # fmt: skip
     p.add_argument("--gating", choices=gates, metavar="NAME", default=RECOMMENDED["gating"],
-                   help=" | ".join(gates))  # fmt: skip
+                   help="|".join(gates))  # fmt: skip
     p.add_argument(
         "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
     )
+    # TrackConfig.noise_scale_window: 20 for a model from another domain on sparse fixes with
+    # the GSF; it hurts dense time-correlated fixes (docs/filters.md, "Noise scale")
+    p.add_argument(
+        "--noise-scale", type=_window, default=0, metavar="W",
+        help="online sigma scale, W fixes (0 = off)",
+    )  # fmt: skip
 
 
 def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
@@ -91,9 +108,11 @@ def _run(args: argparse.Namespace) -> int:
         ),
         sigma_points=kse.SigmaPointParams(alpha=args.alpha, beta=args.beta, kappa=args.kappa),
         gsf=kse.GsfOptions(max_components=args.max_components),
+        noise_scale_window=args.noise_scale,
     )
     note = apply_error_args(cfg, args)
-    print(f"kse track: {configuration_line(args.filter, args.gating, args.level, note)}")
+    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    print(f"kse track: {line}")
     res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     write_track_csv(args.output, d["t"], res)
     msg = f"kse track: {len(d['t'])} steps, {res.n_fixes} fixes, n_r = {res.n_r:.4f}"
@@ -111,6 +130,9 @@ def _run(args: argparse.Namespace) -> int:
     msg += f", rejected {guard['rejected_share']:.0%} (longest run {res.longest_rejected_run})"
     if res.fix_error is not None:
         msg += f", raw fixes' error {res.fix_error:.3f} m"
+    if "noise_scale_final" in guard:
+        final, median = guard["noise_scale_final"], guard["noise_scale_median"]
+        msg += f", noise scale {final:.2f} (median {median:.2f})"
     print(msg)
     if "warning" in guard:
         print(f"kse track: warning: {guard['warning']}", file=sys.stderr)

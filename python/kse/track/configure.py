@@ -32,10 +32,15 @@ REGIME_KEYS = (
 )  # fmt: skip
 
 
-def configuration_line(filt: str, gating: str, level: float, errors: str) -> str:
+def configuration_line(
+    filt: str, gating: str, level: float, errors: str, noise_scale: int = 0
+) -> str:
     """One line naming the filter configuration a run uses, and whether it is the recommended
-    one (printed at the start of kse localize and kse track)."""
+    one (printed at the start of kse localize and kse track); noise_scale: the online noise
+    scale's window (0 = off)."""
     gate = "no gate" if gating == "none" else f"{gating} gate at {100 * level:g} %"
+    if noise_scale > 0:
+        errors += f", noise scale online over {noise_scale} fixes"
     same = (filt, gating, level) == (
         RECOMMENDED["filter"],
         RECOMMENDED["gating"],

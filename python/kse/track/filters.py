@@ -38,6 +38,7 @@ from kse._core import (
     UpdateInfo,
     ctrv_process_noise,
     ctrv_transition,
+    noise_scale_estimate,
     run_track,
     wrap_angle,
 )
@@ -65,6 +66,7 @@ __all__ = [
     "ctrv_process_noise",
     "ctrv_transition",
     "nees",
+    "noise_scale_estimate",
     "run_track",
     "wrap_angle",
 ]

@@ -15,7 +15,8 @@ def track_guard(track: Any) -> dict[str, Any]:
     """The guard of a kse.run_track result (docs/filters.md, "Consistent suspect fixes win"):
     the share of rejected fixes, the longest run of rejections, the restarts, the track's median
     distance from the fixes and the fixes' from each other (a fix against the interpolation of
-    its neighbours), and a ``warning`` when the first exceeds the second."""
+    its neighbours), and a ``warning`` when the first exceeds the second; with the online noise
+    scale (docs/filters.md, "Noise scale") its last and median value over the fixes."""
     n = int(track.n_fixes)
     out: dict[str, Any] = {
         "rejected_share": float(track.n_rejected) / n if n else 0.0,
@@ -23,6 +24,10 @@ def track_guard(track: Any) -> dict[str, Any]:
         "n_restarts": int(track.n_restarts),
         "n_consistent_restarts": int(track.n_consistent_restarts),
     }
+    scale = [float(v) for v, f in zip(track.noise_scale, track.has_fix, strict=True) if f]
+    if any(v != 1.0 for v in scale):  # the online noise scale ran (noise_scale_window > 0)
+        out["noise_scale_final"] = scale[-1]
+        out["noise_scale_median"] = sorted(scale)[len(scale) // 2]
     far, spread = float(track.track_to_fixes), float(track.fix_to_fix)
     if math.isfinite(far) and math.isfinite(spread):
         out["track_to_fixes_m"], out["fix_to_fix_m"] = far, spread
