@@ -1,7 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
-"""Engines that run the front end's shard functions (kse.frontend.shards) past one process:
-``RayEngine`` on a Ray cluster (``kse index --engine ray [--address ADDR]``, the optional
-package ray: ``pip install 'kse[ray]'``; docs/scale-out.md).
+"""Engines that run the front end's shard functions (kse.frontend.shards, the query shards of
+kse.frontend.query_shards, kse localize's drives) past one process: ``RayEngine`` on a Ray
+cluster (``kse index|match|localize --engine ray [--address ADDR]``, the optional package ray:
+``pip install 'kse[ray]'``; docs/scale-out.md).
 
 The shard functions are plain functions of a task and a shared value; this module only ships
 them. Ray retries a task whose worker died (``max_retries``) and never one that raised

@@ -15,7 +15,7 @@ import csv
 import os
 import shutil
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -188,6 +188,7 @@ def localize(
     heading_sigma: float = HEADING_SIGMA,
     prior: bool = False,
     regime_sigma: Sequence[float] | None = None,
+    on_error: Callable[[str, Exception], Exception] | None = None,
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.net.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
@@ -200,7 +201,7 @@ def localize(
     ``regime_sigma``: the correlated part's size per recalibration regime (the experiment's
     error_correlation.json; track_config.error_share must be 0): each fix gets its regime's as
     run_track's error_sigma (docs/filters.md, "The correlated part per fix"); the prior's own
-    track runs without it."""
+    track runs without it. ``on_error``: as kse.frontend.localize_images'."""
     import kse
 
     ck = Path(checkpoint) if checkpoint is not None else None
@@ -212,7 +213,7 @@ def localize(
     kw: dict[str, Any] = {"matcher": matcher, "labels": labels, "verify": verify}
     res = localize_images(
         index, paths, Path(root), top_n=top_n, checkpoint=ck, progress=progress,
-        min_inliers=min_inliers, jobs=jobs, **kw,
+        min_inliers=min_inliers, jobs=jobs, on_error=on_error, **kw,
     )  # fmt: skip
     if not res.has_fix.any():
         raise NoFixError(res)

@@ -18,14 +18,18 @@ import contextlib
 import json
 import shutil
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from kse.cli.track import add_error_args, add_filter_args, error_settings
 from kse.frontend.geodesy import parse_origin
 from kse.track.configure import configuration_line
+
+if TYPE_CHECKING:
+    from kse.frontend.query_shards import DriveTask
 
 
 def _extractor(args: argparse.Namespace) -> Any:
@@ -50,7 +54,7 @@ def add_label_args(p: Any) -> None:
     )
 
 
-def _add_performance(p: argparse.ArgumentParser, restart: bool = False) -> None:
+def _add_performance(p: argparse.ArgumentParser, restart: bool = False) -> Any:
     g = p.add_argument_group("performance")
     g.add_argument(
         "--jobs", type=int, metavar="N", default=None,
@@ -60,6 +64,7 @@ def _add_performance(p: argparse.ArgumentParser, restart: bool = False) -> None:
     g.add_argument("--no-progress", action="store_true", help="no progress bars")
     if restart:
         g.add_argument("--restart", action="store_true", help="ignore partial results")
+    return g
 
 
 def _add_layout(p: argparse.ArgumentParser, fps: bool = False) -> None:
@@ -122,8 +127,7 @@ def add_verify_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("verification of each candidate pair (USAC)")
     g.add_argument(
         "--min-inliers", type=int, metavar="N", default=None,
-        help=f"fewer verified inliers: no fix (default {DEFAULT_MIN_INLIERS}; 0 with "
-        "--verify none)",
+        help=f"inliers for a fix (default {DEFAULT_MIN_INLIERS}; --verify none: 0)",
     )  # fmt: skip
     g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
     g.add_argument("--verify-threshold", type=float, metavar="PX", default=d.threshold,
@@ -287,21 +291,53 @@ def register_match(subparsers: Any) -> None:
     g.add_argument("--hloc-pairs", metavar="TXT", default=None, help="query reference pairs")
     g.add_argument("--references", metavar="CSV", default=None, help="the reference images")
     _add_performance(p, restart=True)
+    g = p.add_argument_group("scale-out (docs/scale-out.md)")
+    _add_query_engine(g, "match the queries in shards (default: no shards)", shards=True)
     p.set_defaults(func=_run_match)
+
+
+QUERY_SHARD_SIZE = 64  # kse.frontend.query_shards.DEFAULT_QUERY_SHARD_SIZE
+
+
+def _add_query_engine(g: Any, what: str, shards: bool = False) -> None:
+    """--engine and --address (and --shard-size) of kse match / kse localize, in group g (one
+    line each: kse localize --help fits a screen)."""
+    g.add_argument("--engine", choices=["serial", "ray"], default=None, help=what)
+    g.add_argument("--address", metavar="ADDR", default=None,
+                   help="Ray cluster (default RAY_ADDRESS, else local)")  # fmt: skip
+    if shards:
+        g.add_argument("--shard-size", type=int, metavar="N", default=QUERY_SHARD_SIZE,
+                       help="query images per shard")  # fmt: skip
+
+
+def _engine_of(args: argparse.Namespace) -> Any:
+    """The engine of --engine / --address; a missing ray or workers without this kse are the
+    user's to fix: a ValueError of one line."""
+    from kse.app.engines import WorkerEnvironmentError, make_engine
+
+    try:
+        return make_engine(args.engine, args.address, progress=not args.no_progress)
+    except (ImportError, WorkerEnvironmentError) as exc:
+        raise ValueError(str(exc)) from exc
+
+
+def _close_engine(engine: Any) -> None:
+    close = getattr(engine, "close", None)
+    if close is not None:
+        close()
 
 
 def _run_match(args: argparse.Namespace) -> int:
     from kse.frontend.pipeline import to_traversal, write_dataset
     from kse.frontend.queries import check_same_frame, query_traversals
 
+    _check_match_engine(args)
     if args.hloc_features or args.hloc_matches or args.hloc_pairs:
         return _run_match_hloc(args)
     if args.index is None:
         raise ValueError("give --index (or the --hloc-* inputs)")
-    from kse.frontend.hloc import read_global_descriptors
     from kse.frontend.index import ReferenceIndex
     from kse.frontend.matching import MnnRatioMatcher
-    from kse.frontend.pipeline import localize_images
 
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     m = _read_input(args, idx.frame)
@@ -312,37 +348,16 @@ def _run_match(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     exporter = _HlocExporter(Path(args.export_hloc), idx) if args.export_hloc else None
+    sharded = None
+    if args.engine is not None:
+        sharded = _match_sharded(args, idx, m, matcher, labels, verify, out)
     trs = []
     summary: dict[str, Any] = {}
     for q in query_traversals(m):
-        keypoints: list[int] = []  # per query image processed (not those of a checkpoint)
-
-        def on_query(rel: str, fq: Any, row: int, mm: Any, kp: list[int] = keypoints) -> None:
-            kp.append(len(fq))
-            if exporter is not None:
-                exporter.add(rel, fq, row, mm)
-
-        g = None
-        if args.global_descriptors:
-            _, g = read_global_descriptors(args.global_descriptors, q.paths)
-        ck = out / ".partial" / q.name
-        if (args.restart or exporter is not None) and ck.exists():
-            shutil.rmtree(ck)
-        res = localize_images(
-            idx,
-            q.paths,
-            m.root,
-            matcher=matcher,
-            labels=labels,
-            top_n=args.top_n,
-            global_descriptors=g,
-            checkpoint=ck,
-            progress=not args.no_progress,
-            on_query=on_query,
-            verify=verify,
-            min_inliers=args.min_inliers,
-            jobs=args.jobs,
-        )
+        if sharded is not None:
+            res, keypoints = sharded[q.name]
+        else:
+            res, keypoints = _match_traversal(args, idx, m, q, matcher, labels, verify, exporter)
         attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers}
         tr = to_traversal(idx.refs, q, res, split=args.split, attrs=attrs)
         trs.append(tr)
@@ -356,6 +371,77 @@ def _run_match(args: argparse.Namespace) -> int:
         print(f"kse match: hloc files in {args.export_hloc}")
     print(f"kse match: dataset {out}")
     return 0
+
+
+def _check_match_engine(args: argparse.Namespace) -> None:
+    """ValueError for --address / --shard-size without --engine, --export-hloc or the --hloc-*
+    inputs with it."""
+    if args.engine is None and (args.address is not None or args.shard_size != QUERY_SHARD_SIZE):
+        raise ValueError("--address and --shard-size: only with --engine serial or ray")
+    if args.engine is not None and args.export_hloc is not None:
+        raise ValueError("--export-hloc: not with --engine (the hloc files are written in one "
+                         "process; leave out --engine)")  # fmt: skip
+    if args.engine is not None and (args.hloc_features or args.hloc_matches or args.hloc_pairs):
+        raise ValueError("--engine: not with the --hloc-* inputs (they are read, not matched)")
+    if args.shard_size < 1:
+        raise ValueError(f"--shard-size: must be >= 1, got {args.shard_size}")
+
+
+def _match_traversal(
+    args: argparse.Namespace, idx: Any, m: Any, q: Any, matcher: Any, labels: Any, verify: Any,
+    exporter: Any,
+) -> tuple[Any, list[int]]:  # fmt: skip
+    """One query traversal in this process (no --engine): its results and the keypoints of
+    each query image processed (not those of a checkpoint)."""
+    from kse.frontend.hloc import read_global_descriptors
+    from kse.frontend.pipeline import localize_images
+
+    keypoints: list[int] = []
+
+    def on_query(rel: str, fq: Any, row: int, mm: Any) -> None:
+        keypoints.append(len(fq))
+        if exporter is not None:
+            exporter.add(rel, fq, row, mm)
+
+    g = None
+    if args.global_descriptors:
+        _, g = read_global_descriptors(args.global_descriptors, q.paths)
+    ck = Path(args.out) / ".partial" / q.name
+    if (args.restart or exporter is not None) and ck.exists():
+        shutil.rmtree(ck)
+    res = localize_images(
+        idx, q.paths, m.root, matcher=matcher, labels=labels, top_n=args.top_n,
+        global_descriptors=g, checkpoint=ck, progress=not args.no_progress, on_query=on_query,
+        verify=verify, min_inliers=args.min_inliers, jobs=args.jobs,
+    )  # fmt: skip
+    return res, keypoints
+
+
+def _match_sharded(
+    args: argparse.Namespace, idx: Any, m: Any, matcher: Any, labels: Any, verify: Any, out: Path
+) -> dict[str, tuple[Any, list[int]]]:
+    """Every query traversal in shards on --engine (kse.frontend.query_shards)."""
+    from kse.frontend.hloc import read_global_descriptors
+    from kse.frontend.queries import query_traversals
+    from kse.frontend.query_shards import match_sharded
+
+    qs = query_traversals(m)
+    g = None
+    if args.global_descriptors:
+        g = {q.name: read_global_descriptors(args.global_descriptors, q.paths)[1] for q in qs}
+    engine = _engine_of(args)
+    try:
+        got = match_sharded(
+            idx, qs, m.root, out, engine, args.shard_size, matcher=matcher, labels=labels,
+            top_n=args.top_n, verify=verify, min_inliers=args.min_inliers,
+            global_descriptors=g, backend=args.backend, jobs=args.jobs, restart=args.restart,
+        )  # fmt: skip
+    finally:
+        _close_engine(engine)
+    total = sum(-(-len(q.paths) // args.shard_size) for q in qs)
+    ran = engine.executed.get("queries", 0)
+    print(f"kse match: engine {args.engine}: query shard tasks run: {ran} of {total}")
+    return got
 
 
 def _report_traversal(
@@ -553,20 +639,23 @@ def register_localize(subparsers: Any) -> None:
     g.add_argument("--every", type=int, metavar="N", default=5, help="an ellipse every N steps")
     g.add_argument("--rosbag", metavar="DIR", default=None, help="also a ROS 2 bag (kse[ros])")
     g.add_argument("--rerun", metavar="FILE.rrd", default=None,
-                   help="also a Rerun recording, for rerun FILE.rrd (kse[rerun])")  # fmt: skip
-    _add_performance(p, restart=True)
+                   help="also a Rerun recording (kse[rerun])")  # fmt: skip
+    g = _add_performance(p, restart=True)
+    _add_query_engine(g, "one task per drive (docs/scale-out.md)")
     p.set_defaults(func=_run_localize)
 
 
 def _run_localize(args: argparse.Namespace) -> int:
-    import kse
-    from kse.app.localize import NoFixError, localize, write_outputs
-    from kse.app.nofix import no_fix_diagnosis
     from kse.frontend.index import ReferenceIndex
-    from kse.frontend.matching import MnnRatioMatcher
     from kse.frontend.queries import read_query_images
     from kse.net.predictor import load_model
 
+    if args.engine is None and args.address is not None:
+        raise ValueError("--address: only with --engine serial or ray")
+    if args.engine is not None:
+        for name, v in (("--rosbag", args.rosbag), ("--rerun", args.rerun)):
+            if v is not None:
+                raise ValueError(f"{name}: not with --engine (one file for one drive)")
     if args.rerun is not None:  # before the run: rerun-sdk installed, a file name
         from kse.io.rerun import check_target
 
@@ -575,7 +664,23 @@ def _run_localize(args: argparse.Namespace) -> int:
     idx = ReferenceIndex.load(args.index, backend=args.backend)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.engine is not None:
+        return _localize_drives(args, idx, model, out)
     q = _localize_queries(args, idx, read_query_images)
+    _localize_one(args, idx, model, q, out)
+    return 0
+
+
+def _localize_one(
+    args: argparse.Namespace, idx: Any, model: Any, q: Any, out: Path, on_error: Any = None
+) -> dict[str, Any]:
+    """Localise one drive (QueryImages q) into out: kse localize's outputs and lines; returns
+    summary.json's content."""
+    import kse
+    from kse.app.localize import NoFixError, localize, write_outputs
+    from kse.app.nofix import no_fix_diagnosis
+    from kse.frontend.matching import MnnRatioMatcher
+
     cfg = kse.TrackConfig(
         filter=args.filter,
         gating=args.gating,
@@ -596,7 +701,7 @@ def _run_localize(args: argparse.Namespace) -> int:
             matcher=MnnRatioMatcher(ratio=args.ratio), labels=label_source(args), top_n=args.top_n,
             checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
             verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
-            prior=args.prior, regime_sigma=regime, **extra,
+            prior=args.prior, regime_sigma=regime, on_error=on_error, **extra,
         )  # fmt: skip
     except NoFixError as exc:  # say why, as the error line
         diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled)
@@ -614,8 +719,224 @@ def _run_localize(args: argparse.Namespace) -> int:
     if diag is not None:  # summary.json carries it too
         from kse.io.atomic import write_json_atomic
 
-        write_json_atomic(out / "summary.json", {**summary, "no_fix_diagnosis": diag})
+        summary = {**summary, "no_fix_diagnosis": diag}
+        write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+# -- kse localize --engine: one drive per task -------------------------------------------------
+
+DRIVE_KIND = "drives"
+# settings that do not change a drive's outputs (left out of its key)
+_NOT_IN_DRIVE_KEY = ("func", "engine", "address", "no_progress", "jobs", "restart", "config", "out")
+
+
+@dataclass(frozen=True)
+class DriveJob:
+    """What every drive task needs (picklable): the command's options, the drives' query
+    images (kse.frontend.queries.QueryImages) by name, and whether torch (loaded by the task)
+    runs one thread, as the engine's other libraries do (a Ray task)."""
+
+    args: dict[str, Any]
+    drives: dict[str, Any]
+    one_thread: bool = False
+
+
+_DRIVE_MODELS: dict[str, tuple[Any, Any]] = {}  # per process: (index, model) by file state
+
+
+def _file_record(path: str) -> list[Any]:
+    st = Path(path).stat()
+    return [str(Path(path).resolve()), st.st_size, st.st_mtime_ns]
+
+
+def _models_key(args: argparse.Namespace) -> str:
+    from kse.frontend.query_shards import index_identity
+    from kse.frontend.shards import digest
+
+    return digest([
+        str(Path(args.index).resolve()), args.backend, index_identity(args.index),
+        _file_record(args.model),
+    ])  # fmt: skip
+
+
+def localize_drive(task: DriveTask, job: DriveJob) -> dict[str, Any]:
+    """Localise one drive into ``--out/<drive>`` exactly as ``kse localize`` does for that drive
+    alone, then list its outputs (name: [bytes, SHA-256]) in the task's file; returns its
+    manifest. An image that fails raises ShardError naming the drive and the image; a drive
+    without any fix, naming the drive."""
+    from kse.frontend.index import ReferenceIndex
+    from kse.frontend.query_shards import finish_shard
+    from kse.frontend.shards import ShardError
+    from kse.io.atomic import write_json_atomic
+    from kse.net.predictor import load_model
+
+    args = argparse.Namespace(**job.args)
+    key = _models_key(args)
+    if key not in _DRIVE_MODELS:
+        idx = ReferenceIndex.load(args.index, backend=args.backend)
+        _DRIVE_MODELS[key] = (idx, load_model(args.model))
+    idx, model = _DRIVE_MODELS[key]
+    if job.one_thread:  # torch was not loaded yet when the engine set one thread per library
+        from kse.app.engines import one_thread
+
+        one_thread()
+    out = Path(args.out) / task.drive
+    out.mkdir(parents=True, exist_ok=True)
+
+    def on_error(rel: str, exc: Exception) -> Exception:
+        return ShardError(f"{task.describe()}: image {rel}: {exc}")
+
+    try:
+        _localize_one(args, idx, model, job.drives[task.drive], out, on_error)
+    except ShardError:
+        raise
+    except ValueError as exc:
+        raise ShardError(f"{task.describe()}: {exc}") from exc
+    write_json_atomic(Path(task.file), _outputs_of(out))
+    return finish_shard(task)
+
+
+def _outputs_of(folder: Path) -> dict[str, list[Any]]:
+    """name: [bytes, SHA-256] of the files under a drive's output folder (not its checkpoint)."""
+    import hashlib
+
+    return {
+        f.relative_to(folder).as_posix(): [
+            f.stat().st_size,
+            hashlib.sha256(f.read_bytes()).hexdigest(),
+        ]
+        for f in sorted(folder.rglob("*"))
+        if f.is_file() and ".partial" not in f.relative_to(folder).parts
+    }
+
+
+def _drive_done(task: DriveTask, out: Path) -> bool:
+    """Whether a drive is done: its listing's manifest holds its key and every output it lists
+    is there with its size."""
+    from kse.frontend.shards import shard_done
+
+    if not shard_done(task):
+        return False
+    try:
+        listing = json.loads(Path(task.file).read_text())
+    except (OSError, ValueError):
+        return False
+    folder = out / task.drive
+    return all(
+        (folder / n).is_file() and (folder / n).stat().st_size == v[0] for n, v in listing.items()
+    )
+
+
+def _array_sha(a: Any) -> str | None:
+    import hashlib
+
+    if a is None:
+        return None
+    a = np.ascontiguousarray(a, np.float64)
+    return hashlib.sha256(a.tobytes() + str(a.shape).encode()).hexdigest()
+
+
+def _drive_tasks(
+    args: argparse.Namespace, drives: list[tuple[str, Any]], out: Path
+) -> list[DriveTask]:
+    """One DriveTask per drive, keyed by the options, the index's and the model's files and the
+    drive's images (os.stat), time stamps, positions and headings."""
+    from kse.frontend.query_shards import DriveTask, index_identity
+    from kse.frontend.shards import SHARD_DIR, digest, input_record
+
+    settings = {k: v for k, v in sorted(vars(args).items()) if k not in _NOT_IN_DRIVE_KEY}
+    common = {"step": DRIVE_KIND, "v": 1, "settings": settings,
+              "index": index_identity(args.index), "model": _file_record(args.model)}  # fmt: skip
+    labels = label_source(args)
+    tasks = []
+    for name, q in drives:
+        key = digest({
+            **common, "root": str(q.root),
+            "inputs": [input_record(Path(q.root), p, labels) for p in q.paths],
+            "t": _array_sha(q.t), "gps": _array_sha(q.gps), "heading": _array_sha(q.heading),
+        })  # fmt: skip
+        file = str(out / SHARD_DIR / f"drive_{name}.outputs")
+        tasks.append(DriveTask(DRIVE_KIND, 0, tuple(q.paths), key, file, name))
+    return tasks
+
+
+def _localize_drives(args: argparse.Namespace, idx: Any, model: Any, out: Path) -> int:
+    """kse localize --engine: every drive of the input, one task each, into --out/<drive>."""
+    from kse.frontend.shards import SHARD_DIR
+
+    drives = _localize_drive_inputs(args, idx)
+    names = [n for n, _ in drives]
+    if len(set(names)) != len(names) or SHARD_DIR in names or "" in names:
+        raise ValueError(f"drives: names must be distinct, not empty, not {SHARD_DIR!r}: {names}")
+    tasks = _drive_tasks(args, drives, out)
+    (out / SHARD_DIR).mkdir(exist_ok=True)
+    todo = tasks if args.restart else [t for t in tasks if not _drive_done(t, out)]
+    _DRIVE_MODELS.setdefault(_models_key(args), (idx, model))  # the serial engine reuses them
+    engine = _engine_of(args)
+    job_args = {k: v for k, v in vars(args).items() if k != "func"}
+    job_args["jobs"] = engine.threads_per_task or args.jobs
+    job = DriveJob(job_args, dict(drives), engine.threads_per_task == 1)
+    try:
+        if todo:
+            engine.run(localize_drive, todo, job, "localize: drives")
+    finally:
+        _close_engine(engine)
+    ran = engine.executed.get(DRIVE_KIND, 0)
+    print(f"kse localize: engine {args.engine}: drive tasks run: {ran} of {len(tasks)}")
+    for name in names:
+        summary = json.loads((out / name / "summary.json").read_text())
+        print(f"kse localize: {name}: {json.dumps(summary)} -> {out / name}")
     return 0
+
+
+def _localize_drive_inputs(args: argparse.Namespace, idx: Any) -> list[tuple[str, Any]]:
+    """(name, QueryImages) of every drive: each query traversal of --manifest (any layout) or
+    of an EXIF-geotagged --images folder (its sub-folders), else each sub-folder of --images
+    holding images (the folder itself when it has none), read as kse localize reads one."""
+    from kse.frontend.layouts import detect_layout
+    from kse.frontend.manifest import read_manifest
+    from kse.frontend.queries import QueryImages, check_same_frame, query_traversals
+
+    src = args.manifest
+    if src is None:
+        if args.images is None:
+            raise ValueError(f"{NEED_IMAGES} (the query images; or a dataset, see --layout)")
+        if args.layout == "auto" and not _has_exif_gps(args.images):
+            return _folder_drives(args, idx)
+        m = _read_input(args, idx.frame)
+    elif (args.layout if args.layout != "auto" else detect_layout(src)) == "csv":
+        m = read_manifest(src, args.images, frame=idx.frame)
+    else:
+        m = _read_input(args, idx.frame)
+    check_same_frame(idx.frame, m)
+    drives = []
+    for q in query_traversals(m):
+        heading = q.heading if q.heading_source == "manifest" else None
+        drives.append((q.name, QueryImages(list(q.paths), m.root, q.t, q.xy, heading)))
+    return drives
+
+
+def _folder_drives(args: argparse.Namespace, idx: Any) -> list[tuple[str, Any]]:
+    """The drives of a folder of photos without GPS: one per sub-folder holding images (at
+    --fps), or the folder itself when none does."""
+    from kse.frontend.queries import IMAGE_SUFFIXES, read_query_images
+
+    root = Path(args.images)
+
+    def is_image(f: Path) -> bool:
+        return f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES
+
+    subs = [d for d in sorted(root.iterdir()) if d.is_dir() and any(map(is_image, d.rglob("*")))]
+    if not subs:
+        return [(root.resolve().name, read_query_images(idx, root, None, args.fps))]
+    loose = [f.name for f in sorted(root.iterdir()) if is_image(f)]
+    if loose:
+        raise ValueError(
+            f"--images: {root} holds images ({loose[0]}, ...) beside drive sub-folders: put "
+            "them in a sub-folder of their own"
+        )
+    return [(d.name, read_query_images(idx, d, None, args.fps)) for d in subs]
 
 
 def _has_exif_gps(folder: str) -> bool:

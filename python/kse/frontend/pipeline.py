@@ -251,13 +251,20 @@ def _localize_chunk(
     pmap: Callable[..., Any],
     on_query: Callable[[str, Any, int, Any], None] | None,
     bar: Any,
+    on_error: Callable[[str, Exception], Exception] | None = None,
 ) -> QueryResults:
     """The results of the queries paths[i] for i in rows, processed through pmap (an
-    ordered_map), on_query called for each in input order."""
+    ordered_map), on_query called for each in input order; a query that raises raises
+    ``on_error(path, exc)`` instead where given."""
 
     def one(i: int) -> tuple[QueryResults, Features, int, Matches]:
         g = None if global_descriptors is None else global_descriptors[i]
-        return _one_query(job, paths[i], g)
+        try:
+            return _one_query(job, paths[i], g)
+        except Exception as exc:
+            if on_error is None:
+                raise
+            raise on_error(paths[i], exc) from exc
 
     outs = pmap(one, rows)
     parts = []
@@ -287,6 +294,7 @@ def localize_images(
     verify: VerifyConfig | None = None,
     min_inliers: int | None = None,
     jobs: int | None = None,
+    on_error: Callable[[str, Exception], Exception] | None = None,
 ) -> QueryResults:
     """Localise images (paths relative to ``root``) against the index. ``global_descriptors``
     (N, D): the user's own, instead of the index's VLAD. ``verify``: the geometric
@@ -297,7 +305,9 @@ def localize_images(
     does not depend on it. ``checkpoint``: a folder for partial results (resumed when the
     settings match, restarted otherwise; removed when done). ``on_query(path, query Features,
     index row of the closest reference or -1 for no fix, Matches)`` is called, in input order,
-    for every query processed (not for those restored from a checkpoint)."""
+    for every query processed (not for those restored from a checkpoint). ``on_error(path,
+    exc)``: the exception to raise instead of ``exc`` when query ``path`` fails (a shard names
+    itself there: kse.frontend.query_shards)."""
     verify = verify if verify is not None else VerifyConfig()
     if min_inliers is None:
         min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
@@ -318,7 +328,9 @@ def localize_images(
                 parts.append(QueryResults.load(cf))
                 bar.update(b - a)
                 continue
-            part = _localize_chunk(job, paths, range(a, b), global_descriptors, pmap, on_query, bar)
+            part = _localize_chunk(
+                job, paths, range(a, b), global_descriptors, pmap, on_query, bar, on_error
+            )
             if cf is not None:
                 part.save(cf)
             parts.append(part)
