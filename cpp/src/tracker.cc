@@ -79,6 +79,17 @@ void set_gaussian(TrackerRow& row) {
   row.mixture_covs = {row.cov.topLeftCorner<2, 2>()};
 }
 
+// A final row of step s with nothing filtered in it yet.
+TrackerRow final_row(const StepRecord& s) {
+  TrackerRow row;
+  row.index = s.index;
+  row.t = s.t;
+  row.final = true;
+  row.has_fix = s.has_fix;
+  row.has_ground_truth = s.has_gt;
+  return row;
+}
+
 // Contiguous copies of the steps for the detail functions (TrackInputs); f(in) gets them. The
 // fixes' sigmas are multiplied by scale (the online noise scale).
 template <class It, class F>
@@ -326,12 +337,7 @@ void Tracker::Impl::finish() {
   drain(true);
   if (!started_) {  // no fix at all: nothing to start from
     for (const StepRecord& s : buf_) {
-      TrackerRow row;
-      row.index = s.index;
-      row.t = s.t;
-      row.final = true;
-      row.has_fix = s.has_fix;
-      row.has_ground_truth = s.has_gt;
+      TrackerRow row = final_row(s);
       row.counters = counters();
       emit(row);
     }
@@ -547,18 +553,13 @@ void Tracker::Impl::drain(bool end) {
 bool Tracker::Impl::process(std::int64_t i, bool end) {
   const StepRecord& s = at(i);
   bool init_step = i == start_ && !update_at_start_;
-  row_ = TrackerRow{};
+  row_ = final_row(s);
   if (i != start_) {
     const double dt = s.t - t_prev_;
     if (dt > c_.reinit_gap && !pending_active_) schedule(i, false);
     if (pending_active_ && !pending_decided_ && needs_decision(i) && !decide(end)) return false;
     init_step = advance(i, dt);
   }
-  row_.index = i;
-  row_.t = s.t;
-  row_.final = true;
-  row_.has_fix = s.has_fix;
-  row_.has_ground_truth = s.has_gt;
   row_.noise_scale = scale_;
   if (pending_active_) row_.coasted = true;
   if (s.has_fix && !init_step && !pending_active_) use_fix(i);
@@ -737,12 +738,7 @@ void Tracker::Impl::record(std::int64_t i) {
 void Tracker::Impl::emit_pre_start(const TrackerRow& start_row) {
   for (const StepRecord& s : buf_) {
     if (s.index >= start_) break;
-    TrackerRow row;
-    row.index = s.index;
-    row.t = s.t;
-    row.final = true;
-    row.has_fix = s.has_fix;
-    row.has_ground_truth = s.has_gt;
+    TrackerRow row = final_row(s);
     if (first_.fit_from >= 0 && s.index >= first_.fit_from) {
       first_.bridge(s.t, row.state, row.cov);
     } else {
