@@ -57,8 +57,39 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:  # type: ignor
     p.add_argument("config", help="experiment JSON (see kse/configs/experiment.json)")
     p.add_argument("--profile", default="demo", help="profile in the config (default demo)")
     p.add_argument("--dataset", default=None, help="use this dataset folder, do not simulate")
+    p.add_argument(
+        "--seeds",
+        type=_positive,
+        default=1,
+        metavar="N",
+        help="train KSE-Net with N training seeds (the config's seed, +1, ...) and report its "
+        "Table I cells as mean ± sd over them (sample sd; default 1)",
+    )
+    p.add_argument(
+        "--engine",
+        choices=("serial", "ray"),
+        default="serial",
+        help="where the trainings and Table I's rows run: serial (this process, default) or "
+        "ray (Ray tasks; pip install 'kse[ray]'); the results are the same",
+    )
+    p.add_argument(
+        "--address",
+        default=None,
+        help="with --engine ray: the cluster (auto, HOST:6379, ray://HOST:10001; default "
+        "RAY_ADDRESS, else a local one)",
+    )
     _common(p)
     p.set_defaults(func=_run_experiment)
+
+
+def _positive(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value!r}")
+    return n
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:
@@ -89,7 +120,24 @@ def _go(config: str | None, profile: str, args: argparse.Namespace) -> int:
     cfg = ExperimentConfig.load(config, profile=profile, overrides=_overrides(args))
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     t0 = time.time()
-    summary = run_experiment(cfg, out, progress=not args.no_progress)
+    engine = getattr(args, "engine", "serial")
+    if getattr(args, "address", None) is not None and engine != "ray":
+        raise ValueError("--address: only with --engine ray")
+    if engine == "ray":  # before any work: without ray, the one-line error naming the extra
+        from kse.experiment.engine import import_ray
+
+        try:
+            import_ray()
+        except ImportError as exc:
+            raise ValueError(str(exc)) from None
+    summary = run_experiment(
+        cfg,
+        out,
+        progress=not args.no_progress,
+        seeds=getattr(args, "seeds", 1),
+        engine=engine,
+        address=getattr(args, "address", None),
+    )
     print()
     print((out / "table1.md").read_text())
     print("Fig. 3 coverage (68.3 / 95.4 / 99.7 %):")

@@ -24,8 +24,15 @@ Evaluation reports numbers as measured: nothing is tuned on the evaluation trave
 Modules: ``config`` (ExperimentConfig and the profiles), ``steps`` (state, data, the
 uncertainty models that follow ``UncertaintyModel``, the fix-error correlation), ``vapor``
 (VaporModel: row 1, the one model with fixes of its own), ``table``
-(Table I's layout as data, its filter runs and renderings), ``report`` (figures, report.md) and
-``run`` (run_experiment); the metrics themselves live in kse.eval.metrics.
+(Table I's layout as data, its filter runs and renderings), ``report`` (figures, report.md),
+``seeds`` (Table I over several KSE-Net training seeds: mean ± sd), ``tasks`` (the trainings and
+Table I's rows as plain task functions), ``engine`` (where they run: serial or Ray) and ``run``
+(run_experiment); the metrics themselves live in kse.eval.metrics.
+
+``run_experiment(cfg, out, seeds=N, engine="ray")`` (``kse experiment --seeds N --engine ray``):
+KSE-Net trained with N training seeds, each in its own folder (the first in ``out``, the others
+in ``out/seeds/seed<S>``), the trainings and rows as Ray tasks (docs/experiment.md, "Several
+training seeds").
 """
 
 from kse.experiment.config import CONFIG_DIR, PROFILES, ExperimentConfig

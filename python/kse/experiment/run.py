@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from kse.experiment.config import ExperimentConfig
+from kse.experiment.engine import make_map
 from kse.experiment.regime import regime_sigmas
 from kse.experiment.report import (
     confidence_section,
@@ -22,8 +23,10 @@ from kse.experiment.report import (
     plot_trajectories,
     write_report,
 )
+from kse.experiment.seeds import aggregate_seeds, seed_cells, seeds_note
 from kse.experiment.steps import (
     ConstantCovariance,
+    FitData,
     KseNetModel,
     NkpmBaseline,
     Query,
@@ -39,51 +42,113 @@ from kse.experiment.steps import (
 from kse.experiment.table import (
     format_table,
     recommended_row,
+    row_cells,
     row_key,
-    run_table,
     table_csv,
     table_rows,
 )
+from kse.experiment.tasks import driver_numerics, light_query, row_task, seed_dir, train_task
 from kse.experiment.vapor import VaporModel
 from kse.io.atomic import write_json_atomic, write_text_atomic
 from kse.io.dataset import Dataset, Traversal
-from kse.net.repro import pin_cpu_kernels, record
+from kse.net.repro import pin_cpu_kernels, record, training_numerics
 
 __all__ = ["run_experiment"]
 
+# one seed's (mixtures(q, method), error correlations, sigmas(q, method)) (_seed_lookups)
+SeedLookups = tuple[Callable[[Query, str], np.ndarray], dict[str, Any], Any]
 
-def _table1(
-    eval_q: list[Query],
-    mixtures: Any,
-    corr: dict[str, Any],
-    cfg: ExperimentConfig,
-    state: State,
-    out: Path,
-    progress: bool,
-    fixes: Any = None,
-    vapor: bool = False,
-    sigmas: Any = None,
-) -> list[dict[str, Any]]:
-    """Step 6: every row of Table I (table1.json; resumed when done)."""
-    table_path = out / "table1.json"
-    if state.done("table1") and table_path.is_file():
-        return list(json.loads(table_path.read_text()))
-    t0 = time.time()
-    rows = table_rows(cfg, vapor=vapor)
-    # rows of an interrupted table (written after every row) are not run again
-    partial = out / "table1.partial.json"
-    done = {}
-    if partial.is_file():
-        done = {row_key(r): r["results"] for r in json.loads(partial.read_text())}
-        log(f"Table I: {len(done)} rows from {partial.name}")
-    table = run_table(
-        rows, eval_q, mixtures, corr, cfg, progress, fixes, sigmas, done,
-        on_row=lambda t: write_json_atomic(partial, t),
-    )  # fmt: skip
-    write_json_atomic(table_path, table)
-    partial.unlink(missing_ok=True)
-    state.mark("table1", time.time() - t0)
-    return table
+
+def _seed_rows(cfg: ExperimentConfig, vapor: bool, first: bool) -> list[tuple[int, dict[str, Any]]]:
+    """(number, spec) of the Table I rows one seed runs: every row for the first seed, the
+    KSE-Net rows (the ones that train) for the others."""
+    rows = list(enumerate(table_rows(cfg, vapor=vapor), start=1))
+    return rows if first else [(n, spec) for n, spec in rows if spec["mixture"].startswith("k")]
+
+
+def _table_start(
+    sdir: Path, state: State, rows: list[tuple[int, dict[str, Any]]], conditions: list[str],
+    who: str,
+) -> dict[int, dict[str, Any]]:  # fmt: skip
+    """The rows of one seed's Table I already run, by number: table1.json's when its step is
+    done, else those of an interrupted table in table1.partial.json (written after every row;
+    rows are renumbered by the layout)."""
+    path, partial = sdir / "table1.json", sdir / "table1.partial.json"
+    if state.done("table1") and path.is_file():
+        return {int(r["row"]): r for r in json.loads(path.read_text())}
+    if not partial.is_file():
+        return {}
+    prev = {row_key(r): r["results"] for r in json.loads(partial.read_text())}
+    log(f"Table I{who}: {len(prev)} rows from {partial.name}")
+    return {
+        n: {"row": n, **spec, "results": prev[row_key(spec)]}
+        for n, spec in rows
+        if set(prev.get(row_key(spec), ())) == set(conditions)
+    }
+
+
+def _row_inputs(
+    rows: list[tuple[int, dict[str, Any]]], eval_q: list[Query], lookups: SeedLookups
+) -> dict[str, Any]:
+    """What row_task reads of one seed: the mixtures (and the per-regime sizes of the regime
+    rows) of every evaluation drive by (drive, mixture), and the error correlations."""
+    mixtures, corr, sigmas = lookups
+    keys = sorted({spec["mixture"] for _, spec in rows})
+    regime = sorted({spec["mixture"] for _, spec in rows if spec.get("error_model") == "regime"})
+    return {
+        "params": {(q.tr.name, k): mixtures(q, k) for q in eval_q for k in keys},
+        "sigmas": {(q.tr.name, k): np.asarray(sigmas(q, k)) for q in eval_q for k in regime},
+        "corr": corr,
+    }
+
+
+def _tables(
+    cfg: ExperimentConfig, out: Path, seeds: list[int], states: dict[int, State],
+    eval_q: list[Query], lookups: dict[int, SeedLookups], vapor: VaporModel | None,
+    progress: bool, engine: Any,
+) -> dict[int, list[dict[str, Any]]]:  # fmt: skip
+    """Step 6 for every seed: the rows of Table I it runs (_seed_rows) as row_task jobs on the
+    engine; each finished row goes to its seed's table1.partial.json at once, the finished
+    table to table1.json (resumed when done)."""
+    from tqdm import tqdm
+
+    t0, first = time.time(), seeds[0]
+    conditions = [q.tr.condition for q in eval_q]
+    rows = {s: _seed_rows(cfg, vapor is not None, s == first) for s in seeds}
+    dirs = {s: seed_dir(out, s, first) for s in seeds}
+    done = {s: _table_start(dirs[s], states[s], rows[s], conditions,
+                            "" if s == first else f" (seed {s})") for s in seeds}  # fmt: skip
+    jobs: list[dict[str, Any]] = [
+        {"seed": s, "row": n, "spec": spec}
+        for s in seeds
+        for n, spec in rows[s]
+        if n not in done[s]
+    ]
+    todo = sorted({j["seed"] for j in jobs})
+    shared = {
+        "cfg": cfg,
+        "eval_q": [light_query(q, rows=False) for q in eval_q],
+        "inputs": {s: _row_inputs(rows[s], eval_q, lookups[s]) for s in todo},
+        "fixes": {(q.tr.name, "vapor"): vapor.fixes(q) for q in eval_q} if vapor else {},
+        "numerics": driver_numerics(),
+    }
+    bar = tqdm(total=len(jobs), desc="table I: filters", unit="row", disable=not progress)
+
+    def finished(i: int, results: dict[str, Any]) -> None:
+        s, n = jobs[i]["seed"], jobs[i]["row"]
+        done[s][n] = {"row": n, **jobs[i]["spec"], "results": results}
+        write_json_atomic(dirs[s] / "table1.partial.json", [done[s][m] for m in sorted(done[s])])
+        bar.update(1)
+
+    engine.map(row_task, jobs, shared, finished)
+    bar.close()
+    tables = {s: [done[s][n] for n, _ in rows[s]] for s in seeds}
+    for s in seeds:
+        if not (states[s].done("table1") and (dirs[s] / "table1.json").is_file()):
+            write_json_atomic(dirs[s] / "table1.json", tables[s])
+            (dirs[s] / "table1.partial.json").unlink(missing_ok=True)
+            states[s].mark("table1", time.time() - t0)
+    return tables
 
 
 def _recall(refs: list[Traversal], eval_q: list[Query]) -> dict[str, Any]:
@@ -136,28 +201,78 @@ def _vapor_summary(
     }
 
 
+def _train(
+    cfg: ExperimentConfig, data: FitData, val_q: list[Query], seeds: list[int], out: Path,
+    states: dict[int, State], progress: bool, engine: Any,
+) -> dict[int, list[KseNetModel]]:  # fmt: skip
+    """Step 2 for every seed: KSE-Net per K (train_task jobs on the engine, each seed in its own
+    folder, seed_dir), recalibrated on the held-out drives val_q; each seed's state is marked
+    as each training ends. Returns the nets of every seed."""
+    nets = {
+        s: [KseNetModel(k, cfg, seed_dir(out, s, seeds[0]), states[s], progress, seed=s)
+            for k in cfg.components]
+        for s in seeds
+    }  # fmt: skip
+    jobs = [
+        {"seed": s, "k": net.k, "dir": str(seed_dir(out, s, seeds[0]))}
+        for s in seeds
+        for net in nets[s]
+        if not states[s].done(f"train_k{net.k}")
+    ]
+    shared = {
+        "cfg": cfg,
+        "data": FitData([], [], data.data_tr, data.data_va),
+        "calib": [light_query(q, rows=True) for q in val_q],
+        "progress": progress and engine.name == "serial",
+        "numerics": driver_numerics(),
+    }
+
+    def finished(i: int, res: dict[str, Any]) -> None:
+        states[res["seed"]].mark(res["step"], res["seconds"], res["info"])
+
+    if jobs:  # the environment a training sets in its process (CUBLAS_WORKSPACE_CONFIG), also in
+        # the driver when the trainings run elsewhere: summary.json's numerics record it
+        with training_numerics(cfg.threads):
+            pass
+    engine.map(train_task, jobs, shared, finished)
+    return nets
+
+
 def _uncertainty_models(
-    cfg: ExperimentConfig,
-    data: Any,
-    val_q: list[Query],
-    queries: list[Query],
-    out: Path,
-    state: State,
-    progress: bool,
-) -> tuple[list[KseNetModel], ConstantCovariance, dict[str, UncertaintyModel]]:
-    """Steps 2.-4.: KSE-Net per K (trained, recalibrated on the held-out drives val_q, then
-    predicted on all queries in one step), the constant covariance and the n_kpm baseline.
-    Returns the nets, the constant covariance and every model by its key."""
-    nets = [KseNetModel(k, cfg, out, state, progress) for k in cfg.components]
-    for net in nets:
-        net.fit(data, val_q)
-    predict_all(nets, queries, state, out)
+    cfg: ExperimentConfig, data: FitData, val_q: list[Query], queries: list[Query],
+    seeds: list[int], out: Path, states: dict[int, State], progress: bool, engine: Any,
+) -> tuple[dict[int, list[KseNetModel]], ConstantCovariance, NkpmBaseline]:  # fmt: skip
+    """Steps 2.-4.: KSE-Net per K and seed (trained, recalibrated on the held-out drives val_q,
+    then predicted on all queries in one step per seed), the constant covariance and the n_kpm
+    baseline."""
+    nets = _train(cfg, data, val_q, seeds, out, states, progress, engine)
+    for s in seeds:
+        predict_all(nets[s], queries, states[s], seed_dir(out, s, seeds[0]))
     const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
-    every: list[UncertaintyModel] = [*nets, const, nkpm]
-    models = {m.key: m for m in every}
     const.fit(data)
     nkpm.fit(data)
-    return nets, const, models
+    return nets, const, nkpm
+
+
+def _seed_lookups(
+    cfg: ExperimentConfig, nets: dict[int, list[KseNetModel]], baselines: list[Any],
+    vapor: VaporModel | None, fit_q: list[Query], out: Path,
+) -> dict[int, SeedLookups]:  # fmt: skip
+    """Steps 4b.-c. per seed: the time correlation of the fix errors per uncertainty model and
+    the correlated part's size per recalibration regime, on the held-out drives fit_q. Returns
+    per seed (mixtures(q, method), corr, sigmas(q, method))."""
+    seeds = list(nets)
+    out_by: dict[int, SeedLookups] = {}
+    for s in seeds:
+        if s != seeds[0]:
+            log(f"seed {s}: fix-error correlations of its KSE-Net")
+        models: dict[str, UncertaintyModel] = {m.key: m for m in [*nets[s], *baselines]}
+        mixtures, _ = _lookups(models, vapor)
+        sdir = seed_dir(out, s, seeds[0])
+        corr = error_correlations(fit_q, mixtures, cfg, sdir)
+        sigmas = regime_sigmas(nets[s], fit_q, mixtures, corr, cfg, sdir)
+        out_by[s] = (mixtures, corr, sigmas)
+    return out_by
 
 
 def _lookups(
@@ -187,13 +302,17 @@ def _write_table1(
     eval_q: list[Query],
     const_cov: np.ndarray,
     vapor_info: dict[str, Any] | None,
+    seeds: dict[str, Any] | None = None,
 ) -> str:
     """Write table1.md (returned) and table1.csv; VAPOR's rows carry its own fixes' mean
-    error per condition."""
+    error per condition; ``seeds`` (aggregate_seeds' info): the KSE-Net cells as mean ± sd."""
     own = (
         {"vapor": {c: v["mean"] for c, v in vapor_info["fix_error"].items()}} if vapor_info else {}
     )
-    md = format_table(table, conditions, eval_q, const_cov, own)
+    cells = note = None
+    if seeds is not None:
+        cells, note = seed_cells(seeds, row_cells), seeds_note(seeds["seeds"])
+    md = format_table(table, conditions, eval_q, const_cov, own, cells, note)
     write_text_atomic(out / "table1.md", md)
     write_text_atomic(out / "table1.csv", table_csv(table, conditions))
     return md
@@ -230,22 +349,55 @@ def _summary(
     }
 
 
-def run_experiment(
-    cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True
+def _seed_list(cfg: ExperimentConfig, seeds: int) -> list[int]:
+    """The training seeds of ``seeds`` runs: cfg.seed, cfg.seed + 1, ..."""
+    if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
+        raise ValueError(f"seeds: must be an integer >= 1, got {seeds!r}")
+    return [cfg.seed + i for i in range(seeds)]
+
+
+def _seed_states(
+    cfg: ExperimentConfig, out: Path, state: State, seeds: list[int]
+) -> dict[int, State]:
+    """The state of every seed: the run's own for the first, its folder's for the others."""
+    states = {seeds[0]: state}
+    for s in seeds[1:]:
+        sdir = seed_dir(out, s, seeds[0])
+        sdir.mkdir(parents=True, exist_ok=True)
+        states[s] = State(sdir, cfg)
+    return states
+
+
+def _seeds_info(
+    info: dict[str, Any], out: Path, states: dict[int, State], lookups: dict[int, SeedLookups]
 ) -> dict[str, Any]:
-    """Run (or resume) the experiment into out_dir; returns the summary written to
-    out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time)."""
-    pin_cpu_kernels()  # applies when torch is not loaded yet (kse.net.repro)
-    import torch
+    """summary.json's ``seeds`` (kse.experiment.seeds): the rows' statistics, and per seed its
+    folder, each K's best epoch and validation NLL, and the error model its val drives chose."""
+    seeds = list(states)
+    folder = {str(s): seed_dir(out, s, seeds[0]).relative_to(out).as_posix() for s in seeds}
+    training = {
+        str(s): {
+            k[len("train_") :]: {
+                "best_epoch": v.get("best_epoch"),
+                "best_val_nll": v.get("best_val_nll"),
+            }
+            for k, v in states[s].d["done"].items()
+            if k.startswith("train_k") and isinstance(v, dict)
+        }
+        for s in seeds
+    }
+    chosen = {
+        str(s): {k: c.get("error_model") for k, c in lookups[s][1].items() if k.startswith("k")}
+        for s in seeds
+    }
+    return {**info, "folders": folder, "training": training, "error_model": chosen}
 
-    cfg.validate()
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    state = State(out, cfg)
-    t_start = time.time()
-    torch.set_num_threads(cfg.threads or max(1, os.cpu_count() or 1))
 
-    # 1. dataset, and the training / evaluation queries
+def _setup(
+    cfg: ExperimentConfig, out: Path, state: State, progress: bool
+) -> tuple[Path, Dataset, list[Traversal], list[Query], list[Query], list[Query]]:
+    """Step 1: the dataset (simulated unless given) and its training / evaluation / held-out
+    queries."""
     ds_dir = Path(cfg.dataset) if cfg.dataset else out / "dataset"
     simulate_world(cfg, state, ds_dir, out, progress)
     ds = Dataset.open(ds_dir)
@@ -253,32 +405,69 @@ def run_experiment(
     train_q = prepare(ds, "train", cfg.len, refs)
     eval_q = prepare(ds, "eval", cfg.len, refs)
     val_q = prepare(ds, "val", cfg.len, refs, required=False)  # held-out drives (recalibration)
+    return ds_dir, ds, refs, train_q, eval_q, val_q
+
+
+def run_experiment(
+    cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True,
+    seeds: int = 1, engine: str = "serial", address: str | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """Run (or resume) the experiment into out_dir; returns the summary written to
+    out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time).
+    seeds: train KSE-Net with this many training seeds (cfg.seed, cfg.seed + 1, ...) and
+    report Table I's KSE-Net cells as mean ± sd over them (kse.experiment.seeds); engine:
+    "serial" or "ray" (at ``address``), where the trainings and Table I's rows run
+    (kse.experiment.engine; the results are the same)."""
+    pin_cpu_kernels()  # applies when torch is not loaded yet (kse.net.repro)
+    import torch
+
+    cfg.validate()
+    seed_list = _seed_list(cfg, seeds)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state = State(out, cfg)
+    t_start = time.time()
+    torch.set_num_threads(cfg.threads or max(1, os.cpu_count() or 1))
+    tasks = make_map(engine, address)  # ray is imported here, and only for engine "ray"
+    try:
+        return _run(cfg, out, state, seed_list, t_start, progress, tasks)
+    finally:
+        tasks.close()
+
+
+def _run(
+    cfg: ExperimentConfig, out: Path, state: State, seeds: list[int], t_start: float,
+    progress: bool, engine: Any,
+) -> dict[str, Any]:  # fmt: skip
+    """run_experiment's steps (the package doc) for the training seeds ``seeds``."""
+    ds_dir, ds, refs, train_q, eval_q, val_q = _setup(cfg, out, state, progress)
     conditions = [q.tr.condition for q in eval_q]
     data = fit_data(train_q, cfg)
+    states = _seed_states(cfg, out, state, seeds)
 
-    # 2.-4. the uncertainty models
+    # 2.-4. the uncertainty models, KSE-Net per seed
     queries = eval_q + train_q + val_q
-    nets, const, models = _uncertainty_models(cfg, data, val_q, queries, out, state, progress)
-
+    nets, const, nkpm = _uncertainty_models(
+        cfg, data, val_q, queries, seeds, out, states, progress, engine
+    )
     # 4a. Table I's row 1: the VAPOR-style pose regressor (fixes of its own)
     vapor = _vapor(cfg, ds, refs, eval_q, out, state, progress)
-    mixtures, fixes = _lookups(models, vapor)
-
     # 4b.-c. time correlation of the fix errors per uncertainty model, and the correlated part's
     # size per recalibration regime, on the held-out drives (the training drives without them)
-    corr = error_correlations(val_q or train_q, mixtures, cfg, out)
-    sigmas = regime_sigmas(nets, val_q or train_q, mixtures, corr, cfg, out)
+    lookups = _seed_lookups(cfg, nets, [const, nkpm], vapor, val_q or train_q, out)
+    mixtures, corr, sigmas = lookups[seeds[0]]
 
-    # 5. Fig. 3
+    # 5. Fig. 3 (the first seed's KSE-Net)
     assert const.cov is not None
-    raw = max(nets, key=lambda n: n.k).raw_params
+    raw = max(nets[seeds[0]], key=lambda n: n.k).raw_params
     calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out, raw, vapor)
-    # 6. Table I
-    table = _table1(
-        eval_q, mixtures, corr, cfg, state, out, progress, fixes, vapor is not None, sigmas
-    )
+    # 6. Table I, per seed; several seeds: the mean ± sd of the KSE-Net rows
+    tables = _tables(cfg, out, seeds, states, eval_q, lookups, vapor, progress, engine)
+    table, info = tables[seeds[0]], None
+    if len(seeds) > 1:
+        table, info = aggregate_seeds(tables, seeds)
     vapor_info = _vapor_summary(vapor, table, eval_q)
-    md = _write_table1(out, table, conditions, eval_q, const.cov, vapor_info)
+    md = _write_table1(out, table, conditions, eval_q, const.cov, vapor_info, info)
     confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)  # kse.eval
     # 7. trajectories + report
     kfig = max(cfg.components)
@@ -288,6 +477,8 @@ def run_experiment(
         cfg, state, t_start, ds_dir, refs, eval_q, conditions, table, calib_rows, corr,
         vapor_info, confidence, traj, consistency,
     )  # fmt: skip
+    if info is not None:
+        summary["seeds"] = _seeds_info(info, out, states, lookups)
     write_json_atomic(out / "summary.json", summary)
     report = write_report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
                      vapor_info, confidence)  # fmt: skip

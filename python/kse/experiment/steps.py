@@ -230,9 +230,13 @@ class KseNetModel:
     ``raw_params`` the network's own output."""
 
     def __init__(
-        self, k: int, cfg: ExperimentConfig, out: Path, state: State, progress: bool
-    ) -> None:
+        self, k: int, cfg: ExperimentConfig, out: Path, state: Any, progress: bool,
+        seed: int | None = None,
+    ) -> None:  # fmt: skip
         self.k, self.cfg, self.state, self.progress = k, cfg, state, progress
+        # the seed of this net's training streams (kse experiment --seeds): the weights' init and
+        # the epoch order (seed + K) and the recalibration's; default the config's seed
+        self.seed = cfg.seed if seed is None else int(seed)
         self.key = f"k{k}"
         self.dir = out / "models" / f"k{k}"
         self.path = self.dir / "kse_net.pt"
@@ -253,7 +257,7 @@ class KseNetModel:
         mask = np.concatenate([q.mask[i] for q, i in parts])
         err = np.concatenate([q.err[i] for q, i in parts])
         refs = np.concatenate([q.refs[i] for q, i in parts])
-        rc = fit_model_recalibration(model, dkpm, mask, err, references=refs, seed=self.cfg.seed)
+        rc = fit_model_recalibration(model, dkpm, mask, err, references=refs, seed=self.seed)
         log(f"K={self.k}: recalibrated on {n} held-out val fixes: {rc}")
         return rc
 
@@ -281,7 +285,7 @@ class KseNetModel:
             lambda_reg=cfg.lambda_reg,
             grad_clip=cfg.grad_clip,
             epochs=cfg.epochs,
-            seed=cfg.seed + k,
+            seed=self.seed + k,
             progress=self.progress,
             device=cfg.device,
             packed=cfg.packed_training,

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import csv
 import io
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -269,16 +270,29 @@ def _mean_fix_error(q: Query) -> float:
     return float(np.mean(np.linalg.norm(e, axis=1)))
 
 
+def row_cells(res: dict[str, Any]) -> list[str]:
+    """A row's cells for one condition: d_err, credibility, exact credibility, ANEES, n_r."""
+    cred = "/".join(f"{x:.1f}" for x in res["credibility"])
+    exact = "/".join(f"{x:.1f}" for x in res.get("credibility_exact", [np.nan] * 3))
+    anees = f"{res.get('anees', np.nan):.2f}"
+    return [f"{res['d_err']:.3f}", cred, exact, anees, f"{res['n_r']:.1f}"]
+
+
 def format_table(
     table: list[dict[str, Any]],
     conditions: list[str],
     eval_q: list[Query],
     cov_const: np.ndarray | None = None,
     own_fix_error: dict[str, dict[str, float]] | None = None,
+    cells: Callable[[dict[str, Any], str], list[str]] | None = None,
+    note: str | None = None,
 ) -> str:
     """Table I as Markdown: one line per row, per condition d_err / credibility / n_r.
     own_fix_error: {mixture: {condition: mean |e| (m)}} of the models with fixes of their own
-    (VAPOR), printed in their group's title as the paper does."""
+    (VAPOR), printed in their group's title as the paper does. cells(row, condition): the
+    row's cells (default row_cells of its results; kse.experiment.seeds: mean ± sd); note: a
+    paragraph above the table."""
+    cells = cells or (lambda r, c: row_cells(r["results"][c]))
     head = "| Row | Method | Gating (1-α) | " + " | ".join(
         f"{c} d_err (m) | {c} Cov-cred. 68.3/95.4/99.7 (%) | {c} exact cred. (%) | {c} ANEES | "
         f"{c} n_r (%)"
@@ -287,7 +301,8 @@ def format_table(
     sep = "|" + "---|" * (3 + 5 * len(conditions))
     errs = " / ".join(f"{q.tr.condition} {_mean_fix_error(q):.3f} m" for q in eval_q)
     whose = " (the retrieval's fixes)" if own_fix_error else ""
-    lines = [f"Average measurement error{whose}: {errs}.", "", head, sep]
+    lines = [f"Average measurement error{whose}: {errs}.", "", *([note, ""] if note else []),
+             head, sep]  # fmt: skip
     group = None
     for r in table:
         if r["group"] != group:
@@ -301,15 +316,9 @@ def format_table(
                     + ")"
                 )
             lines.append(f"| | {title} |" + " |" * (1 + 5 * len(conditions)))
-        cells = []
-        for c in conditions:
-            res = r["results"][c]
-            cred = "/".join(f"{x:.1f}" for x in res["credibility"])
-            exact = "/".join(f"{x:.1f}" for x in res.get("credibility_exact", [np.nan] * 3))
-            anees = f"{res.get('anees', np.nan):.2f}"
-            cells += [f"{res['d_err']:.3f}", cred, exact, anees, f"{res['n_r']:.1f}"]
+        row = [x for c in conditions for x in cells(r, c)]
         gate = "0" if r["level"] == 0 else f"{r['level'] * 100:g}%"
-        lines.append(f"| {r['row']} | {r['label']} | {gate} | " + " | ".join(cells) + " |")
+        lines.append(f"| {r['row']} | {r['label']} | {gate} | " + " | ".join(row) + " |")
     return "\n".join(lines) + "\n"
 
 
