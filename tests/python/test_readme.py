@@ -341,9 +341,10 @@ def test_results_keep_the_tables() -> None:
     text = (ROOT / "docs" / "results.md").read_text()
     for needed in ("make demo", "kse demo --scale paper", "3b88fc3", "61de0a6"):
         assert needed in text, needed
-    # the demo's and the paper-scale run's Table I, every row with all 18 columns
+    # the demo's Table I (53 rows: rows 48-53 one Gaussian with the mixture update) and the
+    # paper-scale run's (its 47, an older release), every row with all 18 columns
     table1 = [r for r in text.splitlines() if re.match(r"\| \d+ \| ", r) and r.count("|") == 19]
-    assert [int(r.split("|")[1]) for r in table1] == 2 * list(range(1, 48))
+    assert [int(r.split("|")[1]) for r in table1] == list(range(1, 54)) + list(range(1, 48))
 
 
 def test_license_is_the_apache_2_text() -> None:

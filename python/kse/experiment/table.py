@@ -46,6 +46,7 @@ class RowTemplate:
     gating_gated: str | None  # gating of the row at a level > 0 (None: no such row)
     multi_component: bool = False  # only for mixtures of several components (the GSF of one
     # Gaussian is the SPF)
+    max_components: int | None = None  # the GSF bank's cap (1: one Gaussian, the ADF rows)
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,27 @@ TABLE_SECTIONS: tuple[Section, ...] = (
         order="template",
         error_model="regime",
     ),
+    # One Gaussian whose update respects the mixture (docs/filters.md, "One Gaussian, mixture
+    # update"): the sigma-point filter updated with every noise component and collapsed back to
+    # one Gaussian by moment matching (the GSF with its bank capped at 1: an assumed-density
+    # filter), instead of updated with the condensed noise of eq. 9; white and per regime.
+    Section(
+        ("kse",),
+        "{model}, one Gaussian, mixture update",
+        (RowTemplate("SPF, mixture update", "gsf", "none", "mixture_chi2", True, 1),),
+        order="template",
+    ),
+    Section(
+        ("kse",),
+        "{model}, one Gaussian, mixture update, correlated fix errors per regime",
+        (
+            RowTemplate(
+                "SPF, mixture update + regime corr.", "gsf", "none", "mixture_chi2", True, 1
+            ),
+        ),
+        order="template",
+        error_model="regime",
+    ),
 )
 
 
@@ -129,6 +151,8 @@ def table_rows(cfg: ExperimentConfig, vapor: bool | None = None) -> list[dict[st
                 gating = t.gating_at_zero if lv == 0 else t.gating_gated
                 if gating is None or (t.multi_component and mix == "nkpm"):
                     continue
+                if t.max_components is not None and mix == "k1":
+                    continue  # one component: the capped bank is the SPF row itself
                 row = {
                     "group": section.group.format(model=group),
                     "mixture": mix,
@@ -139,6 +163,8 @@ def table_rows(cfg: ExperimentConfig, vapor: bool | None = None) -> list[dict[st
                 }
                 if section.error_model is not None:
                     row["error_model"] = section.error_model
+                if t.max_components is not None:
+                    row["max_components"] = t.max_components
                 rows.append(row)
     return rows
 
@@ -147,6 +173,8 @@ def track_config(spec: dict[str, Any], cfg: ExperimentConfig, corr: Any = None) 
     import kse
 
     tc = kse.TrackConfig(filter=spec["filter"], gating=spec["gating"], reject_level=spec["level"])
+    if spec.get("max_components") is not None:
+        tc = tc.with_overrides({"gsf": {"max_components": int(spec["max_components"])}})
     if spec.get("error_model") == "correlated" and corr is not None:
         c = corr[spec["mixture"]]
         tc.error_share = c["share"]
