@@ -176,6 +176,8 @@ def register_index(subparsers: Any) -> None:
     p.add_argument("--origin", metavar="LAT,LON[,H]", default=None, help="of the local frame")
     p.add_argument("--features", default="sift", help="sift | xfeat | torchscript:MODEL.pt")
     p.add_argument("--max-keypoints", type=int, metavar="N", default=2000, help="per image")
+    p.add_argument("--descriptors", metavar="DTYPE", default="float32",
+                   help="float32 | float16 (half the disk; exact for sift)")  # fmt: skip
     add_label_args(p)
     g = p.add_argument_group("global descriptors (retrieval)")
     g.add_argument("--clusters", type=int, metavar="N", default=64, help="VLAD codebook size")
@@ -207,11 +209,12 @@ def _add_engine(p: argparse.ArgumentParser) -> None:
 
 def _run_index(args: argparse.Namespace) -> int:
     from kse.frontend.ann import IvfConfig
-    from kse.frontend.index import build_index
+    from kse.frontend.index import build_index, check_descriptors
     from kse.frontend.retrieval import VladConfig
 
     if args.engine is None and (args.address is not None or args.shard_size != 256):
         raise ValueError("--address and --shard-size: only with --engine serial or ray")
+    check_descriptors(args.descriptors, "--descriptors")
     m = _read_input(args, parse_origin(args.origin))
     vc = VladConfig(n_clusters=args.clusters, pca_dim=args.pca or None, seed=args.seed)
     ivf = IvfConfig(nprobe=args.nprobe, seed=args.seed) if args.backend == "faiss-ivf" else None
@@ -228,6 +231,7 @@ def _run_index(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             jobs=args.jobs,
             ivf=ivf,
+            descriptors=args.descriptors,
         )
     print(
         f"kse index: {len(idx)} reference images in {len(idx.traversals)} traversal(s), "
@@ -247,7 +251,7 @@ def _index_sharded(args: argparse.Namespace, m: Any, vc: Any, ivf: Any) -> Any:
     try:
         idx = build_index_sharded(
             m, args.out, _extractor(args), label_source(args), vc, engine, args.shard_size, ivf,
-            args.global_descriptors, args.jobs,
+            args.global_descriptors, args.jobs, args.descriptors,
         )  # fmt: skip
     finally:
         close = getattr(engine, "close", None)

@@ -119,10 +119,13 @@ def write_features(
     features: Mapping[str, Features],
     float16: bool = True,
     mode: str = "a",
+    descriptor_dtype: str | None = None,
 ) -> None:
     """Write features in hloc's layout (descriptors transposed to (D, N); keypoints float32;
-    descriptors and scores float16 unless ``float16=False``). Existing groups are replaced."""
+    descriptors and scores float16 unless ``float16=False``; ``descriptor_dtype`` ("float16" or
+    "float32"), when given, sets the descriptors' alone). Existing groups are replaced."""
     ft = np.float16 if float16 else np.float32
+    dt = np.dtype(descriptor_dtype) if descriptor_dtype is not None else ft
     with _open(path, mode) as f:
         for name, feat in features.items():
             if name in f:
@@ -131,7 +134,7 @@ def write_features(
             g.create_dataset("keypoints", data=feat.keypoints.astype(np.float32))
             g.create_dataset("scores", data=feat.scores.astype(ft))
             g.create_dataset(
-                "descriptors", data=np.ascontiguousarray(feat.descriptors.T.astype(ft))
+                "descriptors", data=np.ascontiguousarray(feat.descriptors.T.astype(dt))
             )
             g.create_dataset("image_size", data=np.asarray(feat.image_size, np.int64))
             if feat.classes is not None:

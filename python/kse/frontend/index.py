@@ -8,7 +8,9 @@ queries. A folder::
     global.npy     (N, D) float32 global descriptors (VLAD or the user's), L2-normalised
     global.ivf.faiss  optional (kse index --backend faiss-ivf): their IVF index (kse.frontend.ann)
     vlad.npz       the VLAD codebook and PCA (absent with user-supplied global descriptors)
-    features.h5    local features of every reference image, in hloc's layout (+ semantic_class)
+    features.h5    local features of every reference image, in hloc's layout (+ semantic_class);
+                   descriptors float32, or float16 with ``descriptors="float16"`` (recorded
+                   in index.json; lossless for descriptors on the 2^-9 grid, as SIFT's)
 
 Building is resumable: features are extracted in chunks written atomically under
 ``.partial/`` and merged at the end, so an interrupted ``kse index`` picks up where it stopped.
@@ -45,6 +47,7 @@ __all__ = [
     "ReferenceIndex",
     "ReferenceTable",
     "build_index",
+    "check_descriptors",
     "extract_image",
     "savez_stable",
     "write_index_files",
@@ -55,6 +58,31 @@ INDEX_VERSION = 2  # 2: aeqd frame (geodesy.PROJECTION), per-image image_size in
 # Reference features kept in memory (least recently used dropped first): consecutive frames of
 # a drive retrieve mostly the same references, so most are read from features.h5 once.
 DEFAULT_CACHE_MB = 256.0
+# How the local descriptors of features.h5 (and of its chunks and shards) are stored.
+DESCRIPTOR_DTYPES = ("float32", "float16")
+
+
+def check_descriptors(value: str, option: str = "descriptors") -> str:
+    """The descriptor storage setting: "float32" (the default) or "float16" (half the bytes;
+    exact for descriptors on the grid 2^-9 in [0, 1], as SIFT's: kse.frontend.exact)."""
+    if value not in DESCRIPTOR_DTYPES:
+        raise ValueError(f"{option}: must be float32 or float16, got {value!r}")
+    return value
+
+
+def write_feature_file(path: Path, feats: dict[str, Features], descriptors: str) -> None:
+    """A chunk or shard features file (hloc layout, keypoints and scores float32) with the
+    descriptors as ``descriptors``. float16 is written only where it holds every value exactly:
+    descriptors off that grid (a learned extractor's) are a ValueError naming the image."""
+    if descriptors == "float16":
+        for name, f in feats.items():
+            d = np.asarray(f.descriptors, np.float32)
+            if not np.array_equal(d.astype(np.float16).astype(np.float32), d):
+                raise ValueError(
+                    f"descriptors float16: image {name}: its descriptors are not exact in "
+                    "float16 (only descriptors on the 2^-9 grid, as SIFT's, are); use float32"
+                )
+    write_features(path, feats, float16=False, mode="w", descriptor_dtype=descriptors)
 
 
 def extract_image(
@@ -278,6 +306,7 @@ def _extract_chunks(
     progress: bool,
     on_chunk: Callable[[int], None] | None,
     pmap: Callable[..., Iterator[Features]] = map,
+    descriptors: str = "float32",
 ) -> np.ndarray:
     """Features of every reference image into partial/features_<first>.h5 per chunk (chunks
     already there are kept), extracted through ``pmap`` (kse.frontend.parallel.ordered_map);
@@ -305,7 +334,7 @@ def _extract_chunks(
             bar.update(1)
         with atomic_write(cf, "path") as tmp:
             tmp.unlink()
-            write_features(tmp, feats, float16=False, mode="w")
+            write_feature_file(tmp, feats, descriptors)
         if on_chunk is not None:
             on_chunk(b)
     bar.close()
@@ -377,6 +406,18 @@ def _write_ann(out: Path, g: np.ndarray, ivf: IvfConfig | None) -> dict[str, Any
     return {"ann": build_ivf(np.asarray(g, np.float32), out / ANN_FILE, ivf)}
 
 
+def _partial_for(out: Path, plan: dict[str, Any]) -> Path:
+    """out/.partial holding this build's plan; emptied when it held another build's chunks."""
+    partial = out / ".partial"
+    partial.mkdir(exist_ok=True)
+    plan_file = partial / "plan.json"
+    if plan_file.is_file() and json.loads(plan_file.read_text()) != plan:
+        shutil.rmtree(partial)  # a different build: start over
+        partial.mkdir()
+    write_json_atomic(plan_file, plan)
+    return partial
+
+
 def build_index(
     manifest: Manifest,
     out_dir: str | os.PathLike[str],
@@ -389,6 +430,7 @@ def build_index(
     on_chunk: Callable[[int], None] | None = None,
     jobs: int | None = None,
     ivf: IvfConfig | None = None,
+    descriptors: str = "float32",
 ) -> ReferenceIndex:
     """Build the index of the manifest's reference traversals into ``out_dir`` (resumable).
 
@@ -396,7 +438,9 @@ def build_index(
     it, VLAD is learnt on the references (``vlad_config``). ``on_chunk`` is called after each
     extracted chunk (used by tests to interrupt a build). ``jobs``: images extracted at once
     (default: the usable cores; the index does not depend on it). ``ivf``: also build the
-    faiss IVF index of the global descriptors (kse.frontend.ann; needs faiss-cpu)."""
+    faiss IVF index of the global descriptors (kse.frontend.ann; needs faiss-cpu).
+    ``descriptors``: "float32" or "float16" storage of the local descriptors (module doc)."""
+    check_descriptors(descriptors)
     labels = labels or NoLabels()
     vlad_config = vlad_config or VladConfig()
     out = Path(out_dir)
@@ -412,19 +456,22 @@ def build_index(
         "labels": labels.name,
         "paths": _digest(paths),
         "root": str(manifest.root),
+        **({} if descriptors == "float32" else {"descriptors": descriptors}),
     }
-    partial = out / ".partial"
-    partial.mkdir(exist_ok=True)
-    plan_file = partial / "plan.json"
-    if plan_file.is_file() and json.loads(plan_file.read_text()) != plan:
-        shutil.rmtree(partial)  # a different build: start over
-        partial.mkdir()
-    write_json_atomic(plan_file, plan)
-
+    partial = _partial_for(out, plan)
     chunks = _chunks(len(paths), chunk)
     with ordered_map(check_jobs(jobs)) as pmap:
         sizes = _extract_chunks(
-            manifest, paths, chunks, partial, extractor, labels, progress, on_chunk, pmap
+            manifest,
+            paths,
+            chunks,
+            partial,
+            extractor,
+            labels,
+            progress,
+            on_chunk,
+            pmap,
+            descriptors,
         )
 
     def each_descriptors() -> Iterator[tuple[int, np.ndarray]]:
@@ -442,7 +489,9 @@ def build_index(
 
     merge_chunks(out / "features.h5", partial, chunks, paths)
     meta_global.update(_write_ann(out, g, ivf))
-    meta = write_index_files(out, manifest, travs, sizes, extractor, labels, g, vlad, meta_global)
+    meta = write_index_files(
+        out, manifest, travs, sizes, extractor, labels, g, vlad, meta_global, descriptors
+    )
     shutil.rmtree(partial)
     return ReferenceIndex(out, meta)
 
@@ -469,9 +518,11 @@ def write_index_files(
     g: np.ndarray,
     vlad: Vlad | None,
     meta_global: dict[str, Any],
+    descriptors: str = "float32",
 ) -> dict[str, Any]:
     """global.npy, vlad.npz, refs.npz and index.json of a built index (features.h5 and the IVF
-    file are the caller's); returns index.json's content. The same inputs give the same bytes."""
+    file are the caller's); returns index.json's content. The same inputs give the same bytes.
+    ``descriptors`` other than float32 is recorded as index.json's "descriptors"."""
     with atomic_write(out / "global.npy", "wb") as fh:
         np.save(fh, g)
     if vlad is not None:
@@ -496,6 +547,7 @@ def write_index_files(
         "count": len(table.paths),
         "extractor": extractor.config(),
         "labels": labels.name,
+        **({} if descriptors == "float32" else {"descriptors": descriptors}),
         "global": meta_global,
         "frame": manifest.frame.to_json() if manifest.frame is not None else None,
         "image_root": str(manifest.root.resolve()),

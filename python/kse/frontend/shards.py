@@ -5,7 +5,8 @@ A shard is a run of ``shard_size`` consecutive reference images. Each step of th
 plain function from a shard to a shard file, with no engine in it, so the serial engine (this
 module) and a cluster (``kse.app.engines``) run the same code:
 
-1. ``extract_shard``: local features and classes -> ``shards/features_<first>.h5`` (hloc layout);
+1. ``extract_shard``: local features and classes -> ``shards/features_<first>.h5`` (hloc layout;
+   descriptors float32, or float16 with ``descriptors="float16"``, a setting in the key);
 2. the VLAD codebook and PCA, fitted once on the driver (``fit_vlad``) on a sample that depends
    only on the image numbers and the seed, never on the shard layout or the engine;
 3. ``global_shard``: the VLAD of each image -> ``shards/global_<first>.npy``;
@@ -39,11 +40,13 @@ from tqdm import tqdm
 
 from kse.frontend.ann import ANN_FILE, IvfConfig, build_ivf, import_faiss, train_ivf_index
 from kse.frontend.features import Extractor, Features, make_extractor
-from kse.frontend.hloc import read_global_descriptors, write_features
+from kse.frontend.hloc import read_global_descriptors
 from kse.frontend.index import (
     ReferenceIndex,
+    check_descriptors,
     extract_image,
     merge_chunks,
+    write_feature_file,
     write_index_files,
 )
 from kse.frontend.manifest import Manifest, ManifestTraversal
@@ -148,13 +151,14 @@ def _finish(task: ShardTask, extra: dict[str, Any] | None = None) -> dict[str, A
 class FeatureJob:
     """What every feature shard needs (picklable): the image root, the extractor (its config;
     an extractor that is not built in travels as the object), the label source, threads per
-    shard."""
+    shard, the descriptors' storage (float32 or float16)."""
 
     root: str
     extractor_config: dict[str, Any]
     labels: Any = field(default_factory=NoLabels)
     custom: Any = None
     jobs: int = 1
+    descriptors: str = "float32"
 
     def make(self) -> Extractor:
         return self.custom if self.custom is not None else _cached_extractor(self.extractor_config)
@@ -205,7 +209,7 @@ def extract_shard(task: ShardTask, job: FeatureJob) -> dict[str, Any]:
         feats = dict(zip(task.paths, pmap(one, task.paths), strict=True))
     with atomic_write(Path(task.file), "path") as tmp:
         tmp.unlink()
-        write_features(tmp, feats, float16=False, mode="w")
+        write_feature_file(tmp, feats, job.descriptors)
     return _finish(task)
 
 
@@ -381,9 +385,11 @@ def _tasks(
 
 def _feature_tasks(
     shard_dir: Path, manifest: Manifest, paths: list[str], size: int, extractor: Extractor,
-    labels: LabelSource,
+    labels: LabelSource, descriptors: str = "float32",
 ) -> list[ShardTask]:  # fmt: skip
     settings = {"extractor": extractor.config(), "labels": labels.name, "root": str(manifest.root)}
+    if descriptors != "float32":  # float32 keys stay those of the shards written before
+        settings["descriptors"] = descriptors
     records = [input_record(Path(manifest.root), p, labels) for p in paths]
 
     def key(a: int, b: int) -> str:
@@ -491,11 +497,13 @@ def build_index_sharded(
     ivf: IvfConfig | None = None,
     global_descriptors: str | os.PathLike[str] | None = None,
     jobs: int | None = None,
+    descriptors: str = "float32",
 ) -> ReferenceIndex:
     """The index of the manifest's references built in shards by ``engine`` (default: serial,
     in this process; the index files do not depend on the engine, its workers or ``jobs``).
     The shards stay under ``out_dir/shards`` so a rerun or a resumed run redoes only what
-    changed (module doc)."""
+    changed (module doc). ``descriptors``: "float32" or "float16" local descriptors."""
+    check_descriptors(descriptors)
     if int(shard_size) < 1:
         raise ValueError(f"shard_size: must be >= 1, got {shard_size}")
     size = int(shard_size)
@@ -509,9 +517,10 @@ def build_index_sharded(
     builtin = _is_builtin(extractor)
     threads = engine.threads_per_task or check_jobs(jobs)
     job = FeatureJob(
-        str(manifest.root), extractor.config(), labels, None if builtin else extractor, threads
-    )
-    ftasks = _feature_tasks(shard_dir, manifest, paths, size, extractor, labels)
+        str(manifest.root), extractor.config(), labels, None if builtin else extractor, threads,
+        descriptors,
+    )  # fmt: skip
+    ftasks = _feature_tasks(shard_dir, manifest, paths, size, extractor, labels, descriptors)
     run_missing(engine, extract_shard, ftasks, job, "index: features")
     vlad: Vlad | None = None
     if global_descriptors is not None:
@@ -533,7 +542,9 @@ def build_index_sharded(
     merge_chunks(out / "features.h5", shard_dir, spans, paths)
     sizes = np.concatenate([_shard_sizes(t.file, t.paths) for t in ftasks])
     _prune(shard_dir, [*ftasks, *gtasks, *itasks])
-    meta = write_index_files(out, manifest, travs, sizes, extractor, labels, g, vlad, meta_global)
+    meta = write_index_files(
+        out, manifest, travs, sizes, extractor, labels, g, vlad, meta_global, descriptors
+    )
     return ReferenceIndex(out, meta)
 
 
