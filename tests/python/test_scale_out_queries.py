@@ -372,3 +372,19 @@ def test_a_folder_without_gps_is_one_drive_per_sub_folder(
     shutil.copy(world["m"].resolve(q.paths[0]), tmp_path / "drives" / "loose.png")
     with pytest.raises(ValueError, match=r"--images: .* holds images \(loose\.png"):
         _folder_drives(args, None)
+
+
+def test_match_a_changed_fix_rule_reruns_every_shard(
+    world: dict[str, Any], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """--fix-rule is part of every shard's key (the decision is in the shard's results): the
+    count rule after the distinct one reruns all 3 shards, and its dataset equals the one kse
+    match writes without --engine under the count rule."""
+    args = ("--engine", "serial", "--shard-size", "3")
+    assert _match(world, tmp_path / "s", *args) == 0
+    assert "query shard tasks run: 3 of 3" in capsys.readouterr().out
+    assert _match(world, tmp_path / "s", *args, "--fix-rule", "count") == 0
+    assert "query shard tasks run: 3 of 3" in capsys.readouterr().out
+    assert _match(world, tmp_path / "plain", "--fix-rule", "count") == 0
+    sharded = {k: v for k, v in _hashes(tmp_path / "s").items() if not k.startswith(SHARD_DIR)}
+    assert sharded == _hashes(tmp_path / "plain")

@@ -189,6 +189,7 @@ def localize(
     prior: bool = False,
     regime_sigma: Sequence[float] | None = None,
     on_error: Callable[[str, Exception], Exception] | None = None,
+    fix_rule: Any = None,
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.net.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
@@ -201,7 +202,7 @@ def localize(
     ``regime_sigma``: the correlated part's size per recalibration regime (the experiment's
     error_correlation.json; track_config.error_share must be 0): each fix gets its regime's as
     run_track's error_sigma (docs/filters.md, "The correlated part per fix"); the prior's own
-    track runs without it. ``on_error``: as kse.frontend.localize_images'."""
+    track runs without it. ``on_error``, ``fix_rule``: as kse.frontend.localize_images'."""
     import kse
 
     ck = Path(checkpoint) if checkpoint is not None else None
@@ -213,7 +214,7 @@ def localize(
     kw: dict[str, Any] = {"matcher": matcher, "labels": labels, "verify": verify}
     res = localize_images(
         index, paths, Path(root), top_n=top_n, checkpoint=ck, progress=progress,
-        min_inliers=min_inliers, jobs=jobs, on_error=on_error, **kw,
+        min_inliers=min_inliers, jobs=jobs, on_error=on_error, fix_rule=fix_rule, **kw,
     )  # fmt: skip
     if not res.has_fix.any():
         raise NoFixError(res)

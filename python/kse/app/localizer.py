@@ -111,7 +111,9 @@ class Localizer:
     recommended configuration, kse.track.configure.RECOMMENDED, with white fix errors);
     ``regime_sigma``: the correlated error part per recalibration regime (error_correlation.json
     of kse experiment; track_config.error_share must be 0). ``top_n``, ``matcher``, ``labels``,
-    ``verify``, ``min_inliers``: as kse localize's."""
+    ``verify``, ``min_inliers``, ``fix_rule``: as kse localize's (with a position prior the
+    candidate inside its region is chosen by ``min_inliers`` alone, as ``kse localize
+    --prior`` does)."""
 
     def __init__(
         self,
@@ -126,6 +128,7 @@ class Localizer:
         min_inliers: int | None = None,
         regime_sigma: Sequence[float] | None = None,
         cache_mb: float | None = None,
+        fix_rule: Any = None,
     ) -> None:
         import kse
         from kse.track.configure import RECOMMENDED
@@ -149,7 +152,7 @@ class Localizer:
         if min_inliers is None:
             min_inliers = DEFAULT_MIN_INLIERS if self.verify.enabled else 0
         self.min_inliers, self.top_n = int(min_inliers), int(top_n)
-        self.matcher, self.labels = matcher, labels
+        self.matcher, self.labels, self.fix_rule = matcher, labels, fix_rule
         self.regime_sigma = None if regime_sigma is None else [float(v) for v in regime_sigma]
         self.tracker = kse.Tracker(track_config, error_sigma=self.regime_sigma is not None)
         self._frames = 0
@@ -178,7 +181,7 @@ class Localizer:
         return localize_images(
             self.index, [rel], base, matcher=self.matcher, labels=self.labels,
             top_n=self.top_n, progress=False, verify=self.verify, min_inliers=self.min_inliers,
-            jobs=1,
+            jobs=1, fix_rule=self.fix_rule,
         )  # fmt: skip
 
     def _mixture(self, res: QueryResults) -> tuple[np.ndarray, float]:

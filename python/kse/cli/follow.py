@@ -99,7 +99,7 @@ def _emit_final(out: IO[str], loc: Any, rows: list[Any], provisional: set[int]) 
 def _localizer(args: argparse.Namespace) -> Any:
     import kse
     from kse.app.localizer import Localizer
-    from kse.cli.frontend import label_source, min_inliers_for, verify_config
+    from kse.cli.frontend import fix_rule_of, label_source, min_inliers_for, verify_config
     from kse.frontend.matching import MnnRatioMatcher
 
     cfg = kse.TrackConfig(
@@ -116,6 +116,7 @@ def _localizer(args: argparse.Namespace) -> Any:
         args.index, args.model, cfg, top_n=args.top_n, matcher=MnnRatioMatcher(ratio=args.ratio),
         labels=label_source(args), verify=verify,
         min_inliers=min_inliers_for(args.min_inliers, verify), regime_sigma=regime,
+        fix_rule=fix_rule_of(args),
     )  # fmt: skip
 
 

@@ -86,7 +86,7 @@ def _add_layout(p: argparse.ArgumentParser, fps: bool = False) -> None:
 def _add_images(p: argparse.ArgumentParser, what: str) -> None:
     p.add_argument(
         "--images", metavar="DIR", default=None,
-        help=f"folder of EXIF-geotagged photos{what}; or the --manifest's image root",
+        help=f"EXIF-geotagged photos{what}; or the --manifest's root",
     )  # fmt: skip
     p.add_argument(
         "--manifest", metavar="PATH", default=None,
@@ -121,7 +121,7 @@ def _read_input(args: argparse.Namespace, frame: Any) -> Any:
 
 def add_verify_args(p: argparse.ArgumentParser) -> None:
     from kse.frontend.pipeline import DEFAULT_MIN_INLIERS
-    from kse.frontend.verify import METHODS, VerifyConfig
+    from kse.frontend.verify import FIX_RULES, METHODS, FixRule, VerifyConfig
 
     d = VerifyConfig()
     g = p.add_argument_group("verification of each candidate pair (USAC)")
@@ -129,6 +129,8 @@ def add_verify_args(p: argparse.ArgumentParser) -> None:
         "--min-inliers", type=int, metavar="N", default=None,
         help=f"inliers for a fix (default {DEFAULT_MIN_INLIERS}; --verify none: 0)",
     )  # fmt: skip
+    g.add_argument("--fix-rule", choices=FIX_RULES, metavar="RULE", default=FixRule().kind,
+                   help=" | ".join(FIX_RULES))  # fmt: skip
     g.add_argument("--verify", choices=METHODS, default=d.method, help="none: rank raw matches")
     g.add_argument("--verify-threshold", type=float, metavar="PX", default=d.threshold,
                    help="inlier distance")  # fmt: skip
@@ -362,10 +364,13 @@ def _run_match(args: argparse.Namespace) -> int:
             res, keypoints = sharded[q.name]
         else:
             res, keypoints = _match_traversal(args, idx, m, q, matcher, labels, verify, exporter)
-        attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers}
+        attrs = {"top_n": args.top_n, "verify": verify.config(), "min_inliers": args.min_inliers,
+                 "fix_rule": fix_rule_of(args).config()}  # fmt: skip
         tr = to_traversal(idx.refs, q, res, split=args.split, attrs=attrs)
         trs.append(tr)
-        summary[q.name] = _report_traversal(idx, q, res, tr, verify, args.min_inliers, keypoints)
+        summary[q.name] = _report_traversal(
+            idx, q, res, tr, verify, args.min_inliers, keypoints, fix_rule_of(args)
+        )
     _write_match_summary(out, summary)
     write_dataset(out, idx.refs, trs, meta={"index": str(Path(args.index).resolve())})
     if (out / ".partial").is_dir() and not any((out / ".partial").iterdir()):
@@ -416,7 +421,7 @@ def _match_traversal(
     res = localize_images(
         idx, q.paths, m.root, matcher=matcher, labels=labels, top_n=args.top_n,
         global_descriptors=g, checkpoint=ck, progress=not args.no_progress, on_query=on_query,
-        verify=verify, min_inliers=args.min_inliers, jobs=args.jobs,
+        verify=verify, min_inliers=args.min_inliers, jobs=args.jobs, fix_rule=fix_rule_of(args),
     )  # fmt: skip
     return res, keypoints
 
@@ -439,6 +444,7 @@ def _match_sharded(
             idx, qs, m.root, out, engine, args.shard_size, matcher=matcher, labels=labels,
             top_n=args.top_n, verify=verify, min_inliers=args.min_inliers,
             global_descriptors=g, backend=args.backend, jobs=args.jobs, restart=args.restart,
+            fix_rule=fix_rule_of(args),
         )  # fmt: skip
     finally:
         _close_engine(engine)
@@ -449,7 +455,14 @@ def _match_sharded(
 
 
 def _report_traversal(
-    idx: Any, q: Any, res: Any, tr: Any, verify: Any, min_inliers: int | None, kp: list[int]
+    idx: Any,
+    q: Any,
+    res: Any,
+    tr: Any,
+    verify: Any,
+    min_inliers: int | None,
+    kp: list[int],
+    rule: Any,
 ) -> dict[str, Any]:
     """Print a query traversal's lines (stdout; why there is no fix on stderr) and return its
     match_summary.json entry."""
@@ -466,11 +479,20 @@ def _report_traversal(
         print(f"kse match: {q.name}: {len(tr)} queries, no fix for any")
     entry = _match_summary(idx, q, res, tr)
     print(f"kse match: {q.name}: {entry.pop('recall_line')}")
-    diag = no_fix_diagnosis(idx, res, min_inliers_for(min_inliers, verify), verify.enabled, kp)
+    diag = no_fix_diagnosis(
+        idx, res, min_inliers_for(min_inliers, verify), verify.enabled, kp, fix_rule=rule
+    )
     if diag is not None:
         print(f"kse match: {q.name}: {diag['line']}", file=sys.stderr)
     entry["no_fix_diagnosis"] = diag
     return entry
+
+
+def fix_rule_of(args: argparse.Namespace) -> Any:
+    """The fix decision of --fix-rule (kse.frontend.verify.FixRule)."""
+    from kse.frontend.verify import FixRule
+
+    return FixRule(kind=args.fix_rule)
 
 
 def min_inliers_for(given: int | None, verify: Any) -> int:
@@ -619,7 +641,7 @@ def register_localize(subparsers: Any) -> None:
     )  # fmt: skip
     p.add_argument("--index", metavar="DIR", required=True, help="index folder from kse index")
     p.add_argument("--model", metavar="PT", required=True, help="TorchScript KSE-Net (kse export)")
-    _add_images(p, " (GPS optional)")
+    _add_images(p, ", GPS optional")
     p.add_argument("--out", metavar="DIR", required=True, help="output folder")
     add_filter_args(p)
     add_label_args(p)
@@ -699,18 +721,19 @@ def _localize_one(
         extra["heading_sigma"] = args.heading_sigma
     verify = verify_config(args)
     min_inliers = min_inliers_for(args.min_inliers, verify)
+    rule = fix_rule_of(args)
     try:
         loc = localize(
             idx, model, q.paths, q.root, q.t, cfg, q.gps,
             matcher=MnnRatioMatcher(ratio=args.ratio), labels=label_source(args), top_n=args.top_n,
             checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
             verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
-            prior=args.prior, regime_sigma=regime, on_error=on_error, **extra,
+            prior=args.prior, regime_sigma=regime, on_error=on_error, fix_rule=rule, **extra,
         )  # fmt: skip
     except NoFixError as exc:  # say why, as the error line
-        diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled)
+        diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled, fix_rule=rule)
         raise ValueError(diag["line"] if diag is not None else str(exc)) from None
-    diag = no_fix_diagnosis(idx, loc.results, min_inliers, verify.enabled)
+    diag = no_fix_diagnosis(idx, loc.results, min_inliers, verify.enabled, fix_rule=rule)
     if diag is not None:
         print(f"kse localize: {diag['line']}", file=sys.stderr)
     if q.heading is not None:

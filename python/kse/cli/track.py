@@ -64,8 +64,7 @@ def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
         "--error-correlation",
         metavar="JSON",
         default=None,
-        help="{share, tau}: error_correlation.json of kse experiment (kse localize: the "
-        "one beside the model by default)",
+        help="{share, tau} of kse experiment (localize: beside the model)",
     )
     g.add_argument(
         "--error-share", type=float, metavar="S", default=None, help="correlated share in [0, 1)"

@@ -5,8 +5,10 @@ For each query image: local features (and keypoint classes), a global descriptor
 references by cosine, keypoint matching with each, **geometric verification** of each pair
 (kse.frontend.verify: USAC/MAGSAC fundamental matrix or homography), and the closest reference
 = the one with the most verified inliers (ties: the better retrieval rank), as hloc and
-Patch-NetVLAD re-rank. The fix is that reference's GPS position -- or no fix (NaN) when even
-the best has fewer than ``min_inliers`` verified inliers. The stored matches (the rows of
+Patch-NetVLAD re-rank. The fix is that reference's GPS position -- or no fix (NaN) when the
+best fails the fix decision (kse.frontend.verify.FixRule: at least ``min_inliers`` verified
+inliers, or a distinct place -- at least 60 % of them and three times the inliers of any other
+place; ``FixRule(kind="count")`` keeps only the first). The stored matches (the rows of
 D_kpm) are the verified ones. The results go to the kse dataset format (kse.io.dataset), so
 training, experiments and filters run on real drives unchanged. Frames are processed by a pool
 of ``jobs`` threads (SIFT, BLAS and USAC release the GIL) with results in input order,
@@ -33,7 +35,7 @@ from kse.frontend.manifest import ManifestTraversal
 from kse.frontend.matching import Matcher, Matches, MnnRatioMatcher, match_all
 from kse.frontend.parallel import ThreadExtractors, check_jobs, default_jobs, ordered_map
 from kse.frontend.semantics import LabelSource, NoLabels
-from kse.frontend.verify import VerifyConfig, verify_matches
+from kse.frontend.verify import FixRule, VerifyConfig, decide_fix, verify_matches
 from kse.io.atomic import atomic_write, write_json_atomic
 from kse.io.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 
@@ -56,7 +58,7 @@ DEFAULT_MIN_INLIERS = 25
 
 _PER_QUERY = (
     "fix_xy", "ref", "n_kpm", "similarity", "image_size", "n_inliers", "inlier_ratio",
-    "cand_ref", "cand_inliers", "cand_sim",
+    "cand_ref", "cand_inliers", "cand_sim", "other_inliers",
 )  # fmt: skip
 _PER_MATCH = ("kp_q", "kp_r", "scores", "class_q", "class_r")
 
@@ -68,8 +70,9 @@ class QueryResults:
     the verified inliers of the best candidate and their share of its raw matches (also kept
     for a query without a fix; -1 and NaN where nothing was verified); the top-n candidates'
     index rows and verified inliers in retrieval order (-1 padded) and their retrieval cosine
-    similarities (NaN padded); and the matches in CSR
-    layout (query i owns rows offsets[i]:offsets[i+1])."""
+    similarities (NaN padded); the verified inliers of the best candidate of another place (the
+    fix decision's statistic, kse.frontend.verify.decide_fix: 0 where none, -1 where not
+    computed); and the matches in CSR layout (query i owns rows offsets[i]:offsets[i+1])."""
 
     fix_xy: np.ndarray  # (N, 2) float64, NaN = no fix
     ref: np.ndarray  # (N,) int64 index row
@@ -87,6 +90,7 @@ class QueryResults:
     cand_ref: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
     cand_inliers: np.ndarray = None  # type: ignore[assignment]  # (N, n) int64
     cand_sim: np.ndarray = None  # type: ignore[assignment]  # (N, n) float32
+    other_inliers: np.ndarray = None  # type: ignore[assignment]  # (N,) int64
 
     def __post_init__(self) -> None:
         n = len(self.ref)
@@ -100,6 +104,8 @@ class QueryResults:
             self.cand_inliers = np.zeros((n, 0), np.int64)
         if self.cand_sim is None:
             self.cand_sim = np.zeros((n, 0), np.float32)
+        if self.other_inliers is None:
+            self.other_inliers = np.full(n, -1, np.int64)
 
     def __len__(self) -> int:
         return len(self.ref)
@@ -142,6 +148,7 @@ class QueryResults:
         for k in ("cand_ref", "cand_inliers"):
             per[k] = np.concatenate([pad(getattr(p, k)) for p in parts])
         per["cand_sim"] = np.concatenate([pad(p.cand_sim, np.nan) for p in parts])
+        per["other_inliers"] = np.concatenate([p.other_inliers for p in parts])
         n_kpm = per["n_kpm"]
         return cls(
             **per,  # type: ignore[arg-type]
@@ -184,6 +191,7 @@ class _Job:
     top_n: int
     verify: VerifyConfig
     min_inliers: int
+    fix_rule: FixRule = field(default_factory=FixRule)
     extractors: ThreadExtractors = field(init=False)
 
     def __post_init__(self) -> None:
@@ -205,6 +213,7 @@ def _plan(
         "top_n": job.top_n,
         "verify": job.verify.config(),
         "min_inliers": job.min_inliers,
+        "fix_rule": job.fix_rule.config(),
         "user_global": global_given,
         "paths": hashlib.sha256("\n".join(paths).encode()).hexdigest()[:16],
     }
@@ -295,19 +304,21 @@ def localize_images(
     min_inliers: int | None = None,
     jobs: int | None = None,
     on_error: Callable[[str, Exception], Exception] | None = None,
+    fix_rule: FixRule | None = None,
 ) -> QueryResults:
     """Localise images (paths relative to ``root``) against the index. ``global_descriptors``
     (N, D): the user's own, instead of the index's VLAD. ``verify``: the geometric
     verification (default on: ``VerifyConfig()``; ``VerifyConfig(method="none")`` ranks by raw
     matches). ``min_inliers``: a query whose best candidate has fewer verified inliers (raw
     matches without verification) gets no fix (default DEFAULT_MIN_INLIERS with verification,
-    0 without). ``jobs``: frames processed at once (default: the usable cores); the result
-    does not depend on it. ``checkpoint``: a folder for partial results (resumed when the
-    settings match, restarted otherwise; removed when done). ``on_query(path, query Features,
-    index row of the closest reference or -1 for no fix, Matches)`` is called, in input order,
-    for every query processed (not for those restored from a checkpoint). ``on_error(path,
-    exc)``: the exception to raise instead of ``exc`` when query ``path`` fails (a shard names
-    itself there: kse.frontend.query_shards)."""
+    0 without); ``fix_rule``: when a query below it still gets a fix (default ``FixRule()``,
+    the distinctiveness test; ``FixRule(kind="count")``: never). ``jobs``: frames processed at
+    once (default: the usable cores); the result does not depend on it. ``checkpoint``: a
+    folder for partial results (resumed when the settings match, restarted otherwise; removed
+    when done). ``on_query(path, query Features, index row of the closest reference or -1 for
+    no fix, Matches)`` is called, in input order, for every query processed (not for those
+    restored from a checkpoint). ``on_error(path, exc)``: the exception to raise instead of
+    ``exc`` when query ``path`` fails (a shard names itself there: kse.frontend.query_shards)."""
     verify = verify if verify is not None else VerifyConfig()
     if min_inliers is None:
         min_inliers = DEFAULT_MIN_INLIERS if verify.enabled else 0
@@ -315,7 +326,7 @@ def localize_images(
     _check_query_args(index, paths, top_n, min_inliers, global_descriptors)
     job = _Job(
         index, Path(root), index_extractor(index, extractor), matcher or MnnRatioMatcher(),
-        labels or NoLabels(), top_n, verify, int(min_inliers),
+        labels or NoLabels(), top_n, verify, int(min_inliers), fix_rule or FixRule(),
     )  # fmt: skip
     _open_checkpoint(checkpoint, _plan(index, paths, job, global_descriptors is not None))
     parts: list[QueryResults] = []
@@ -373,11 +384,15 @@ def _one_query(
     raw = match_all(job.matcher, fq, refs)  # all candidates at once where the matcher can
     scored = [_verified(fq, fr, m, job.verify) for fr, m in zip(refs, raw, strict=True)]
     counts = np.array([len(m) for m in scored], np.int64)
-    k = int(np.argmax(counts))  # the first of the most: ties go to the better retrieval rank
+    c0 = np.asarray(cand[0], np.int64)
+    xy = np.where((c0 >= 0)[:, None], np.asarray(job.index.refs.xy, np.float64)[c0], np.nan)
+    # the first of the most (ties go to the better retrieval rank); fix or not: verify.FixRule
+    d = decide_fix(counts, xy, job.min_inliers, job.fix_rule)
+    k, ok = d.k, d.ok
     m, n_raw = scored[k], len(raw[k])
     j = int(cand[0][k])
-    ok = bool(counts[k] >= job.min_inliers)
     row = pair_result(job.index, fq, j, m, float(sims[0][k]), n_raw, ok)
+    row.other_inliers = np.array([d.other], np.int64)
     pad = job.top_n - len(counts)
     row.cand_ref = np.pad(cand[0].astype(np.int64), (0, pad), constant_values=-1)[None]
     row.cand_inliers = np.pad(counts, (0, pad), constant_values=-1)[None]

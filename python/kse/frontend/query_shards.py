@@ -20,7 +20,7 @@ import hashlib
 import os
 import shutil
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -43,7 +43,7 @@ from kse.frontend.shards import (
     input_record,
     shard_done,
 )
-from kse.frontend.verify import VerifyConfig
+from kse.frontend.verify import FixRule, VerifyConfig
 
 __all__ = [
     "DEFAULT_QUERY_SHARD_SIZE",
@@ -119,6 +119,7 @@ class QueryJob:
     min_inliers: int
     jobs: int = 1
     global_descriptors: dict[str, np.ndarray] | None = None
+    fix_rule: FixRule = field(default_factory=FixRule)
 
 
 _INDEXES: dict[str, ReferenceIndex] = {}
@@ -153,6 +154,7 @@ def match_shard(task: QueryShardTask, job: QueryJob) -> dict[str, Any]:
         index, task.paths, Path(job.root), matcher=job.matcher, labels=job.labels,
         top_n=job.top_n, global_descriptors=g, progress=False, on_query=on_query,
         verify=job.verify, min_inliers=job.min_inliers, jobs=job.jobs, on_error=on_error,
+        fix_rule=job.fix_rule,
     )  # fmt: skip
     arrays = {k: getattr(res, k) for k in (*_PER_QUERY, "offsets", *_PER_MATCH)}
     from kse.io.atomic import atomic_write
@@ -223,6 +225,7 @@ def match_sharded(
     backend: str = "auto",
     jobs: int | None = None,
     restart: bool = False,
+    fix_rule: FixRule | None = None,
 ) -> dict[str, tuple[QueryResults, list[int]]]:
     """Per query traversal (by name): the results of localize_images over its images (and the
     keypoints detected per image), computed in shards of ``shard_size`` images by ``engine``
@@ -242,6 +245,7 @@ def match_sharded(
     if int(top_n) < 1:
         raise ValueError(f"top_n: must be >= 1, got {top_n}")
     engine = engine or SerialEngine()
+    fix_rule = fix_rule or FixRule()
     matcher = matcher or MnnRatioMatcher()
     labels = labels or NoLabels()
     out = Path(out_dir)
@@ -250,6 +254,7 @@ def match_sharded(
         "search": type(index.global_index).__name__, "extractor": index.meta["extractor"],
         "matcher": matcher.config(), "labels": labels.name, "top_n": int(top_n),
         "verify": verify.config(), "min_inliers": int(min_inliers), "root": str(root),
+        "fix_rule": fix_rule.config(),
     }  # fmt: skip
     tasks: dict[str, list[QueryShardTask]] = {}
     for q in traversals:
@@ -264,6 +269,7 @@ def match_sharded(
     job = QueryJob(
         str(index.root), backend, str(root), matcher, labels, int(top_n), verify,
         int(min_inliers), engine.threads_per_task or check_jobs(jobs), global_descriptors,
+        fix_rule,
     )  # fmt: skip
     todo = [t for ts in tasks.values() for t in ts if not shard_done(t)]
     if todo:

@@ -18,19 +18,36 @@ not attempted (no inliers). The verified matches are the chosen model's inliers.
 Note on the floor: F fits any 7 matches exactly and H any 4, so even random matches give a few
 "inliers"; the front end's ``min_inliers`` (the fewest verified inliers for a fix) sits above
 that floor (docs/frontend.md, measured on rendered drives).
+
+**The fix decision** (``FixRule``, ``decide_fix``): the best candidate gets the fix when it has
+at least ``min_inliers`` verified inliers (the old, fixed rule: ``FixRule(kind="count")``) or,
+with the default ``kind="distinct"``, when it has at least ``floor_share * min_inliers`` AND at
+least ``ratio`` times the verified inliers of the best candidate of a *different place* (one
+whose reference lies more than ``separation_m`` metres from the best's). That is the
+distinctiveness (ratio) test of place recognition -- Lowe's ratio of the best to the
+second-best match (IJCV 2004) taken between places, as in Knopp et al. ("Avoiding confusing
+features in place recognition", ECCV 2010) and Arandjelovic & Zisserman ("DisLocation",
+ACCV 2014) -- applied to the verified inlier counts: a weak match that nothing else at another
+place rivals is a place, one that a far-away place matches nearly as well is not. Measured on
+160x120 routes (scripts/lowres_route.py, docs/frontend.md "The fix decision").
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, fields
 from typing import Any
 
 import cv2
 import numpy as np
 
-__all__ = ["METHODS", "Verification", "VerifyConfig", "verify_matches"]
+__all__ = [
+    "FIX_RULES", "METHODS", "FixDecision", "FixRule", "Verification", "VerifyConfig",
+    "decide_fix", "other_place_inliers",
+]  # fmt: skip
 
 METHODS = ("magsac", "none")
+FIX_RULES = ("distinct", "count")
 
 
 @dataclass(frozen=True)
@@ -139,3 +156,75 @@ def verify_matches(kp_q: np.ndarray, kp_r: np.ndarray, cfg: VerifyConfig) -> Ver
     if in_h.sum() >= cfg.h_share * in_f.sum():
         return Verification(in_h, "H")
     return Verification(in_f, "F")
+
+
+@dataclass(frozen=True)
+class FixRule:
+    """When the best candidate gets the fix (module doc, "The fix decision"). ``kind``:
+    ``distinct`` (default) or ``count`` (only ``min_inliers``: the rule before issue 27).
+    ``floor_share``: the fewest inliers of a distinct fix as a share of ``min_inliers``
+    (rounded up: 15 of 25). ``ratio``: how many times the best other place's inliers the best
+    must have. ``separation_m``: a candidate farther than this from the best is another place
+    (the 10 m within which a fix counts as right). Defaults chosen on 160x120 routes of world
+    seeds 0, 7 and 3 and checked on seed 11 and the 480x300 drives (docs/frontend.md)."""
+
+    kind: str = "distinct"
+    floor_share: float = 0.6
+    ratio: float = 3.0
+    separation_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.kind not in FIX_RULES:
+            raise ValueError(f"kind must be one of {FIX_RULES}, got {self.kind!r}")
+        if not 0.0 <= self.floor_share <= 1.0:
+            raise ValueError(f"floor_share must lie in [0, 1], got {self.floor_share}")
+        if not (math.isfinite(self.ratio) and self.ratio >= 1.0):
+            raise ValueError(f"ratio must be >= 1, got {self.ratio}")
+        if not (math.isfinite(self.separation_m) and self.separation_m >= 0.0):
+            raise ValueError(f"separation_m must be >= 0 metres, got {self.separation_m}")
+
+    def floor(self, min_inliers: int) -> int:
+        """The fewest inliers of a distinct fix."""
+        return int(math.ceil(self.floor_share * int(min_inliers) - 1e-9))
+
+    def config(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class FixDecision:
+    """One query's decision: ``ok`` (a fix), the best candidate's position ``k`` among the
+    candidates, its inliers ``best``, the best other place's ``other`` and ``why`` (``count``:
+    at least min_inliers; ``distinct``: passed the distinctiveness test; ``few``: below the
+    floor; ``ambiguous``: another place within ``ratio``)."""
+
+    ok: bool
+    k: int
+    best: int
+    other: int
+    why: str
+
+
+def other_place_inliers(counts: np.ndarray, xy: np.ndarray, k: int, separation_m: float) -> int:
+    """The most verified inliers among the candidates (counts (n,), reference positions xy
+    (n, 2), NaN = none) farther than separation_m from candidate k; 0 where there is none."""
+    c = np.asarray(counts, np.int64).reshape(-1)
+    p = np.asarray(xy, np.float64).reshape(-1, 2)
+    far = np.hypot(*(p - p[k]).T) > separation_m  # NaN compares False: not a place
+    return int(c[far].max()) if far.any() else 0
+
+
+def decide_fix(counts: np.ndarray, xy: np.ndarray, min_inliers: int, rule: FixRule) -> FixDecision:
+    """The fix decision over one query's candidates (verified inliers ``counts`` (n,) in
+    retrieval order, reference positions ``xy`` (n, 2)): the best is the first of the most."""
+    c = np.asarray(counts, np.int64).reshape(-1)
+    k = int(np.argmax(c))
+    best = int(c[k])
+    other = other_place_inliers(c, xy, k, rule.separation_m)
+    if best >= min_inliers:
+        return FixDecision(True, k, best, other, "count")
+    if rule.kind == "count" or best < rule.floor(min_inliers):
+        return FixDecision(False, k, best, other, "few")
+    if best < rule.ratio * other:
+        return FixDecision(False, k, best, other, "ambiguous")
+    return FixDecision(True, k, best, other, "distinct")
