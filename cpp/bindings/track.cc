@@ -288,8 +288,8 @@ void bind_track_result(py::module_& m) {
 // (prior_mean (N, 2), prior_cov (N, 2, 2)) and a noise mixture (noise_weights (N, K),
 // noise_covs (N, K, 2, 2), inertial).
 double noise_scale_py(const py::object& z_obj, const py::object& mean_obj,
-                      const py::object& cov_obj, const py::object& w_obj,
-                      const py::object& r_obj, double lo, double hi) {
+                      const py::object& cov_obj, const py::object& w_obj, const py::object& r_obj,
+                      double lo, double hi) {
   const Array z = as_array(z_obj, "z"), mu = as_array(mean_obj, "prior_mean");
   const Array p = as_array(cov_obj, "prior_cov"), w = as_array(w_obj, "noise_weights");
   const Array r = as_array(r_obj, "noise_covs");
@@ -302,10 +302,10 @@ double noise_scale_py(const py::object& z_obj, const py::object& mean_obj,
   KSE_CHECK(w.ndim() == 2 && w.shape(0) == n && w.shape(1) >= 1,
             "noise_weights: must have shape (N, K) with N = " << n << ", got " << shape_str(w));
   const py::ssize_t k = w.shape(1);
-  KSE_CHECK(r.ndim() == 4 && r.shape(0) == n && r.shape(1) == k && r.shape(2) == 2 &&
-                r.shape(3) == 2,
-            "noise_covs: must have shape (N, K, 2, 2) = (" << n << ", " << k << ", 2, 2), got "
-                                                          << shape_str(r));
+  KSE_CHECK(
+      r.ndim() == 4 && r.shape(0) == n && r.shape(1) == k && r.shape(2) == 2 && r.shape(3) == 2,
+      "noise_covs: must have shape (N, K, 2, 2) = (" << n << ", " << k << ", 2, 2), got "
+                                                     << shape_str(r));
   for (const auto* a : {&z, &mu, &p, &w, &r}) check_finite(*a, "inputs");
   std::vector<Vec2> zs;
   std::vector<Gmm2> pred, noise;
@@ -336,8 +336,8 @@ void bind_track(py::module_& m) {
         "error_sigma (N) m: each fix's time-correlated error part (isotropic), the mixture then "
         "being the white part (error_share must be 0).");
   m.def("noise_scale_estimate", &noise_scale_py, py::arg("z"), py::arg("prior_mean"),
-        py::arg("prior_cov"), py::arg("noise_weights"), py::arg("noise_covs"),
-        py::arg("lo") = 0.25, py::arg("hi") = 4.0,
+        py::arg("prior_cov"), py::arg("noise_weights"), py::arg("noise_covs"), py::arg("lo") = 0.25,
+        py::arg("hi") = 4.0,
         "The online noise scale's estimate (TrackConfig.noise_scale_window; docs/filters.md, "
         "'Noise scale'): the MAP s in [lo, hi] of fixes z (N, 2) under N(prior_mean, prior_cov "
         "+ s^2 R_k) mixed by noise_weights (N, K) over noise_covs (N, K, 2, 2), with 1 % uniform "

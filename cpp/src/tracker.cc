@@ -181,8 +181,7 @@ class Tracker::Impl {
     final_.push_back(std::move(row));
   }
   [[nodiscard]] TrackerRow provisional();
-  void fill_noise(const StepRecord& s, double heading, StepNoise& out,
-                  bool scaled = true) const;
+  void fill_noise(const StepRecord& s, double heading, StepNoise& out, bool scaled = true) const;
   void learn_scale(const StepRecord& s);
   void add_prior(const Gaussian2& g) {
     sample_.a = {1.0};
@@ -245,8 +244,8 @@ class Tracker::Impl {
   std::deque<detail::ScaleSample> scale_win_;
   double scale_ = 1.0;
   detail::ScaleSample sample_;  // the fix being used, before its update
-  TrackerCounters n_;       // counts (filter and merges: see counters())
-  FilterCounters retired_;  // counters of filters replaced by a restart
+  TrackerCounters n_;           // counts (filter and merges: see counters())
+  FilterCounters retired_;      // counters of filters replaced by a restart
   std::int64_t retired_merges_ = 0;
   TrackerRow row_;      // the row being built
   FilterHolder coast_;  // the provisional rows' filter (none once a step is run through)

@@ -29,15 +29,15 @@ namespace kse::detail {
 // One fix as the noise-scale estimate keeps it.
 struct ScaleSample {
   Vec2 z = Vec2::Zero();
-  std::vector<double> a;   // the predicted measurement's weights
-  std::vector<Vec2> mu;    // ... means
-  std::vector<Mat2> p;     // ... covariances (without the fix's noise)
-  std::vector<double> w;   // the fix's white noise weights
-  std::vector<Mat2> r;     // ... covariances (inertial, unscaled)
+  std::vector<double> a;  // the predicted measurement's weights
+  std::vector<Vec2> mu;   // ... means
+  std::vector<Mat2> p;    // ... covariances (without the fix's noise)
+  std::vector<double> w;  // the fix's white noise weights
+  std::vector<Mat2> r;    // ... covariances (inertial, unscaled)
 };
 
 inline constexpr double kScaleOutlierShare = 0.01;
-inline constexpr double kScaleOutlierRadius = 1000.0;  // m
+inline constexpr double kScaleOutlierRadius = 1000.0;            // m
 inline constexpr double kScalePriorSigma = 0.69314718055994531;  // ln 2, on ln s
 
 // log[(1 - eps) p(z; s) + eps u] for s^2 = s2.
@@ -53,7 +53,8 @@ inline double scale_log_likelihood(const ScaleSample& q, double s2) {
       const Mat2 c = q.p[j] + s2 * q.r[k];
       const double det = c(0, 0) * c(1, 1) - c(0, 1) * c(1, 0);
       if (!(det > 0.0)) continue;
-      const double m = (c(1, 1) * d(0) * d(0) - 2.0 * c(0, 1) * d(0) * d(1) + c(0, 0) * d(1) * d(1)) / det;
+      const double m =
+          (c(1, 1) * d(0) * d(0) - 2.0 * c(0, 1) * d(0) * d(1) + c(0, 0) * d(1) * d(1)) / det;
       const double t = std::log(q.a[j] * q.w[k]) - kLog2Pi - 0.5 * std::log(det) - 0.5 * m;
       terms.push_back(t + std::log1p(-kScaleOutlierShare));
       best = std::max(best, terms.back());

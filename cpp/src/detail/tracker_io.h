@@ -275,8 +275,8 @@ void io(Ar& ar, TrackerRow& r) {
   for (bool* b : {&r.has_fix, &r.rejected, &r.initialized, &r.reinit, &r.restarted,
                   &r.restarted_consistent, &r.coasted, &r.has_ground_truth})
     ar(*b);
-  for (double* d :
-       {&r.nis, &r.noise_scale, &r.gate_statistic, &r.gate_threshold, &r.error, &r.level, &r.level_exact, &r.nees})
+  for (double* d : {&r.nis, &r.noise_scale, &r.gate_statistic, &r.gate_threshold, &r.error,
+                    &r.level, &r.level_exact, &r.nees})
     ar(*d);
   ar(r.mixture_weights);
   ar(r.mixture_means);
