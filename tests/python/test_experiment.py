@@ -37,13 +37,18 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     rows = table_rows(cfg)
     # paper layout: VAPOR, 3 baseline rows + per K: 2 (no gating) + 3 per gating level; then
     # the correlated-error rows: the baseline SPF and per K the SPF and GSF, at every level; then
-    # per K the SPF and GSF with the correlated part per regime, at every level
+    # per K the SPF and GSF with the correlated part per regime, at every level; then per K > 1
+    # one Gaussian with the mixture update, white and per regime, at every level
     paper = 1 + 3 + len(cfg.components) * (2 + 3 * 2)
     corr_rows = 3 + len(cfg.components) * 2 * 3
-    assert len(rows) == paper + corr_rows + len(cfg.components) * 2 * 3
+    regime_rows = len(cfg.components) * 2 * 3
+    one = sum(k > 1 for k in cfg.components) * 2 * 3
+    assert len(rows) == paper + corr_rows + regime_rows + one
     assert all("error_model" not in r for r in rows[:paper])
     assert all(r["error_model"] == "correlated" for r in rows[paper : paper + corr_rows])
-    assert all(r["error_model"] == "regime" for r in rows[paper + corr_rows :])
+    tail = rows[paper + corr_rows :]
+    assert all(r["error_model"] == "regime" for r in tail[:regime_rows])
+    assert all(r.get("max_components") == 1 for r in tail[regime_rows:])
     table = summary["table1"]
     assert [r["label"] for r in table] == [r["label"] for r in rows]
     for r in table:
@@ -452,6 +457,8 @@ def test_table_layout_is_the_papers() -> None:
     b, k = "baseline [chen2023]", "KSE-Net K=2"
     cb, ck = f"{b}, correlated fix errors", f"{k}, correlated fix errors"
     kr = f"{k}, correlated fix errors per regime"
+    k1 = f"{k}, one Gaussian, mixture update"
+    k1r = f"{k1}, correlated fix errors per regime"
     want = [
         ("VAPOR [zangeneh2023]", "vapor", "VAPOR GSF", "gsf", "none", 0.0),
         (b, "nkpm", "baseline SPF", "spf", "none", 0.0),
@@ -471,13 +478,25 @@ def test_table_layout_is_the_papers() -> None:
         (kr, "k2", "SPF + regime corr.", "spf", "chi2", 0.01),
         (kr, "k2", "GSF + regime corr.", "gsf", "none", 0.0),
         (kr, "k2", "GSF + regime corr.", "gsf", "mixture_chi2", 0.01),
+        (k1, "k2", "SPF, mixture update", "gsf", "none", 0.0),
+        (k1, "k2", "SPF, mixture update", "gsf", "mixture_chi2", 0.01),
+        (k1r, "k2", "SPF, mixture update + regime corr.", "gsf", "none", 0.0),
+        (k1r, "k2", "SPF, mixture update + regime corr.", "gsf", "mixture_chi2", 0.01),
     ]
     rows = table_rows(cfg)
     got = [
         (r["group"], r["mixture"], r["label"], r["filter"], r["gating"], r["level"]) for r in rows
     ]
     assert got == want
-    assert [r.get("error_model") for r in rows] == [None] * 8 + ["correlated"] * 6 + ["regime"] * 4
+    assert [r.get("error_model") for r in rows] == (
+        [None] * 8 + ["correlated"] * 6 + ["regime"] * 4 + [None] * 2 + ["regime"] * 2
+    )
+    # the one-Gaussian rows cap the GSF's bank at one component; no other row sets it
+    assert [r.get("max_components") for r in rows] == [None] * 18 + [1] * 4
+    # for K = 1 they would be the SPF rows themselves: not laid out
+    assert not any(
+        "mixture update" in r["label"] for r in table_rows(ExperimentConfig(components=[1]))
+    )
     # vapor off (or a dataset kse.sim did not write): the same rows without row 1
     assert table_rows(ExperimentConfig(components=[2], levels=[0.0, 0.01], vapor=False)) == (
         table_rows(cfg, vapor=False)
