@@ -1,5 +1,8 @@
 # SPDX-License-Identifier: Apache-2.0
 import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -28,3 +31,27 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.path.name in ONCE_PER_MAKE_TEST:
             item.add_marker(pytest.mark.once_per_make_test)
+
+
+@pytest.fixture(scope="session")
+def cluster() -> Iterator[Any]:
+    """A local Ray cluster of 2 CPUs whose workers import this kse (its folders put on their
+    PYTHONPATH as absolute paths), shared by every module that asks for it; one this process
+    already runs is used as it is."""
+    import ray
+
+    import kse
+
+    here = [str(Path(kse.__file__).parents[1]), str(Path(kse._core.__file__).parents[1])]
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([*here, *(old or "").split(":")]))
+    owned = not ray.is_initialized()
+    if owned:
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield ray
+    if owned:
+        ray.shutdown()
+    if old is None:
+        del os.environ["PYTHONPATH"]
+    else:
+        os.environ["PYTHONPATH"] = old

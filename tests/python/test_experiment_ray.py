@@ -8,15 +8,12 @@ from kse.net.repro import pin_cpu_kernels
 pin_cpu_kernels()  # before this process's torch runs a kernel (docs/kse-net.md)
 
 import json  # noqa: E402
-import os  # noqa: E402
 import sys  # noqa: E402
-from collections.abc import Iterator  # noqa: E402
 from pathlib import Path  # noqa: E402
 from typing import Any  # noqa: E402
 
 import pytest  # noqa: E402
 
-import kse  # noqa: E402
 from kse.cli import main as kse_main  # noqa: E402
 from kse.experiment import ExperimentConfig, run_experiment  # noqa: E402
 from kse.experiment.config import CONFIG_DIR  # noqa: E402
@@ -31,27 +28,6 @@ FAST: dict[str, Any] = {
     "threads": 1,
 }
 VOLATILE = ("timings", "wall_s")  # summary.json's clock readings
-
-
-@pytest.fixture(scope="module")
-def cluster() -> Iterator[Any]:
-    """A local Ray cluster of 2 CPUs whose workers import this kse (absolute paths); one this
-    session already runs is used as it is."""
-    import ray
-
-    if ray.is_initialized():
-        yield ray
-        return
-    here = [str(Path(kse.__file__).parents[1]), str(Path(kse._core.__file__).parents[1])]
-    old = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([*here, *(old or "").split(":")]))
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-    if old is None:
-        del os.environ["PYTHONPATH"]
-    else:
-        os.environ["PYTHONPATH"] = old
 
 
 @pytest.fixture(scope="module")

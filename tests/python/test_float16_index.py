@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,10 +16,8 @@ from typing import Any
 import h5py
 import numpy as np
 import pytest
-import ray
 from ray import cloudpickle
 
-import kse
 from kse.app.engines import RayEngine
 from kse.cli import main as kse_main
 from kse.frontend import PngLabels, SiftExtractor, VladConfig, build_index, read_manifest
@@ -48,25 +45,6 @@ def _hashes(folder: Path) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file()
     }
-
-
-@pytest.fixture(scope="module")
-def cluster() -> Any:
-    """A local Ray cluster of 2 CPUs whose workers import this kse (that of another module
-    where one is running in the session)."""
-    here = [str(Path(kse.__file__).parents[1]), str(Path(kse._core.__file__).parents[1])]
-    old = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([*here, *(old or "").split(":")]))
-    owned = not ray.is_initialized()
-    if owned:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    if owned:
-        ray.shutdown()
-    if old is None:
-        del os.environ["PYTHONPATH"]
-    else:
-        os.environ["PYTHONPATH"] = old
 
 
 @pytest.fixture(scope="module")

@@ -19,10 +19,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-import ray
 from ray import cloudpickle
 
-import kse
 from kse.app.engines import RayEngine, WorkerEnvironmentError, make_engine
 from kse.cli import main as kse_main
 from kse.frontend import PngLabels, SiftExtractor, VladConfig, read_manifest
@@ -49,21 +47,6 @@ def _hashes(folder: Path) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file()
     }
-
-
-@pytest.fixture(scope="session")
-def cluster() -> Any:
-    """A local Ray cluster of 2 CPUs whose workers import this kse (absolute paths)."""
-    here = [str(Path(kse.__file__).parents[1]), str(Path(kse._core.__file__).parents[1])]
-    old = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([*here, *(old or "").split(":")]))
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    ray.shutdown()
-    if old is None:
-        del os.environ["PYTHONPATH"]
-    else:
-        os.environ["PYTHONPATH"] = old
 
 
 @pytest.fixture(scope="module")

@@ -17,10 +17,8 @@ from typing import Any
 
 import numpy as np
 import pytest
-import ray
 from ray import cloudpickle
 
-import kse
 import kse.app.engines as engines
 from kse.app.engines import RayEngine
 from kse.cli import main as kse_main
@@ -44,25 +42,6 @@ def _hashes(folder: Path, skip: str | None = None) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file() and (skip is None or p.relative_to(folder).parts[0] != skip)
     }
-
-
-@pytest.fixture(scope="module")
-def cluster() -> Any:
-    """A local Ray cluster of 2 CPUs whose workers import this kse (that of test_scale_out.py
-    where it runs first in the session)."""
-    here = [str(Path(kse.__file__).parents[1]), str(Path(kse._core.__file__).parents[1])]
-    old = os.environ.get("PYTHONPATH")
-    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys([*here, *(old or "").split(":")]))
-    owned = not ray.is_initialized()
-    if owned:
-        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-    yield ray
-    if owned:
-        ray.shutdown()
-    if old is None:
-        del os.environ["PYTHONPATH"]
-    else:
-        os.environ["PYTHONPATH"] = old
 
 
 @pytest.fixture(scope="module")
