@@ -7,7 +7,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-__all__ = ["HelpFormatter"]
+__all__ = ["HelpFormatter", "int_at_least"]
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -32,3 +32,18 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         ):
             return action.help
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
+
+
+def int_at_least(low: int) -> Any:
+    """An argparse ``type``: an integer >= ``low`` (argparse names the option in its error)."""
+
+    def parse(value: str) -> int:
+        try:
+            n = int(value)
+        except ValueError:
+            n = low - 1
+        if n < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {value!r}")
+        return n
+
+    return parse

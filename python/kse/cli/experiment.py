@@ -8,6 +8,8 @@ import json
 import time
 from pathlib import Path
 
+from kse.cli._help import int_at_least
+
 
 def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default: runs/<profile>)")
@@ -59,7 +61,7 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:  # type: ignor
     p.add_argument("--dataset", default=None, help="use this dataset folder, do not simulate")
     p.add_argument(
         "--seeds",
-        type=_positive,
+        type=int_at_least(1),
         default=1,
         metavar="N",
         help="train KSE-Net with N training seeds (the config's seed, +1, ...) and report its "
@@ -80,16 +82,6 @@ def register_experiment(sub: argparse._SubParsersAction) -> None:  # type: ignor
     )
     _common(p)
     p.set_defaults(func=_run_experiment)
-
-
-def _positive(value: str) -> int:
-    try:
-        n = int(value)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value!r}") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value!r}")
-    return n
 
 
 def _overrides(args: argparse.Namespace) -> dict[str, object]:

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from kse.cli._help import int_at_least
 from kse.track.configure import RECOMMENDED, configuration_line
 
 __all__ = [
@@ -22,17 +23,6 @@ __all__ = [
     "error_settings",
     "register_track",
 ]
-
-
-def _window(text: str) -> int:
-    """--noise-scale: a whole number of fixes >= 0."""
-    try:
-        w = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a whole number of fixes, got {text!r}") from None
-    if w < 0:
-        raise argparse.ArgumentTypeError(f"must be >= 0 (0 = off), got {w}")
-    return w
 
 
 def add_filter_args(p: argparse.ArgumentParser) -> None:
@@ -51,7 +41,7 @@ def add_filter_args(p: argparse.ArgumentParser) -> None:
     # TrackConfig.noise_scale_window: 20 for a model from another domain on sparse fixes with
     # the GSF; it hurts dense time-correlated fixes (docs/filters.md, "Noise scale")
     p.add_argument(
-        "--noise-scale", type=_window, default=0, metavar="W",
+        "--noise-scale", type=int_at_least(0), default=0, metavar="W",
         help="online sigma scale, W fixes (0 = off)",
     )  # fmt: skip
 
