@@ -17,6 +17,7 @@ import pytest
 from kse.eval.confidence import (
     ConfidenceInputs,
     average_precision,
+    choose_primary,
     evaluate_confidence,
     expected_calibration_error,
     fit_sue_slope,
@@ -364,6 +365,64 @@ def test_evaluate_confidence_rows_are_the_direct_measures(tmp_path: Path) -> Non
     files = plot_pr_curves(res, tmp_path)
     assert files == ["pr_night.png"] and (tmp_path / files[0]).stat().st_size > 1000
     assert set(res.to_json()) >= {"rows", "goal", "sue_slope", "notes", "ece_bins"}
+
+
+def _two_models(name: str, seed: int, informative: str) -> ConfidenceInputs:
+    """A traversal with two KSE-Net outputs: the ``informative`` one widens with the fix error,
+    the other one is drawn independently of it."""
+    inp = _inputs(name, seed)
+    rng = np.random.default_rng(seed + 100)
+    n = len(inp.error_m)
+    good = inp.mixtures["KSE-Net K=1"]
+    noise = np.stack([np.ones(n), *(rng.uniform(0.5, 8.0, (2, n))), np.zeros(n)], axis=1)
+    bad = noise[:, None, :]
+    inp.mixtures = {"KSE-Net K=3": bad if informative == "K=1" else good,
+                    "KSE-Net K=1": good if informative == "K=1" else bad}  # fmt: skip
+    return inp
+
+
+def test_choose_primary_is_the_best_mean_held_out_auc_pr() -> None:
+    """The primary score is chosen on the held-out drives by the mean of their AUC-PRs, each
+    AUC-PR against the brute-force oracle; it follows the held-out drives, not the evaluated
+    ones; no held-out mixtures: the first label's mass, with a note."""
+    fit = [_two_models("val_a", 4, "K=1"), _two_models("val_b", 5, "K=1")]
+    labels = ["KSE-Net K=3", "KSE-Net K=1"]
+    name, mean = choose_primary(fit, labels, 5.0)
+    want = {}
+    for lab in labels:
+        for kind, fn in (
+            ("mass", lambda p: mass_within(p, 5.0)),
+            ("-trace", lambda p: -mixture_trace(p)),
+        ):
+            aps = []
+            for f in fit:
+                ok = np.isfinite(f.error_m)
+                aps.append(_oracle_ap(fn(f.mixtures[lab])[ok], f.error_m[ok] <= 5.0))
+            want[f"{lab} {kind}"] = float(np.mean(aps))
+    assert mean == pytest.approx(want, abs=1e-9)
+    assert name == max(want, key=lambda k: want[k]) and name.startswith("KSE-Net K=1")
+    # the evaluated drive favours K=3; the choice does not look at it
+    ev = _two_models("eval_a", 6, "K=3")
+    res = evaluate_confidence([ev], fit, taus=(5.0,))
+    assert res.primary["5"] == name and res.primary_fit["5"] == pytest.approx(want, abs=1e-9)
+    assert {g["kse"] for g in res.goal if g["tau_m"] == 5.0} == {name}
+    assert f"chosen on the held-out drives, is {name}" in "; ".join(res.notes)
+    assert res.to_json()["primary"]["5"] == name
+    # ties keep the first name (the largest K's mass); no held-out mixtures: that mass
+    same = _inputs("val_same", 4)
+    same.mixtures = {lab: same.mixtures["KSE-Net K=1"] for lab in labels}
+    assert choose_primary([same], labels, 5.0)[0] == "KSE-Net K=3 mass"
+    bare = _inputs("val_bare", 4)
+    bare.mixtures = {}
+    assert choose_primary([bare], labels, 5.0) == (None, {})
+    res = evaluate_confidence([ev], [bare], taus=(5.0,))
+    assert res.primary["5"] == "KSE-Net K=3 mass"
+    assert "(no held-out drive with KSE-Net's mixtures, a right and a wrong fix)" in "; ".join(
+        res.notes
+    )
+    # a held-out drive without a wrong fix cannot choose
+    allright = _two_models("val_right", 4, "K=1")
+    assert choose_primary([allright], labels, 1e6) == (None, {})
 
 
 def test_evaluate_confidence_skips_missing_fields_with_a_note() -> None:

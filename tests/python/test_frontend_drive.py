@@ -1117,3 +1117,60 @@ def test_localizer_prior_skips_candidates_outside_its_region(
     for bad, msg in [("gps", "prior: must be None, 'track'"), (([0, 0], -cov), "positive def")]:
         with pytest.raises(ValueError, match=msg):
             plain.localize(q.paths[6], float(q.t[6]), root=drive["m"].root, prior=bad)
+
+
+@pytest.mark.filterwarnings("ignore:no semantic labels")
+def test_kse_evaluate_on_a_folder_that_kse_match_wrote(
+    drive: dict[str, Any], tmp_path: Path
+) -> None:
+    """The confidence report on real-image output: ``kse match`` writes eval and val drives
+    (with verified inlier counts and the retrieval fields), ``kse evaluate`` scores them with
+    an exported model, every baseline included; n_kpm's and the inliers' AUC-PR equal
+    scikit-learn's on the dataset's own fields, and the primary score is chosen on the val drive."""
+    from sklearn.metrics import average_precision_score
+
+    from kse.net.model import KseNet, ModelConfig
+    from kse.net.predictor import export_model
+
+    out, m = drive["out"], drive["m"]
+    by = {t.name: t for t in m.select("query")}
+    ds = tmp_path / "ds"
+    common = ["--index", str(out / "index"), "--images", str(out), "--labels", str(out / "labels"),
+              "--out", str(ds), "--top-n", str(TOP_N), "--no-progress"]  # fmt: skip
+    for names, split in ((["eval_sunny", "eval_night"], "eval"), (["eval_snowy"], "val")):
+        write_manifest(tmp_path / f"{split}.csv", [by[n] for n in names], frame=m.frame)
+        assert kse_main(["match", "--manifest", str(tmp_path / f"{split}.csv"), "--split",
+                         split, *common]) == 0  # fmt: skip
+    torch.manual_seed(0)
+    model = KseNet(ModelConfig(k=2, len=32, point_widths=(8, 16), head_widths=(16,))).eval()
+    model_path = export_model(model, tmp_path / "m.pt")
+    taus = ["--tau", "25", "--tau", "5", "--tau", "2"]
+    assert kse_main(["evaluate", str(ds), "--model", str(model_path), "--out",
+                     str(tmp_path / "o"), *taus]) == 0  # fmt: skip
+    got = json.loads((tmp_path / "o" / "confidence.json").read_text())
+    scores = {r["score"] for r in got["rows"]}
+    assert {"n_kpm", "inliers", "inlier ratio", "L2 (-d1)", "PA (-d1/d2)"} <= scores
+    assert {"KSE-Net K=2 mass", "KSE-Net K=2 -trace", "random"} <= scores
+    data = Dataset.open(ds)
+    checked = 0
+    for name in ("eval_sunny", "eval_night"):
+        tr = data.load(name)
+        ok = np.all(np.isfinite(tr.fix_xy), axis=1)
+        err = np.hypot(*(tr.gt_xy - tr.fix_xy)[ok].T)
+        want = {"n_kpm": tr.n_kpm[ok].astype(float),
+                "inliers": np.where(tr.n_inliers >= 0, tr.n_inliers, -np.inf)[ok]}  # fmt: skip
+        for tau in (25.0, 5.0, 2.0):
+            y = err <= tau
+            if y.all() or not y.any():
+                continue  # one class: AUC-PR says nothing
+            for score, s in want.items():
+                row = next(r for r in got["rows"] if r["traversal"] == name
+                           and r["tau_m"] == tau and r["score"] == score)  # fmt: skip
+                assert row["auc_pr"] == pytest.approx(average_precision_score(y, s), abs=1e-9)
+                checked += 1
+    assert checked >= 2  # a (drive, tau) with right and wrong fixes: both scores checked
+    assert got["fit_split"] == "val" and set(got["primary"]) == {"25", "5", "2"}
+    assert all(p is not None and p.startswith("KSE-Net K=2") for p in got["primary"].values())
+    assert (tmp_path / "o" / "pr_sunny.png").is_file() and (
+        tmp_path / "o" / "pr_night.png"
+    ).is_file()

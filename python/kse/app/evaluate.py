@@ -75,8 +75,9 @@ def evaluate_dataset(
     tolerance_m: float | None = None,
     device: str = "cpu",
 ) -> tuple[ConfidenceResult, dict[str, Any]]:
-    """Evaluate the query traversals of ``split`` (SUE's slope fitted on ``fit_split``; the
-    training drives when the dataset has none of it, with a note); writes confidence.json,
+    """Evaluate the query traversals of ``split`` (SUE's slope and the primary KSE-Net score
+    fitted on ``fit_split``, never on ``split``; the training drives when the dataset has none
+    of it, with a note); writes confidence.json,
     confidence.md and pr_<condition>.png into ``out_dir``. Returns the result and the paths."""
     ds = Dataset.open(dataset)
     tol = tolerance_m if tolerance_m is not None else dataset_tolerance(ds)
@@ -86,11 +87,13 @@ def evaluate_dataset(
     if not mixtures:
         raise ValueError(f"{ds.root}: split: the dataset has no {split!r} query traversals")
     ev = [ConfidenceInputs.from_traversal(tr, mixtures[tr.name], tol) for tr in ds.queries(split)]
-    fit = [ConfidenceInputs.from_traversal(tr) for tr in ds.queries(split=fit_split)]
     extra = []
-    if not fit and fit_split != "train":
-        fit = [ConfidenceInputs.from_traversal(tr) for tr in ds.queries(split="train")]
-        extra.append(f"SUE's slope fitted on the train drives (the dataset has no {fit_split!r})")
+    if not ds.queries(split=fit_split) and fit_split != "train":
+        extra.append(f"SUE's slope and the primary score fitted on the train drives (the "
+                     f"dataset has no {fit_split!r})")  # fmt: skip
+        fit_split = "train"
+    fit_mix = model_mixtures(ds, models, fit_split, device)
+    fit = [ConfidenceInputs.from_traversal(tr, fit_mix[tr.name]) for tr in ds.queries(fit_split)]
     res = evaluate_confidence(ev, fit, taus)
     res.notes[:0] = extra
     out = Path(out_dir)

@@ -32,7 +32,8 @@ def register_evaluate(subparsers: Any) -> None:
     p.add_argument(
         "--fit-split",
         default="val",
-        help="split SUE's slope is fitted on (default val; train if there is none)",
+        help="split SUE's slope and the primary KSE-Net score are fitted on (default val; train "
+        "if there is none)",
     )
     p.add_argument(
         "--tau",

@@ -35,6 +35,7 @@ __all__ = [
     "ConfidenceInputs",
     "ConfidenceResult",
     "average_precision",
+    "choose_primary",
     "evaluate_confidence",
     "expected_calibration_error",
     "fit_sue_slope",
@@ -374,8 +375,9 @@ def expected_calibration_error(
 @dataclass
 class ConfidenceInputs:
     """What the scores of one query traversal read. ``error_m`` (N,): |r_gt - r_hat| in metres,
-    NaN where there is no fix; ``mixtures``: label -> (N, K, 4) predicted mixtures (the first
-    label's mass is the primary KSE-Net score); the optional fields are None where the dataset
+    NaN where there is no fix; ``mixtures``: label -> (N, K, 4) predicted mixtures (the
+    primary KSE-Net score is chosen among them on the held-out drives, choose_primary; the
+    first label's mass where it cannot be); the optional fields are None where the dataset
     lacks them (docs/dataset-format.md), and the scores that need them are skipped."""
 
     name: str
@@ -440,12 +442,19 @@ class ConfidenceResult:
     slopes: dict[str, float | None]
     notes: list[str]
     curves: dict[tuple[str, float, str], tuple[np.ndarray, np.ndarray]] = field(repr=False)
+    # per tau ("25", "5", ...): the primary KSE-Net score (chosen on the held-out drives where
+    # they carry KSE-Net's mixtures, choose_primary) and the mean held-out AUC-PR of every
+    # KSE-Net score it was chosen from (empty where it was not chosen)
+    primary: dict[str, str | None] = field(default_factory=dict)
+    primary_fit: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         """The result as strict JSON (NaN -> null), without the curves."""
         return {
             "rows": [{k: _finite_or_none(v) for k, v in r.items()} for r in self.rows],
             "goal": self.goal,
+            "primary": self.primary,
+            "primary_fit_auc_pr": self.primary_fit,
             "sue_slope": self.slopes,
             "notes": self.notes,
             "ece_bins": ECE_BINS,
@@ -566,18 +575,54 @@ def _random_row(inp: ConfidenceInputs, tau: float, y: np.ndarray) -> dict[str, A
     }  # fmt: skip
 
 
-def _goal(rows: list[dict[str, Any]], primary: str | None) -> list[dict[str, Any]]:
+def _kse_score_names(labels: Sequence[str]) -> list[str]:
+    """KSE-Net's scores in their order of preference on ties: per mixture label (the first,
+    the largest K, first) its mass, then its -trace."""
+    return [f"{label} {kind}" for label in labels for kind in ("mass", "-trace")]
+
+
+def choose_primary(
+    fit_inputs: Sequence[ConfidenceInputs], labels: Sequence[str], tau: float
+) -> tuple[str | None, dict[str, float]]:
+    """The primary KSE-Net score for "fix within tau", chosen on held-out drives: of every
+    label's mass and -trace, the one with the highest mean AUC-PR over the ``fit_inputs`` that
+    carry every label's mixtures and hold a right and a wrong fix (each drive weighs the same;
+    ties keep the earlier name of ``_kse_score_names``). Returns (name, the mean AUC-PR of each
+    candidate); (None, {}) where no held-out drive can choose (the caller keeps the first
+    label's mass). The choice never sees the evaluated drives."""
+    names = _kse_score_names(labels)
+    use = [f for f in fit_inputs if labels and all(lab in f.mixtures for lab in labels)]
+    aps: dict[str, list[float]] = {n: [] for n in names}
+    for f in use:
+        ok = f.has_fix
+        y = f.error_m[ok] <= tau
+        if y.all() or not y.any():
+            continue
+        for label in labels:
+            par = np.asarray(f.mixtures[label])[ok]
+            aps[f"{label} mass"].append(average_precision(mass_log_odds(par, tau), y))
+            aps[f"{label} -trace"].append(average_precision(_neg_trace(par), y))
+    if not aps or not aps[names[0]]:
+        return None, {}
+    mean = {n: float(np.mean(v)) for n, v in aps.items()}
+    return max(names, key=lambda n: (mean[n], -names.index(n))), mean
+
+
+def _goal(rows: list[dict[str, Any]], primary: Mapping[str, str | None]) -> list[dict[str, Any]]:
+    """Per traversal and tau: the primary KSE-Net score (``primary[f"{tau:g}"]``) against the
+    best baseline."""
     out = []
     keys = sorted({(r["traversal"], r["tau_m"]) for r in rows}, key=lambda k: (k[0], -k[1]))
     for trav, tau in keys:
         sel = [r for r in rows if (r["traversal"], r["tau_m"]) == (trav, tau)]
-        kse = next((r for r in sel if r["score"] == primary), None)
+        name = primary.get(f"{tau:g}")
+        kse = next((r for r in sel if r["score"] == name), None)
         base = [r for r in sel if r["kind"] == "baseline" and np.isfinite(r["auc_pr"])]
         if kse is None or not base or not np.isfinite(kse["auc_pr"]):
             continue
         best = max(base, key=lambda r: r["auc_pr"])
         out.append({
-            "traversal": trav, "condition": sel[0]["condition"], "tau_m": tau, "kse": primary,
+            "traversal": trav, "condition": sel[0]["condition"], "tau_m": tau, "kse": name,
             "kse_auc_pr": kse["auc_pr"], "best_baseline": best["score"],
             "best_baseline_auc_pr": best["auc_pr"], "met": kse["auc_pr"] >= best["auc_pr"],
         })  # fmt: skip
@@ -591,7 +636,9 @@ def evaluate_confidence(
 ) -> ConfidenceResult:
     """AUC-PR, R@100P and ECE of every score for "fix within tau" per evaluation traversal and
     tau (``taus`` plus the traversal's own tolerance where it has one). SUE's slope is fitted
-    per tau on ``fit_inputs`` only (the held-out val drives), never on the evaluated ones."""
+    per tau on ``fit_inputs`` only (the held-out val drives), never on the evaluated ones, and
+    so is the primary KSE-Net score of the goal (choose_primary: ``fit_inputs`` then need the
+    same mixture labels as ``eval_inputs``; without them it is the first label's mass)."""
     if not eval_inputs:
         raise ValueError("eval_inputs: no traversal to evaluate")
     for t in taus:
@@ -612,9 +659,34 @@ def evaluate_confidence(
                     p, r, _ = precision_recall_curve(s, y)
                     curves[(inp.name, tau, name)] = (p, r)
             rows.append(_random_row(inp, tau, y))
-    primary = next((f"{label} mass" for label in eval_inputs[0].mixtures), None)
-    notes = _notes(eval_inputs, slopes)
-    return ConfidenceResult(rows, _goal(rows, primary), slopes, notes, curves)
+    primary, fitted, chosen = _primaries(eval_inputs, fit_inputs, all_taus)
+    notes = _notes(eval_inputs, slopes) + chosen
+    return ConfidenceResult(rows, _goal(rows, primary), slopes, notes, curves, primary, fitted)
+
+
+def _primaries(
+    eval_inputs: Sequence[ConfidenceInputs], fit_inputs: Sequence[ConfidenceInputs],
+    taus: Sequence[float],
+) -> tuple[dict[str, str | None], dict[str, dict[str, float]], list[str]]:  # fmt: skip
+    """Per tau the primary KSE-Net score (choose_primary on the held-out drives; the first
+    label's mass where they cannot choose), the held-out AUC-PRs, and a note per tau."""
+    labels = list(eval_inputs[0].mixtures)
+    primary: dict[str, str | None] = {}
+    fitted: dict[str, dict[str, float]] = {}
+    notes: list[str] = []
+    for tau in taus:
+        key = f"{tau:g}"
+        name, mean = choose_primary(fit_inputs, labels, tau)
+        if name is None:
+            primary[key] = f"{labels[0]} mass" if labels else None
+            if labels:
+                notes.append(f"tau {key} m: the primary score is {primary[key]} (no held-out "
+                             "drive with KSE-Net's mixtures, a right and a wrong fix)")  # fmt: skip
+            continue
+        primary[key], fitted[key] = name, mean
+        notes.append(f"tau {key} m: the primary score, chosen on the held-out drives, is {name} "
+                     f"(their mean AUC-PR {mean[name]:.4f})")  # fmt: skip
+    return primary, fitted, notes
 
 
 # ----------------------------------------------------------------------------------------------
@@ -666,13 +738,17 @@ def _goal_lines(result: ConfidenceResult) -> str:
     if not result.goal:
         return "Goal (KSE-Net's AUC-PR >= the best baseline's): not evaluated (no KSE-Net score)."
     met = sum(g["met"] for g in result.goal)
+    names = list(dict.fromkeys(g["kse"] for g in result.goal))
+    one = len(names) == 1
     parts = [
-        f"{g['condition']} {g['tau_m']:g} m: {_fmt(g['kse_auc_pr'])} vs {g['best_baseline']} "
-        f"{_fmt(g['best_baseline_auc_pr'])} {'met' if g['met'] else 'NOT met'}"
+        f"{g['condition']} {g['tau_m']:g} m: {'' if one else g['kse'] + ' '}"
+        f"{_fmt(g['kse_auc_pr'])} vs {g['best_baseline']} {_fmt(g['best_baseline_auc_pr'])} "
+        f"{'met' if g['met'] else 'NOT met'}"
         for g in result.goal
     ]
+    which = names[0] if one else "the primary KSE-Net score of each tau"
     return (
-        f"Goal ({result.goal[0]['kse']} AUC-PR >= the best baseline's): met in {met} of "
+        f"Goal ({which} AUC-PR >= the best baseline's): met in {met} of "
         f"{len(result.goal)} (condition, tau): " + "; ".join(parts) + "."
     )
 

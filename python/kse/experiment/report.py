@@ -33,9 +33,10 @@ def confidence_section(
     eval_q: list[Query], fit_q: list[Query], mixtures: Any, cfg: ExperimentConfig, out: Path
 ) -> dict[str, Any]:
     """Beside Table I: is this fix right? AUC-PR, R@100P and ECE of KSE-Net's mass within tau
-    (the largest K first: the primary score) and the baselines per evaluation drive
-    (kse.eval.confidence, docs/confidence.md); SUE's slope fitted on ``fit_q`` (the val
-    drives). Writes confidence.json, confidence.md, pr_<condition>.png; returns the summary."""
+    and -trace (per K, the largest first) and the baselines per evaluation drive
+    (kse.eval.confidence, docs/confidence.md); SUE's slope and the primary KSE-Net score
+    (choose_primary) fitted on ``fit_q`` (the val drives), never on ``eval_q``. Writes
+    confidence.json, confidence.md, pr_<condition>.png; returns the summary."""
     from kse.eval.confidence import (
         ConfidenceInputs,
         evaluate_confidence,
@@ -45,11 +46,13 @@ def confidence_section(
     from kse.io.atomic import write_json_atomic
 
     ks = sorted(cfg.components, reverse=True)
-    ev = [
-        ConfidenceInputs.from_traversal(q.tr, {f"KSE-Net K={k}": mixtures(q, f"k{k}") for k in ks})
-        for q in eval_q
-    ]
-    res = evaluate_confidence(ev, [ConfidenceInputs.from_traversal(q.tr) for q in fit_q])
+
+    def inputs(q: Query) -> ConfidenceInputs:
+        return ConfidenceInputs.from_traversal(
+            q.tr, {f"KSE-Net K={k}": mixtures(q, f"k{k}") for k in ks}
+        )
+
+    res = evaluate_confidence([inputs(q) for q in eval_q], [inputs(q) for q in fit_q])
     md = format_confidence_table(res)
     figures = plot_pr_curves(res, out)
     write_json_atomic(out / "confidence.json", {**res.to_json(), "figures": figures})
