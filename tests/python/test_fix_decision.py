@@ -166,7 +166,15 @@ def test_front_end_applies_the_rule_and_keeps_its_statistic(
     res = QueryResults.concat([a, b])
     assert res.other_inliers.tolist() == [a.other_inliers[0], b.other_inliers[0]]
     assert res.row(1).other_inliers.tolist() == [b.other_inliers[0]]
-    kept = ("fix_xy", "ref", "n_kpm", "similarity", "image_size", "offsets", *pipeline._PER_MATCH)
+    kept = (
+        "fix_xy",
+        "ref",
+        "n_kpm",
+        "similarity",
+        "image_size",
+        "offsets",
+        *pipeline.PER_MATCH_FIELDS,
+    )
     assert QueryResults(**{k: getattr(res, k) for k in kept}).other_inliers.tolist() == [-1, -1]
 
 

@@ -33,7 +33,7 @@ from kse.frontend import (
     write_manifest,
 )
 from kse.frontend.matching import MnnRatioMatcher
-from kse.frontend.pipeline import _PER_MATCH, _PER_QUERY
+from kse.frontend.pipeline import PER_MATCH_FIELDS, PER_QUERY_FIELDS
 from kse.io.dataset import Dataset
 from kse.sim import SimConfig, build_world
 from kse.sim.render import render_traversals
@@ -858,7 +858,7 @@ def test_batched_matcher_equals_per_pair_on_the_drive(drive: dict[str, Any]) -> 
         matcher=_PerPairMatcher(), jobs=1,
     )  # fmt: skip
     want = drive["res"]["eval_sunny"]
-    for key in (*_PER_QUERY, "offsets", *_PER_MATCH):
+    for key in (*PER_QUERY_FIELDS, "offsets", *PER_MATCH_FIELDS):
         np.testing.assert_array_equal(getattr(res, key), getattr(want, key), err_msg=key)
 
 

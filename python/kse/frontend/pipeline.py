@@ -41,6 +41,8 @@ from kse.io.dataset import Dataset, Traversal, retrieval_dist_from_cosine
 
 __all__ = [
     "DEFAULT_MIN_INLIERS",
+    "PER_MATCH_FIELDS",
+    "PER_QUERY_FIELDS",
     "QueryResults",
     "default_jobs",
     "localize_images",
@@ -56,11 +58,12 @@ __all__ = [
 # The fewest verified inliers for a fix (docs/frontend.md: chosen on rendered drives).
 DEFAULT_MIN_INLIERS = 25
 
-_PER_QUERY = (
+# QueryResults' per-query arrays and per-match arrays (the shard files and concat use them)
+PER_QUERY_FIELDS = (
     "fix_xy", "ref", "n_kpm", "similarity", "image_size", "n_inliers", "inlier_ratio",
     "cand_ref", "cand_inliers", "cand_sim", "other_inliers",
 )  # fmt: skip
-_PER_MATCH = ("kp_q", "kp_r", "scores", "class_q", "class_r")
+PER_MATCH_FIELDS = ("kp_q", "kp_r", "scores", "class_q", "class_r")
 
 
 @dataclass
@@ -114,21 +117,23 @@ class QueryResults:
         """Query i alone."""
         a, b = int(self.offsets[i]), int(self.offsets[i + 1])
         return QueryResults(
-            **{k: getattr(self, k)[i : i + 1] for k in _PER_QUERY},
+            **{k: getattr(self, k)[i : i + 1] for k in PER_QUERY_FIELDS},
             offsets=np.array([0, b - a], np.int64),
-            **{k: getattr(self, k)[a:b] for k in _PER_MATCH},
+            **{k: getattr(self, k)[a:b] for k in PER_MATCH_FIELDS},
         )
 
     def without_fix(self) -> QueryResults:
         """These queries with no fix (NaN, reference -1, no matches; inliers kept)."""
         n = len(self)
         return QueryResults(
-            **{k: getattr(self, k) for k in _PER_QUERY if k not in ("fix_xy", "ref", "n_kpm")},
+            **{
+                k: getattr(self, k) for k in PER_QUERY_FIELDS if k not in ("fix_xy", "ref", "n_kpm")
+            },
             fix_xy=np.full((n, 2), np.nan),
             ref=np.full(n, -1, np.int64),
             n_kpm=np.zeros(n, np.int64),
             offsets=np.zeros(n + 1, np.int64),
-            **{k: getattr(self, k)[:0] for k in _PER_MATCH},
+            **{k: getattr(self, k)[:0] for k in PER_MATCH_FIELDS},
         )
 
     @property
@@ -144,7 +149,7 @@ class QueryResults:
         def pad(a: np.ndarray, fill: float = -1) -> np.ndarray:
             return np.pad(a, ((0, 0), (0, width - a.shape[1])), constant_values=fill)
 
-        per = {k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_QUERY[:7]}
+        per = {k: np.concatenate([getattr(p, k) for p in parts]) for k in PER_QUERY_FIELDS[:7]}
         for k in ("cand_ref", "cand_inliers"):
             per[k] = np.concatenate([pad(getattr(p, k)) for p in parts])
         per["cand_sim"] = np.concatenate([pad(p.cand_sim, np.nan) for p in parts])
@@ -153,18 +158,21 @@ class QueryResults:
         return cls(
             **per,  # type: ignore[arg-type]
             offsets=np.concatenate([[0], np.cumsum(n_kpm)]).astype(np.int64),
-            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in _PER_MATCH},
+            **{k: np.concatenate([getattr(p, k) for p in parts]) for k in PER_MATCH_FIELDS},
         )
 
     def save(self, path: Path) -> None:
         with atomic_write(path, "wb") as fh:
-            np.savez(fh, **{k: getattr(self, k) for k in (*_PER_QUERY, "offsets", *_PER_MATCH)})
+            np.savez(
+                fh,
+                **{k: getattr(self, k) for k in (*PER_QUERY_FIELDS, "offsets", *PER_MATCH_FIELDS)},
+            )
 
     @classmethod
     def load(cls, path: Path) -> QueryResults:
         """Files written before verification (no n_inliers, ...) load with their defaults."""
         z = np.load(path, allow_pickle=False)
-        return cls(**{k: z[k] for k in (*_PER_QUERY, "offsets", *_PER_MATCH) if k in z})
+        return cls(**{k: z[k] for k in (*PER_QUERY_FIELDS, "offsets", *PER_MATCH_FIELDS) if k in z})
 
 
 def index_extractor(index: ReferenceIndex, extractor: Extractor | None) -> Extractor:

@@ -29,7 +29,7 @@ import numpy as np
 from kse.frontend.ann import ANN_FILE
 from kse.frontend.index import ReferenceIndex, savez_stable
 from kse.frontend.manifest import ManifestTraversal
-from kse.frontend.pipeline import _PER_MATCH, _PER_QUERY, QueryResults, localize_images
+from kse.frontend.pipeline import PER_MATCH_FIELDS, PER_QUERY_FIELDS, QueryResults, localize_images
 from kse.frontend.semantics import LabelSource, NoLabels
 from kse.frontend.shards import (
     SHARD_DIR,
@@ -38,8 +38,8 @@ from kse.frontend.shards import (
     SerialEngine,
     ShardError,
     ShardTask,
-    _finish,
     digest,
+    finish_shard,
     input_record,
     shard_done,
 )
@@ -84,11 +84,6 @@ class DriveTask(ShardTask):
 
     def describe(self) -> str:
         return f"drive {self.drive} (images 0..{len(self.paths) - 1})"
-
-
-def finish_shard(task: ShardTask, extra: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Write the manifest of a shard whose file is written (kse.frontend.shards); returns it."""
-    return _finish(task, extra)
 
 
 def index_identity(root: str | os.PathLike[str]) -> list[list[Any]]:
@@ -156,7 +151,7 @@ def match_shard(task: QueryShardTask, job: QueryJob) -> dict[str, Any]:
         verify=job.verify, min_inliers=job.min_inliers, jobs=job.jobs, on_error=on_error,
         fix_rule=job.fix_rule,
     )  # fmt: skip
-    arrays = {k: getattr(res, k) for k in (*_PER_QUERY, "offsets", *_PER_MATCH)}
+    arrays = {k: getattr(res, k) for k in (*PER_QUERY_FIELDS, "offsets", *PER_MATCH_FIELDS)}
     from kse.io.atomic import atomic_write
 
     with atomic_write(Path(task.file), "wb") as fh:

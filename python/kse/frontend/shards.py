@@ -67,6 +67,7 @@ __all__ = [
     "fit_vlad",
     "global_shard",
     "ivf_shard",
+    "finish_shard",
     "shard_done",
 ]
 
@@ -126,7 +127,7 @@ def shard_done(task: ShardTask) -> bool:
     return bool(m.get("key") == task.key and m.get("bytes") == f.stat().st_size)
 
 
-def _finish(task: ShardTask, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+def finish_shard(task: ShardTask, extra: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write the manifest of a shard whose file is written; returns it."""
     f = Path(task.file)
     m = {
@@ -210,7 +211,7 @@ def extract_shard(task: ShardTask, job: FeatureJob) -> dict[str, Any]:
     with atomic_write(Path(task.file), "path") as tmp:
         tmp.unlink()
         write_feature_file(tmp, feats, job.descriptors)
-    return _finish(task)
+    return finish_shard(task)
 
 
 def _shard_features(file: str, paths: Sequence[str]) -> Iterator[tuple[str, np.ndarray]]:
@@ -271,7 +272,7 @@ def global_shard(task: ShardTask, vlad: tuple[dict[str, np.ndarray], dict[str, A
     rows = [enc.encode(d) for _, d in _shard_features(src, task.paths)]
     with atomic_write(Path(task.file), "wb") as fh:
         np.save(fh, np.stack(rows).astype(np.float32))
-    return _finish(task)
+    return finish_shard(task)
 
 
 def ivf_shard(task: ShardTask, trained: np.ndarray) -> dict[str, Any]:
@@ -284,7 +285,7 @@ def ivf_shard(task: ShardTask, trained: np.ndarray) -> dict[str, Any]:
     index.add_with_ids(g, np.arange(task.first, task.first + len(g), dtype=np.int64))
     with atomic_write(Path(task.file), "path") as tmp:
         faiss.write_index(index, str(tmp))
-    return _finish(task)
+    return finish_shard(task)
 
 
 # -- engines -----------------------------------------------------------------------------------
