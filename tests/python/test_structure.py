@@ -285,3 +285,34 @@ def test_old_module_paths_import_the_new_module_with_a_warning() -> None:
     for old, (same, name, warned) in out.items():
         assert same and name == MOVED[old], old
         assert warned == [f"{old} moved to {MOVED[old]} in kse 0.3; the old path goes in 0.4"]
+
+
+def _private_imports(sources: dict[str, str]) -> list[str]:
+    """``module: from other import _name`` for every import of an underscore name of another kse
+    module (kse._core, the compiled core, and dunder names aside): what modules share is public
+    API in its home (issue 25)."""
+    out = []
+    for mod, text in sources.items():
+        for node in ast.walk(ast.parse(text)):
+            if not (isinstance(node, ast.ImportFrom) and node.module and not node.level):
+                continue
+            if not node.module.startswith("kse") or node.module == mod:
+                continue
+            for a in node.names:
+                private = a.name.startswith("_") and not a.name.startswith("__")
+                if private and a.name != "_core":
+                    out.append(f"{mod}: from {node.module} import {a.name}")
+    return out
+
+
+def test_private_import_finder_flags_another_modules_underscore_name() -> None:
+    src = {
+        "kse.a": "from kse.b import _x, y\nfrom kse import _core\nfrom kse.a import _self",
+        "kse.c": "from kse.b import __version__\nimport kse.b\nfrom numpy import _private",
+    }
+    assert _private_imports(src) == ["kse.a: from kse.b import _x"]
+
+
+def test_no_module_imports_another_modules_private_name() -> None:
+    sources = {m: p.read_text() for m, (p, _) in _modules().items() if p.suffix == ".py"}
+    assert _private_imports(sources) == []
