@@ -29,8 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
-from kse.cli.track import add_error_args, add_filter_args, error_settings
-from kse.track.configure import configuration_line
+from kse.cli.track import add_error_args, add_filter_args, online_track_settings
 
 __all__ = ["parse_line", "register_follow"]
 
@@ -97,19 +96,11 @@ def _emit_final(out: IO[str], loc: Any, rows: list[Any], provisional: set[int]) 
 
 
 def _localizer(args: argparse.Namespace) -> Any:
-    import kse
     from kse.app.localizer import Localizer
     from kse.cli.frontend import fix_rule_of, label_source, min_inliers_for, verify_config
     from kse.frontend.matching import MnnRatioMatcher
 
-    cfg = kse.TrackConfig(
-        filter=args.filter,
-        gating=args.gating,
-        reject_level=args.level,
-        noise_scale_window=args.noise_scale,
-    )
-    note, regime = error_settings(cfg, args, args.model, per_regime=True)
-    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    cfg, regime, line = online_track_settings(args, args.model)
     print(f"kse follow: {line}", file=sys.stderr)
     verify = verify_config(args)
     return Localizer(

@@ -24,9 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from kse.cli.track import add_error_args, add_filter_args, error_settings
+from kse.cli.track import add_error_args, add_filter_args, online_track_settings
 from kse.frontend.geodesy import parse_origin
-from kse.track.configure import configuration_line
 
 if TYPE_CHECKING:
     from kse.frontend.query_shards import DriveTask
@@ -702,19 +701,11 @@ def _localize_one(
 ) -> dict[str, Any]:
     """Localise one drive (QueryImages q) into out: kse localize's outputs and lines; returns
     summary.json's content."""
-    import kse
     from kse.app.localize import NoFixError, localize, write_outputs
     from kse.app.nofix import no_fix_diagnosis
     from kse.frontend.matching import MnnRatioMatcher
 
-    cfg = kse.TrackConfig(
-        filter=args.filter,
-        gating=args.gating,
-        reject_level=args.level,
-        noise_scale_window=args.noise_scale,
-    )
-    note, regime = error_settings(cfg, args, args.model, per_regime=True)
-    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    cfg, regime, line = online_track_settings(args, args.model)
     print(f"kse localize: {line}")
     extra: dict[str, Any] = {}
     if args.heading_sigma is not None:

@@ -79,6 +79,25 @@ def error_settings(
     )
 
 
+def online_track_settings(
+    args: argparse.Namespace, model: str | None
+) -> tuple[Any, list[float] | None, str]:
+    """kse localize's and kse follow's filter: the TrackConfig of add_filter_args's options, the
+    error correlation of add_error_args's (per regime, next to ``model``) and the line that names
+    the configuration. Returns (config, per-regime error sigmas or None, line)."""
+    import kse
+
+    cfg = kse.TrackConfig(
+        filter=args.filter,
+        gating=args.gating,
+        reject_level=args.level,
+        noise_scale_window=args.noise_scale,
+    )
+    note, regime = error_settings(cfg, args, model, per_regime=True)
+    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    return cfg, regime, line
+
+
 def _run(args: argparse.Namespace) -> int:
     import kse
     from kse.io.track_csv import read_track_csv, write_track_csv
