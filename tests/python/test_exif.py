@@ -315,3 +315,48 @@ def test_cli_indexes_a_geotagged_folder_without_times(
     idx = ReferenceIndex.load(out)
     assert len(idx) == 5
     np.testing.assert_allclose(idx.refs.xy[:, 1], [8.0 * i for i in range(5)], atol=0.01)
+    # the stated accuracies reach the index (refs.npz), the dataset and the fixes' noise
+    np.testing.assert_array_equal(idx.refs.gps_sigma, [1.0, 2.0, 3.0, 4.0, 5.0])  # type: ignore[arg-type]
+    with np.load(out / "refs.npz") as z:
+        assert "gps_sigma" in z
+    _label_noise_reaches_the_fixes(folder, out, tmp_path)
+
+
+def _label_noise_reaches_the_fixes(folder: Path, index_dir: Path, tmp_path: Path) -> None:
+    """kse match on the photos (as queries, in file order) writes each fix's reference accuracy
+    as fix_gps_sigma; kse.app.localize's mixtures are the model's plus that sigma^2 I (against
+    the same run on the index without the accuracies)."""
+    import torch
+
+    from kse.app.localize import localize, with_label_noise
+    from kse.cli import main as kse_main
+    from kse.frontend.index import ReferenceIndex
+    from kse.io.dataset import Dataset
+    from kse.net.model import KseNet, ModelConfig
+    from kse.net.predictor import export_model, load_model
+
+    ds = tmp_path / "ds"
+    rc = kse_main(["match", "--index", str(index_dir), "--manifest", str(folder), "--out",
+                   str(ds), "--top-n", "2", "--min-inliers", "0", "--no-progress"])  # fmt: skip
+    assert rc == 0
+    tr = next(Dataset.open(ds).queries())
+    ok = tr.ref_index >= 0  # type: ignore[operator]
+    assert ok.sum() >= 3
+    want = np.where(ok, tr.ref_index + 1.0, np.nan)  # type: ignore[operator]  # photo i states i + 1 m
+    np.testing.assert_array_equal(tr.fix_gps_sigma, want)  # type: ignore[arg-type]
+    assert tr.other_inliers is not None and tr.other_inliers.shape == (len(tr),)
+    torch.manual_seed(0)
+    net = KseNet(ModelConfig(k=2, len=32, point_widths=(8, 16), head_widths=(16,))).eval()
+    model = load_model(export_model(net, tmp_path / "m.pt"))
+    paths = sorted(p.name for p in folder.glob("*.jpg"))
+    t = np.arange(len(paths), dtype=float)
+    kw = {"top_n": 2, "min_inliers": 0, "progress": False}
+    idx = ReferenceIndex.load(index_dir)
+    with_sigma = localize(idx, model, paths, folder, t, **kw)  # type: ignore[arg-type]
+    idx.refs.gps_sigma = None
+    without = localize(idx, model, paths, folder, t, **kw)  # type: ignore[arg-type]
+    np.testing.assert_array_equal(with_sigma.results.ref, without.results.ref)
+    sig = np.where(with_sigma.results.ref >= 0, with_sigma.results.ref + 1.0, np.nan)
+    np.testing.assert_allclose(with_sigma.mixtures, with_label_noise(without.mixtures, sig),
+                               rtol=1e-12)  # fmt: skip
+    assert not np.allclose(with_sigma.mixtures, without.mixtures)

@@ -1152,6 +1152,10 @@ def test_kse_evaluate_on_a_folder_that_kse_match_wrote(
     assert {"n_kpm", "inliers", "inlier ratio", "L2 (-d1)", "PA (-d1/d2)"} <= scores
     assert {"KSE-Net K=2 mass", "KSE-Net K=2 -trace", "random"} <= scores
     data = Dataset.open(ds)
+    # no reference states a GPS accuracy: the index and the dataset hold none (bytes as before)
+    assert drive["idx"].refs.gps_sigma is None and data.load("eval_sunny").fix_gps_sigma is None
+    with np.load(out / "index" / "refs.npz") as z:
+        assert "gps_sigma" not in z
     checked = 0
     for name in ("eval_sunny", "eval_night"):
         tr = data.load(name)

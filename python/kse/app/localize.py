@@ -25,7 +25,12 @@ import numpy as np
 from kse.dkpm import build_dkpm_batch
 from kse.frontend.index import ReferenceIndex, extract_image
 from kse.frontend.matching import Matcher, MnnRatioMatcher
-from kse.frontend.pipeline import DEFAULT_MIN_INLIERS, QueryResults, localize_images
+from kse.frontend.pipeline import (
+    DEFAULT_MIN_INLIERS,
+    QueryResults,
+    fix_gps_sigma,
+    localize_images,
+)
 from kse.frontend.semantics import LabelSource, NoLabels
 from kse.frontend.verify import VerifyConfig
 from kse.io.atomic import atomic_write, write_json_atomic
@@ -35,6 +40,7 @@ __all__ = [
     "Localization",
     "NoFixError",
     "localize",
+    "with_label_noise",
     "write_outputs",
 ]
 
@@ -132,9 +138,35 @@ def fix_references(index: ReferenceIndex, res: QueryResults) -> np.ndarray:
 
 
 def _mixtures(index: ReferenceIndex, res: QueryResults, model: Any) -> tuple[Any, np.ndarray]:
-    """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures) of query results."""
+    """(n_kpm before D_kpm's crop, (N, K, 4) KSE-Net mixtures with the fixes' label noise,
+    with_label_noise) of query results."""
     rows, mask, n_kpm = _dkpm(index, res, model)
-    return n_kpm, model.predict(rows, mask, references=fix_references(index, res))
+    mix = model.predict(rows, mask, references=fix_references(index, res))
+    return n_kpm, with_label_noise(mix, fix_gps_sigma(index.refs, res.ref))
+
+
+def with_label_noise(mixtures: np.ndarray, sigma: np.ndarray | None) -> np.ndarray:
+    """The fixes' noise mixtures (N, K, 4) rows (w, sigma_x, sigma_y, rho) with each fix's label
+    noise added: every component's covariance plus sigma_i^2 I (the reference image's stated
+    GPS accuracy, isotropic, so the same in the car frame). sigma (N,) metres, NaN (or None for
+    all) where none is stated: those rows are returned unchanged. The sum of two independent
+    Gaussian errors has the sum of their covariances: sigma_x'^2 = sigma_x^2 + s^2, the same
+    for y, and the covariance term rho sigma_x sigma_y unchanged."""
+    mix = np.array(mixtures, dtype=np.float64, copy=True)
+    if sigma is None:
+        return mix
+    s = np.asarray(sigma, np.float64)
+    if s.shape != mix.shape[:1]:
+        raise ValueError(f"sigma: must have shape ({len(mix)},), got {s.shape}")
+    on = np.isfinite(s)
+    if np.any(s[on] <= 0):
+        raise ValueError("sigma: must be metres > 0 (or NaN: none stated)")
+    s2 = np.where(on, s, 0.0)[:, None] ** 2
+    sx, sy, rho = mix[..., 1], mix[..., 2], mix[..., 3]
+    sx2, sy2 = np.sqrt(sx * sx + s2), np.sqrt(sy * sy + s2)
+    mix[..., 3] = np.where(on[:, None], rho * sx * sy / (sx2 * sy2), rho)
+    mix[..., 1], mix[..., 2] = np.where(on[:, None], sx2, sx), np.where(on[:, None], sy2, sy)
+    return mix
 
 
 def regime_error_sigma(
@@ -222,6 +254,7 @@ def localize(
     rows, mask, n_kpm = _dkpm(index, res, model)
     refs = fix_references(index, res)
     mix = model.predict(rows, mask, references=refs)  # (N, K, 4) car frame
+    mix = with_label_noise(mix, fix_gps_sigma(index.refs, res.ref))
     if track_config is None:  # the recommended filter and gate (white fix errors)
         from kse.track.configure import RECOMMENDED
 

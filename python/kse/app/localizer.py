@@ -27,11 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from kse.app.localize import fix_references, regime_error_sigma
+from kse.app.localize import fix_references, regime_error_sigma, with_label_noise
 from kse.dkpm import build_dkpm_batch
 from kse.frontend.index import ReferenceIndex
 from kse.frontend.matching import Matcher
-from kse.frontend.pipeline import DEFAULT_MIN_INLIERS, QueryResults, localize_images
+from kse.frontend.pipeline import (
+    DEFAULT_MIN_INLIERS,
+    QueryResults,
+    fix_gps_sigma,
+    localize_images,
+)
 from kse.frontend.semantics import LabelSource
 from kse.frontend.verify import VerifyConfig
 
@@ -195,7 +200,8 @@ class Localizer:
             len=self.model.len,
         )  # fmt: skip
         refs = fix_references(self.index, res)
-        mix = np.asarray(self.model.predict(rows, mask, references=refs), np.float64)[0]
+        mix = np.asarray(self.model.predict(rows, mask, references=refs), np.float64)
+        mix = with_label_noise(mix, fix_gps_sigma(self.index.refs, res.ref))[0]
         if self.regime_sigma is None:
             return mix, math.nan
         sig = regime_error_sigma(self.model, rows, mask, res.fix_xy, self.regime_sigma, refs)

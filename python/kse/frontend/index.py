@@ -101,6 +101,15 @@ def _digest(obj: Any) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True).encode()).hexdigest()[:16]
 
 
+def _stated_sigma(travs: list[ManifestTraversal]) -> np.ndarray | None:
+    """The traversals' gps_sigma in table order (NaN where unknown); None where none states one."""
+    if all(tr.gps_sigma is None for tr in travs):
+        return None
+    return np.concatenate(
+        [np.full(len(tr), np.nan) if tr.gps_sigma is None else tr.gps_sigma for tr in travs]
+    ).astype(np.float64)
+
+
 @dataclass
 class ReferenceTable:
     """Every reference image: its traversal (row of ``traversals``), frame index in it, time,
@@ -115,6 +124,9 @@ class ReferenceTable:
     paths: list[str]
     traversals: list[dict[str, Any]]
     image_size: np.ndarray | None = None  # (N, 2) int32 (W, H); None: the traversals' sizes
+    # (N,) float64 metres: each image's stated GPS accuracy (the manifest's gps_sigma), NaN where
+    # unknown; None where no reference states one (and in indexes built before it)
+    gps_sigma: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.image_size is None:  # index version 1 stored one size per traversal
@@ -125,6 +137,14 @@ class ReferenceTable:
             raise ValueError(
                 f"image_size has {len(self.image_size)} rows for {len(self.paths)} references"
             )
+        if self.gps_sigma is not None:
+            sig = np.asarray(self.gps_sigma, np.float64).reshape(-1)
+            if len(sig) != len(self.paths) or not np.all(np.isnan(sig) | (sig > 0)):
+                raise ValueError(
+                    f"gps_sigma: must hold one value per reference ({len(self.paths)}), each "
+                    "metres > 0 or NaN (unknown)"
+                )
+            self.gps_sigma = sig
 
     @classmethod
     def from_manifest(
@@ -163,6 +183,7 @@ class ReferenceTable:
                 for k, tr in enumerate(travs)
             ],
             image_size=per,
+            gps_sigma=_stated_sigma(travs),
         )
 
     def row_of(self) -> dict[str, int]:
@@ -193,6 +214,7 @@ class ReferenceIndex:
             [str(p) for p in z["paths"]],
             list(meta["traversals"]),
             z["image_size"] if "image_size" in z else None,
+            z["gps_sigma"] if "gps_sigma" in z else None,
         )
         self.frame = LocalFrame.from_json(meta.get("frame"), f"{self.root / 'index.json'}: frame")
         self.global_index: GlobalIndex | IvfIndex = open_global_index(self.root, meta, backend)
@@ -540,6 +562,8 @@ def write_index_files(
             heading=table.heading,
             paths=np.array(table.paths, dtype=str),
             image_size=table.image_size,
+            # only where a reference states its accuracy: other indexes keep their bytes
+            **({} if table.gps_sigma is None else {"gps_sigma": table.gps_sigma}),
         )
     meta = {
         "format": INDEX_FORMAT,

@@ -53,6 +53,7 @@ __all__ = [
     "index_extractor",
     "reference_traversals",
     "results_from_hloc",
+    "fix_gps_sigma",
 ]
 
 # The fewest verified inliers for a fix (docs/frontend.md: chosen on rendered drives).
@@ -510,6 +511,8 @@ def to_traversal(
         images=list(query.paths),
         n_inliers=res.n_inliers,
         inlier_ratio=res.inlier_ratio,
+        other_inliers=res.other_inliers,
+        fix_gps_sigma=fix_gps_sigma(refs, res.ref),
         **_retrieval_fields(refs, res),
         attrs={
             "source": "kse match",
@@ -518,6 +521,16 @@ def to_traversal(
         },
         image_sizes=sizes if mixed else None,
     )
+
+
+def fix_gps_sigma(refs: ReferenceTable, ref: np.ndarray) -> np.ndarray | None:
+    """(N,) the stated GPS accuracy (metres) of the reference image that gave each fix: the
+    noise of the fix's position label (docs/dataset-format.md); NaN where there is no fix or
+    the image states none; None where the index holds no accuracies."""
+    if refs.gps_sigma is None:
+        return None
+    ref = np.asarray(ref, np.int64)
+    return np.where(ref >= 0, refs.gps_sigma[np.clip(ref, 0, None)], np.nan)
 
 
 def _retrieval_fields(refs: ReferenceTable, res: QueryResults) -> dict[str, np.ndarray]:

@@ -82,6 +82,12 @@ class Traversal:
     # Optional, query traversals from kse match (absent in older files and the simulator's):
     n_inliers: np.ndarray | None = None  # (N,) int64 verified inliers of the best candidate
     inlier_ratio: np.ndarray | None = None  # (N,) float32 their share of its raw matches
+    # the verified inliers of the best candidate of another place (the fix rule's statistic,
+    # kse.frontend.verify.decide_fix): 0 where none, -1 where not computed
+    other_inliers: np.ndarray | None = None  # (N,) int64
+    # the stated GPS accuracy (metres, per horizontal coordinate) of the reference image that
+    # gave each fix, the noise of the fix's label; NaN where no fix or none stated
+    fix_gps_sigma: np.ndarray | None = None  # (N,) float64
     # Optional, query traversals: positions (the references' labels, metres) of the global
     # retrieval's top-n candidates in ranked order, NaN where fewer (Recall@N; the simulator's)
     cand_xy: np.ndarray | None = None  # (N, n, 2) float64
@@ -172,9 +178,15 @@ class Traversal:
             if getattr(self, name) is None:
                 raise ValueError(f"{name} is required for a query traversal")
         assert self.match_offsets is not None and self.scores is not None
-        for name in ("n_inliers", "inlier_ratio"):
+        for name in ("n_inliers", "inlier_ratio", "other_inliers", "fix_gps_sigma"):
             if getattr(self, name) is not None:
                 _shape(name, getattr(self, name), (n,))
+        if self.other_inliers is not None and np.any(np.asarray(self.other_inliers) < -1):
+            raise ValueError("other_inliers must be >= 0 (or -1: not computed)")
+        if self.fix_gps_sigma is not None:
+            sig = np.asarray(self.fix_gps_sigma, np.float64)
+            if not np.all(np.isnan(sig) | (sig > 0)):
+                raise ValueError("fix_gps_sigma must be metres > 0 (or NaN: unknown)")
         if self.cand_xy is not None:
             c = np.asarray(self.cand_xy)
             if c.ndim != 3 or c.shape[0] != n or c.shape[2] != 2 or c.shape[1] < 1:
@@ -241,6 +253,8 @@ _ARRAYS = {
     "image_sizes": np.int32,
     "n_inliers": np.int64,
     "inlier_ratio": np.float32,
+    "other_inliers": np.int64,
+    "fix_gps_sigma": np.float64,
     "cand_xy": np.float64,
     "retrieval_dist": np.float32,
 }
