@@ -223,27 +223,26 @@ def _check_panel(raw: ConsistencyPanel | Mapping[str, Any], i: int) -> _Checked:
         raise ValueError(f"{name}.t: must have shape (N,), got {t.shape}")
     n = t.shape[0]
     covs = as_covs2(p.covs, f"{name}.covs", n)
-    exy = None
-    if p.error_xy is not None:
-        exy = np.asarray(p.error_xy, dtype=np.float64)
-        if exy.shape != (n, 2):
-            raise ValueError(f"{name}.error_xy: must have shape ({n}, 2), got {exy.shape}")
-    if p.error is not None:
-        err = np.asarray(p.error, dtype=np.float64)
-        if err.shape != (n,):
-            raise ValueError(f"{name}.error: must have shape ({n},), got {err.shape}")
-    elif exy is not None:
-        err = np.hypot(exy[:, 0], exy[:, 1])
-    else:
+
+    def given(v: npt.ArrayLike | None, what: str, shape: tuple[int, ...]) -> np.ndarray | None:
+        if v is None:
+            return None
+        a = np.asarray(v, dtype=np.float64)
+        if a.shape != shape:
+            raise ValueError(f"{name}.{what}: must have shape {shape}, got {a.shape}")
+        return a
+
+    exy = given(p.error_xy, "error_xy", (n, 2))
+    err = given(p.error, "error", (n,))
+    if err is None and exy is None:
         raise ValueError(f"{name}.error: give the error magnitude (N,) or error_xy (N, 2)")
-    if p.nees is not None:
-        nees = np.asarray(p.nees, dtype=np.float64)
-        if nees.shape != (n,):
-            raise ValueError(f"{name}.nees: must have shape ({n},), got {nees.shape}")
-    elif exy is not None:
-        nees = nees_position(exy, covs)
-    else:
+    if err is None:
+        err = np.hypot(exy[:, 0], exy[:, 1])  # type: ignore[index]
+    nees = given(p.nees, "nees", (n,))
+    if nees is None and exy is None:
         raise ValueError(f"{name}.nees: give nees (N,) or error_xy (N, 2) to compute it from")
+    if nees is None:
+        nees = nees_position(exy, covs)  # type: ignore[arg-type]
 
     def flags(v: npt.ArrayLike | None, what: str) -> npt.NDArray[np.bool_]:
         if v is None:
