@@ -9,7 +9,7 @@ JOBS ?= $(shell nproc)
 CMAKE := $(VENV)/bin/cmake
 DEVPATH := PYTHONPATH=$(CURDIR)/python:$(CURDIR)/$(BUILD)/python
 
-.PHONY: setup build asan wheel lint format test test-python demo bench clean
+.PHONY: setup build asan wheel lint format stubs test test-python demo bench clean
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -39,6 +39,11 @@ format: setup
 	$(VENV)/bin/ruff format python tests/python bench scripts
 	$(VENV)/bin/ruff check --fix python tests/python bench scripts
 	clang-format -i $$(git ls-files 'cpp/*.h' 'cpp/*.cc' 'tests/*.cc' 'apps/*.cc')
+
+# python/kse/_core.pyi from the built kse._core (pybind11-stubgen + scripts/gen_stubs_overlay.pyi);
+# tests/python/test_stubs.py fails until the checked-in stub is what this writes.
+stubs: build
+	$(PY) scripts/gen_stubs.py --build-dir $(BUILD)
 
 # gtest + consumer project + pytest (build-tree extension, BLAS/OpenMP threads as the machine
 # sets them) in ctest; the Python tests again at one BLAS/OpenMP thread (a thread-dependent

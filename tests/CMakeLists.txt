@@ -55,8 +55,10 @@ if(KSE_BUILD_PYTHON AND KSE_PYTEST)
     TIMEOUT 3000)
 endif()
 
-# The hand-written stubs python/kse/_core.pyi against the build-tree extension (mypy.stubtest:
-# every stub name exists at runtime with the same kind, and every public runtime name has a stub).
+# The stubs python/kse/_core.pyi (generated: scripts/gen_stubs.py, `make stubs`) against the
+# build-tree extension (mypy.stubtest: every stub name exists at runtime with the same kind and
+# metaclass, and every public runtime name has a stub); tests/python/test_stubs.py checks that
+# the checked-in file is what the generator gives.
 if(KSE_BUILD_PYTHON AND KSE_PYTEST)
   add_test(NAME stubtest
            COMMAND ${Python_EXECUTABLE} -m mypy.stubtest kse._core

@@ -1,8 +1,10 @@
 // SPDX-License-Identifier: Apache-2.0
 // Bindings of the online runner (kse/tracker.h): Tracker (step / pop_final / finish / predict /
-// reset, copy and pickle through its checkpoint bytes), TrackerRow and TrackerCounters.
+// reset, copy and pickle through its checkpoint bytes), TrackerRow and TrackerCounters; the
+// components (components.cc) are bound here, before the Tracker that takes them.
 #include "kse/tracker.h"
 
+#include <memory>
 #include <optional>
 #include <string>
 #include <vector>
@@ -10,6 +12,11 @@
 #include "common.h"
 
 namespace kse::py {
+
+// components.cc: the Tracker's components (kse/track_components.h), bound before the Tracker so
+// that its signatures name them.
+void bind_components(py::module_& m);
+
 namespace {
 
 using MixtureRows = Tracker::MixtureRows;
@@ -138,22 +145,40 @@ Tracker from_bytes_py(const py::handle& data) {
   return Tracker::from_bytes(reinterpret_cast<const std::uint8_t*>(s.data()), s.size());
 }
 
+// A component argument: None (the built-in) or an instance of the base T (its Python name).
+template <class T>
+std::shared_ptr<T> component(const py::handle& h, const char* name, const char* base) {
+  if (h.is_none()) return nullptr;
+  KSE_CHECK(py::isinstance<T>(h), name << ": must be None or a kse.track.components." << base
+                                       << ", got " << std::string(py::repr(h)));
+  return h.cast<std::shared_ptr<T>>();
+}
+
+Tracker make_tracker(const TrackConfig& c, bool sigma, bool mixture, const py::handle& gate,
+                     const py::handle& initiator, const py::handle& restart) {
+  TrackerOptions o{sigma, mixture};
+  o.gate = component<Gate>(gate, "gate", "Gate");
+  o.initiator = component<Initiator>(initiator, "initiator", "Initiator");
+  o.restart = component<RestartPolicy>(restart, "restart", "RestartPolicy");
+  return Tracker(c, o);
+}
+
 }  // namespace
 
 void bind_tracker(py::module_& m) {
   bind_counters(m);
   bind_row(m);
+  bind_components(m);
   py::class_<Tracker> cls(
       m, "Tracker",
       "The online runner: run_track's logic one step at a time (docs/filters.md, \"Online\"). "
       "step(t, fix, mixture) returns the step's row (final, or provisional while a start is "
       "pending); pop_final() returns the rows made final since the last call, every step once, "
       "in order; finish() ends the drive. Copyable and picklable (its checkpoint bytes).");
-  cls.def(py::init([](const TrackConfig& c, bool sigma, bool mixture) {
-            return Tracker(c, TrackerOptions{sigma, mixture});
-          }),
-          py::arg("config") = TrackConfig{}, py::kw_only(), py::arg("error_sigma") = false,
-          py::arg("position_mixture") = false);
+  cls.def(py::init(&make_tracker), py::arg("config") = TrackConfig{}, py::kw_only(),
+          py::arg("error_sigma") = false, py::arg("position_mixture") = false,
+          py::arg("gate") = py::none(), py::arg("initiator") = py::none(),
+          py::arg("restart") = py::none());
   cls.def("step", &step_py, py::arg("t"), py::arg("fix") = py::none(),
           py::arg("mixture") = py::none(), py::arg("error_sigma") = py::none(),
           py::arg("ground_truth") = py::none(),
@@ -170,6 +195,9 @@ void bind_tracker(py::module_& m) {
                             [](const Tracker& tr) { return tr.options().error_sigma; });
   cls.def_property_readonly("position_mixture",
                             [](const Tracker& tr) { return tr.options().position_mixture; });
+  cls.def_property_readonly("gate", [](const Tracker& tr) { return tr.options().gate; });
+  cls.def_property_readonly("initiator", [](const Tracker& tr) { return tr.options().initiator; });
+  cls.def_property_readonly("restart", [](const Tracker& tr) { return tr.options().restart; });
   cls.def_property_readonly("counters", &Tracker::counters);
   cls.def_property_readonly("steps", &Tracker::steps);
   cls.def_property_readonly("pending_steps", &Tracker::pending_steps);

@@ -10,6 +10,7 @@
 #include <limits>
 
 #include "kse/errors.h"
+#include "kse/track_components.h"
 
 namespace kse::detail {
 
@@ -299,10 +300,14 @@ std::unique_ptr<TrackFilter> make_track_filter(const TrackConfig& c, const Filte
   return correlated ? filter_from_bank<7>(c, bank) : filter_from_bank<5>(c, bank);
 }
 
-bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNoise& noise,
-                  const TrackFilter& filter, double* statistic) {
-  double unused = 0.0;
-  double& stat = statistic ? *statistic : unused;
+namespace {
+
+// The gate of c (gating, reject_level) on a fix with NIS nis and innovation nu; meas() and
+// prior() give the measurement mixture and the predicted measurement, made only when a GM gate
+// needs them. stat: the gate's statistic (gate_rejects).
+template <class Meas, class Prior>
+bool config_gate(const TrackConfig& c, double nis, const Vec2& nu, const Meas& meas,
+                 const Prior& prior, double& stat) {
   stat = std::numeric_limits<double>::quiet_NaN();
   if (c.gating == GatingMode::kNone || !(c.reject_level > 0.0)) return false;
   if (c.gating == GatingMode::kChi2) {
@@ -314,20 +319,47 @@ bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNo
     stat = std::numeric_limits<double>::infinity();
     return true;
   }
-  const Gmm2 meas(noise.w, noise.cov_inertial);
-  const MeasurementPrior prior = filter.measurement_prior();
   return std::visit(
       [&](const auto& pred) {
         if (c.gating == GatingMode::kGm) {
-          const GmGateResult r = gm_gate(nu, meas, pred, c.reject_level);
+          const GmGateResult r = gm_gate(nu, meas(), pred, c.reject_level);
           stat = r.distance / (r.beta_meas + r.beta_pred);
           return r.reject;
         }
-        const Chi2GateResult r = mixture_chi2_gate(nu, meas, pred, c.reject_level);
+        const Chi2GateResult r = mixture_chi2_gate(nu, meas(), pred, c.reject_level);
         stat = r.d2;
         return r.reject;
       },
-      prior);
+      prior());
+}
+
+}  // namespace
+
+bool gate_rejects(const TrackConfig& c, double nis, const Vec2& nu, const StepNoise& noise,
+                  const TrackFilter& filter, double* statistic) {
+  double unused = 0.0;
+  return config_gate(
+      c, nis, nu, [&] { return Gmm2(noise.w, noise.cov_inertial); },
+      [&] { return filter.measurement_prior(); }, statistic ? *statistic : unused);
+}
+
+double gate_threshold(const TrackConfig& c) {
+  if (c.gating == GatingMode::kNone || !(c.reject_level > 0.0))
+    return std::numeric_limits<double>::quiet_NaN();
+  return c.gating == GatingMode::kGm ? 1.0 : chi2_quantile(1.0 - c.reject_level, 2);
 }
 
 }  // namespace kse::detail
+
+namespace kse {
+
+GateDecision BuiltinGate::check(const GateInput& in) {
+  GateDecision d;
+  d.reject = detail::config_gate(
+      in.config, in.nis, in.innovation, [&]() -> const Gmm2& { return in.noise; },
+      [&]() -> const detail::MeasurementPrior& { return in.predicted; }, d.statistic);
+  d.threshold = detail::gate_threshold(in.config);
+  return d;
+}
+
+}  // namespace kse

@@ -6,12 +6,14 @@
 #include <Eigen/LU>
 #include <algorithm>
 #include <cmath>
+#include <optional>
 #include <vector>
 
 #include "detail/mat2.h"
 #include "detail/track_internal.h"
 #include "kse/errors.h"
 #include "kse/gmm.h"
+#include "kse/track_components.h"
 
 namespace kse::detail {
 
@@ -405,3 +407,22 @@ Start initialise(const TrackInputs& in, Eigen::Index from, const TrackConfig& c,
 }
 
 }  // namespace kse::detail
+
+namespace kse {
+
+std::optional<InitiatorStart> BuiltinInitiator::start(const InitiatorInput& in) {
+  const auto n = static_cast<std::size_t>(in.t.size());
+  KSE_CHECK(in.fixes.rows() == in.t.size() && in.has_fix.size() == n && in.k >= 1 &&
+                in.mixtures.rows() == in.t.size() * in.k,
+            "initiator: the input's t, fixes, has_fix and mixtures must have n, n, n and n k rows");
+  const Eigen::Ref<const Eigen::VectorXd> t(in.t);
+  const Eigen::Ref<const detail::RowsX2> fixes(in.fixes);
+  const Eigen::Ref<const detail::RowsX4> mix(in.mixtures);
+  bool limited = false;
+  const detail::Start s = detail::initialise(detail::TrackInputs{t, fixes, mix, in.k, in.has_fix},
+                                             0, in.config, &limited);
+  if ((limited && !in.end) || s.index < 0) return std::nullopt;
+  return InitiatorStart{in.first_index + s.index, s.state, s.cov};
+}
+
+}  // namespace kse

@@ -10,6 +10,7 @@
 #include <cmath>
 #include <deque>
 #include <limits>
+#include <typeinfo>
 
 #include "detail/mat2.h"
 #include "detail/noise_scale.h"
@@ -40,6 +41,22 @@ constexpr double kLostNis = 13.815510557964274;
 constexpr double kConsistentLevel = 0.99;
 // A pending restart that found no fix (at the end of the drive): never.
 constexpr std::int64_t kNever = std::numeric_limits<std::int64_t>::max();
+
+// TrackConfig's restarts after a fix (BuiltinRestartPolicy): from the run of suspect fixes once
+// it has consistent_fixes of them over consistent_span; a new start after lost_rejections.
+RestartDecision builtin_after_fix(const TrackConfig& c, std::int64_t suspects, double run_span) {
+  RestartDecision d;
+  d.from_run = c.consistent_fixes > 0 && c.lost_rejections > 0 && suspects >= c.consistent_fixes &&
+               run_span >= c.consistent_span;
+  d.search = c.lost_rejections > 0 && suspects >= c.lost_rejections;
+  return d;
+}
+
+// Whether p is absent or exactly the built-in B (a Python subclass is another type).
+template <class B, class P>
+bool builtin(const std::shared_ptr<P>& p) {
+  return !p || typeid(*p) == typeid(B);
+}
 
 // A filter with value semantics (the Tracker's copy clones it).
 struct FilterHolder {
@@ -126,12 +143,8 @@ class Tracker::Impl {
               "error_share: must be 0 with a per-fix error_sigma (one correlated part), got "
                   << c_.error_share);
     if (o_.error_sigma) c_.sigma_points.check(7, "sigma_points");
-    if (c_.gating == GatingMode::kGm) {
-      gate_threshold_ = 1.0;
-    } else if (c_.gating != GatingMode::kNone && c_.reject_level > 0.0) {
-      gate_threshold_ = chi2_quantile(1.0 - c_.reject_level, 2);
-    }
-    if (c_.gating == GatingMode::kGm && !(c_.reject_level > 0.0)) gate_threshold_ = kNaN;
+    gate_threshold_ = detail::gate_threshold(c_);
+    custom_initiator_ = !builtin<BuiltinInitiator>(o_.initiator);
   }
 
   TrackerRow step(double t, const std::optional<Vec2>& fix,
@@ -156,6 +169,7 @@ class Tracker::Impl {
   TrackerOptions o_;
   bool correlated_ = false;  // the filter carries the fix-error state
   double gate_threshold_ = kNaN;
+  bool custom_initiator_ = false;     // an initiator other than the built-in
   int k_ = 0;                         // components per fix (from the first fix)
   std::deque<StepRecord> buf_;        // the steps still needed, by index from buf_.front().index
   std::int64_t n_in_ = 0, next_ = 0;  // steps taken; the first step not yet run through
@@ -195,6 +209,13 @@ class Tracker::Impl {
   }
   bool error_cov_at(std::int64_t from, double heading, bool end, Mat2& out) const;
   Start search(std::int64_t from, bool end, bool& limited);
+  bool find_start(std::int64_t from, bool end, bool restart, Start& out);
+  bool ask_initiator(std::int64_t from, bool end, bool restart, Start& out);
+  [[nodiscard]] InitiatorInput initiator_input(std::int64_t from, bool end, bool restart) const;
+  void check_start(const InitiatorStart& r, std::int64_t from) const;
+  bool gate(std::int64_t i, const Vec2& z);
+  bool gap_restart(std::int64_t i, double dt);
+  RestartDecision restart_decision(std::int64_t i, bool reject, bool suspect, double nis_dom);
   [[nodiscard]] bool worth_searching(std::int64_t from) const;
   bool try_start(bool end);
   void make_filter(const Vec5& s0, const Mat5& p0, const Mat2& b0);
@@ -473,13 +494,8 @@ bool Tracker::Impl::try_start(bool end) {
     if (!error_cov_at(0, s0(2), end, b0)) return false;
     start_ = 0;
   } else {
-    if (!end && !worth_searching(0)) return false;
-    bool limited = false;
-    const Start s = search(0, end, limited);
-    if (limited && !end) {
-      last_attempt_n_ = n_in_;
-      return false;
-    }
+    Start s;
+    if (!find_start(0, end, false, s)) return false;
     if (s.index < 0) return false;  // no fix at all (the end of the drive)
     first_ = s;
     start_ = s.index;
@@ -521,18 +537,118 @@ bool Tracker::Impl::needs_decision(std::int64_t i) const {
 }
 
 bool Tracker::Impl::decide(bool end) {
-  if (!end && !worth_searching(pending_from_)) return false;
-  bool limited = false;
-  Start s = search(pending_from_, end, limited);
-  if (limited && !end) {
-    last_attempt_n_ = n_in_;
-    return false;
-  }
+  Start s;
+  if (!find_start(pending_from_, end, true, s)) return false;
   pending_ = s;
   reinit_at_ = s.index >= 0 ? s.index : kNever;  // none: coast to the end
   pending_decided_ = true;
   last_attempt_n_ = -1;
   return true;
+}
+
+// ---- the components (kse/track_components.h) ---------------------------------------------------
+
+// A start from the steps at and after `from` (the initiator; absent: the built-in search);
+// false while it is undecided (before the end of the drive). out.index < 0: no start.
+bool Tracker::Impl::find_start(std::int64_t from, bool end, bool restart, Start& out) {
+  if (custom_initiator_) return ask_initiator(from, end, restart, out);
+  if (!end && !worth_searching(from)) return false;
+  bool limited = false;
+  out = search(from, end, limited);
+  if (limited && !end) {
+    last_attempt_n_ = n_in_;
+    return false;
+  }
+  return true;
+}
+
+bool Tracker::Impl::ask_initiator(std::int64_t from, bool end, bool restart, Start& out) {
+  const std::optional<InitiatorStart> r = o_.initiator->start(initiator_input(from, end, restart));
+  out = Start{};
+  if (!r) return end;
+  check_start(*r, from);
+  out.index = static_cast<Eigen::Index>(r->index);
+  out.state = r->state;
+  out.cov = r->cov;
+  return true;
+}
+
+InitiatorInput Tracker::Impl::initiator_input(std::int64_t from, bool end, bool restart) const {
+  InitiatorInput in;
+  in.config = c_;
+  in.first_index = std::max(from, buf_.front().index);
+  in.end = end;
+  in.restart = restart;
+  const auto first =
+      buf_.begin() + static_cast<std::ptrdiff_t>(in.first_index - buf_.front().index);
+  with_inputs(first, buf_.end(), k_, scale_, [&](const TrackInputs& ti) {
+    in.t = ti.t;
+    in.fixes = ti.fixes;
+    in.mixtures = ti.mix;
+    in.k = ti.k_count;
+    in.has_fix = ti.has_fix;
+    return 0;
+  });
+  return in;
+}
+
+void Tracker::Impl::check_start(const InitiatorStart& r, std::int64_t from) const {
+  KSE_CHECK(r.index >= from && r.index < n_in_ && at(r.index).has_fix,
+            "initiator: the start's index must be a step with a fix in ["
+                << from << ", " << n_in_ - 1 << "], got " << r.index);
+  KSE_CHECK(r.state.allFinite(),
+            "initiator: the start's state must be finite, got " << r.state.transpose());
+  const bool symmetric =
+      (r.cov - r.cov.transpose()).cwiseAbs().maxCoeff() <= 1e-9 * r.cov.cwiseAbs().maxCoeff();
+  KSE_CHECK(r.cov.allFinite() && symmetric && r.cov.llt().info() == Eigen::Success,
+            "initiator: the start's cov must be finite, symmetric and positive definite");
+}
+
+// The gate's decision on the fix z of step i (row_.nis and noise_ are the step's); the row gets
+// its statistic and threshold.
+bool Tracker::Impl::gate(std::int64_t i, const Vec2& z) {
+  const Vec2 nu = z - filter_->measurement_mean();
+  if (!o_.gate) {
+    const bool r = detail::gate_rejects(c_, row_.nis, nu, noise_, *filter_.p, &row_.gate_statistic);
+    row_.gate_threshold = gate_threshold_;
+    return r;
+  }
+  const GateInput in{c_,
+                     i,
+                     at(i).t,
+                     z,
+                     nu,
+                     row_.nis,
+                     filter_->measurement_prior(),
+                     Gmm2(noise_.w, noise_.cov_inertial)};
+  const GateDecision d = o_.gate->check(in);
+  row_.gate_statistic = d.statistic;
+  row_.gate_threshold = d.threshold;
+  return d.reject;
+}
+
+bool Tracker::Impl::gap_restart(std::int64_t i, double dt) {
+  if (!o_.restart) return dt > c_.reinit_gap;
+  return o_.restart->after_gap(GapInput{c_, i, at(i).t, dt});
+}
+
+RestartDecision Tracker::Impl::restart_decision(std::int64_t i, bool reject, bool suspect,
+                                                double nis_dom) {
+  const double t = at(i).t;
+  const double span = run_size_ > 0 ? t - run_front_t_ : 0.0;
+  if (!o_.restart) return builtin_after_fix(c_, run_size_, span);
+  RestartInput in;
+  in.config = c_;
+  in.index = i;
+  in.t = t;
+  in.rejected = reject;
+  in.suspect = suspect;
+  in.nis = row_.nis;
+  in.nis_dominant = nis_dom;
+  in.suspects = run_size_;
+  in.run_span = span;
+  in.counters = counters();
+  return o_.restart->after_fix(in);
 }
 
 // ---- the steps (run_track's loop body) ---------------------------------------------------------
@@ -555,7 +671,7 @@ bool Tracker::Impl::process(std::int64_t i, bool end) {
   row_ = final_row(s);
   if (i != start_) {
     const double dt = s.t - t_prev_;
-    if (dt > c_.reinit_gap && !pending_active_) schedule(i, false);
+    if (!pending_active_ && gap_restart(i, dt)) schedule(i, false);
     if (pending_active_ && !pending_decided_ && needs_decision(i) && !decide(end)) return false;
     init_step = advance(i, dt);
   }
@@ -622,9 +738,7 @@ void Tracker::Impl::use_fix(std::int64_t i) {
   // NIS under the step's noise, and under its dominant component alone (lost track below).
   double nis_dom = 0.0;
   filter_->nis(z, noise_.condensed, (1.0 - c_.error_share) * noise_.dominant, row_.nis, nis_dom);
-  bool reject = detail::gate_rejects(c_, row_.nis, z - filter_->measurement_mean(), noise_,
-                                     *filter_.p, &row_.gate_statistic);
-  row_.gate_threshold = gate_threshold_;
+  bool reject = gate(i, z);
   if (!reject) {  // the speed gate: an update that implies more than max_speed is undone
     const bool bounded = std::isfinite(c_.max_speed);
     if (bounded) filter_->save();
@@ -649,8 +763,9 @@ void Tracker::Impl::use_fix(std::int64_t i) {
     ++n_.n_flips;
   }
   learn_scale(s);
-  if (restart_from_consistent_fixes(i)) return;
-  if (c_.lost_rejections > 0 && rejections_ >= c_.lost_rejections) schedule(i + 1, true);
+  const RestartDecision d = restart_decision(i, reject, suspect, nis_dom);
+  if (d.from_run && restart_from_consistent_fixes(i)) return;
+  if (d.search) schedule(i + 1, true);
 }
 
 // Appends a suspect fix to the run and forgets those that can no longer enter a window (beyond
@@ -666,8 +781,9 @@ void Tracker::Impl::push_suspect(std::int64_t i, double t) {
     run_tail_.pop_front();
 }
 
-// Consistent suspect fixes win (TrackConfig::consistent_fixes): a run of at least
-// consistent_fixes suspects spanning at least consistent_span, whose fixes of the last
+// Consistent suspect fixes win (TrackConfig::consistent_fixes; the restart policy asked for it:
+// the built-in does on a run of at least consistent_fixes suspects spanning at least
+// consistent_span): a run of at least consistent_fixes suspects whose fixes of the last
 // consistent_span seconds (at least the last consistent_fixes) lie on one constant-velocity line
 // within their own noise, and that line's position outside the filter's 99 % region: the filter
 // restarts at i from the line. Returns whether it restarted.
@@ -675,7 +791,6 @@ bool Tracker::Impl::restart_from_consistent_fixes(std::int64_t i) {
   const int k = c_.consistent_fixes;
   if (k <= 0 || c_.lost_rejections <= 0 || run_size_ < k) return false;
   const double ti = at(i).t;
-  if (!(ti - run_front_t_ >= c_.consistent_span)) return false;
   std::size_t first = run_tail_.size() - static_cast<std::size_t>(k);
   while (first > 0 && ti - run_tail_[first - 1].second <= c_.consistent_span) --first;
   std::vector<StepRecord> win;
@@ -899,6 +1014,13 @@ std::int64_t Tracker::start_index() const { return impl_->started_ ? impl_->star
 bool Tracker::finished() const { return impl_->finished_; }
 
 std::vector<std::uint8_t> Tracker::to_bytes() const {
+  const TrackerOptions& o = impl_->o_;
+  KSE_CHECK(builtin<BuiltinGate>(o.gate),
+            "to_bytes: a Tracker with a custom gate cannot be checkpointed");
+  KSE_CHECK(builtin<BuiltinInitiator>(o.initiator),
+            "to_bytes: a Tracker with a custom initiator cannot be checkpointed");
+  KSE_CHECK(builtin<BuiltinRestartPolicy>(o.restart),
+            "to_bytes: a Tracker with a custom restart policy cannot be checkpointed");
   detail::Writer w;
   w.header();
   impl_->write(w);
@@ -921,6 +1043,12 @@ Tracker Tracker::from_bytes(const std::uint8_t* data, std::size_t size) {
 
 Tracker Tracker::from_bytes(const std::vector<std::uint8_t>& bytes) {
   return from_bytes(bytes.data(), bytes.size());
+}
+
+bool BuiltinRestartPolicy::after_gap(const GapInput& in) { return in.dt > in.config.reinit_gap; }
+
+RestartDecision BuiltinRestartPolicy::after_fix(const RestartInput& in) {
+  return builtin_after_fix(in.config, in.suspects, in.run_span);
 }
 
 }  // namespace kse

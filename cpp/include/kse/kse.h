@@ -10,5 +10,6 @@
 #include "kse/semantics.h"
 #include "kse/sr_ukf.h"
 #include "kse/track.h"
+#include "kse/track_components.h"
 #include "kse/tracker.h"
 #include "kse/version.h"

@@ -22,20 +22,9 @@
 #include <vector>
 
 #include "kse/track.h"
+#include "kse/track_components.h"
 
 namespace kse {
-
-/// The cumulative counters of a Tracker (TrackResult's, as of a step).
-struct TrackerCounters {
-  std::int64_t n_fixes = 0;  ///< fixes offered to the filter (after its start)
-  std::int64_t n_rejected = 0;
-  std::int64_t n_reinit = 0;    ///< restarts after a gap longer than reinit_gap
-  std::int64_t n_restarts = 0;  ///< lost-track restarts, every cause
-  std::int64_t n_consistent_restarts = 0;
-  std::int64_t n_flips = 0;  ///< canonical (v, theta) flips
-  std::int64_t merges = 0;   ///< GSF reduction merges
-  FilterCounters filter;     ///< repairs of every filter so far
-};
 
 /// One step's output (one row of TrackResult).
 struct TrackerRow {
@@ -83,10 +72,18 @@ struct TrackerOptions {
   /// (an estimate; its final row may differ); false: a row with NaN state (run_track: it never
   /// reads them).
   bool provisional = true;
+  /// The components (kse/track_components.h); null = the built-in of TrackConfig. A copy of
+  /// the Tracker shares them (the same objects); to_bytes() throws InvalidArgument with one that
+  /// is not a Builtin* (exactly that type): a checkpoint holds no user code.
+  std::shared_ptr<Gate> gate = nullptr;
+  std::shared_ptr<Initiator> initiator = nullptr;
+  std::shared_ptr<RestartPolicy> restart = nullptr;
 };
 
 /// The online runner (see the top of this header). Copyable (value semantics: a copy resumes
-/// bit for bit as the original) and serialisable (to_bytes / from_bytes) for checkpoints.
+/// bit for bit as the original; its components are shared, not copied) and serialisable
+/// (to_bytes / from_bytes) for checkpoints. An exception thrown by a component propagates out of
+/// step() / finish() and leaves the Tracker in an unspecified state: reset() it.
 class Tracker {
  public:
   using MixtureRows = Eigen::Matrix<double, Eigen::Dynamic, 4, Eigen::RowMajor>;
@@ -137,7 +134,9 @@ class Tracker {
 
   /// A checkpoint: everything the Tracker holds, as bytes (this build's layout, little-endian
   /// doubles); from_bytes rebuilds a Tracker that continues bit for bit. Throws InvalidArgument
-  /// ("bytes: ...") on bytes that are not such a checkpoint.
+  /// ("bytes: ...") on bytes that are not such a checkpoint. to_bytes throws InvalidArgument
+  /// ("to_bytes: a Tracker with a custom gate cannot be checkpointed") with a component that is
+  /// not a built-in; from_bytes gives a Tracker without components (the built-ins).
   [[nodiscard]] std::vector<std::uint8_t> to_bytes() const;
   [[nodiscard]] static Tracker from_bytes(const std::uint8_t* data, std::size_t size);
   [[nodiscard]] static Tracker from_bytes(const std::vector<std::uint8_t>& bytes);

@@ -107,4 +107,9 @@ Mat2 position_cross_terms(const VecN<N>& x, const MatN<N>& s, double dt, double 
                                 const StepNoise& noise, const TrackFilter& filter,
                                 double* statistic = nullptr);
 
+// The value above which the gate of TrackConfig rejects its statistic (TrackerRow's
+// gate_threshold): 1 for gm, the chi2_2 quantile at 1 - reject_level for chi2 and mixture_chi2;
+// NaN without a gate (gating none or reject_level 0).
+[[nodiscard]] double gate_threshold(const TrackConfig& config);
+
 }  // namespace kse::detail
