@@ -38,7 +38,9 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
   "$VENV/bin/python" -m pip install -q "torch==2.13.0"
 fi
 echo "[bootstrap] pip install build and test dependencies"
-"$VENV/bin/python" -m pip install -q scikit-build-core pybind11 ninja cmake
+# pybind11 pinned: the generated stubs (python/kse/_core.pyi, tests/python/test_stubs.py) depend on
+# the pybind11 the extension is built with
+"$VENV/bin/python" -m pip install -q scikit-build-core "pybind11==3.1.0" ninja cmake
 "$VENV/bin/python" - <<'PYEOF' > "$VENV/.kse-reqs.txt"
 import tomllib
 d = tomllib.load(open("pyproject.toml", "rb"))
