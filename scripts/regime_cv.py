@@ -23,6 +23,13 @@ import numpy as np
 from kse.eval.metrics import CREDIBILITY_LEVELS as LEVELS
 
 
+def _dkpm_len(cfg: dict[str, Any]) -> int:
+    """Len of a run's config record: train.model.len (nested, since the experiment's named
+    steps), else the flat len of older runs."""
+    model = cfg.get("train", {}).get("model", {})
+    return int(model["len"] if "len" in model else cfg["len"])
+
+
 def regime_cv(out: Path) -> dict[str, Any]:
     """{"key", "folds", "coverage": {by: {condition: [3 levels, %]}}, "loss": {by: points^2}}."""
     from kse.dkpm import dkpm_for_traversal
@@ -40,7 +47,7 @@ def regime_cv(out: Path) -> dict[str, Any]:
             raw = f"{tr.name}/{key}/raw"
             if raw not in z.files:
                 raise ValueError(f"{out}: no raw predictions of {key} (not recalibrated?)")
-            dk, mask, _ = dkpm_for_traversal(tr, int(cfg["len"]), sizes)
+            dk, mask, _ = dkpm_for_traversal(tr, _dkpm_len(cfg), sizes)
             err = tr.error_car()
             ok = np.all(np.isfinite(err), axis=1)
             m = re.fullmatch(r"val_.+?(?:_(\d+))?", tr.name)

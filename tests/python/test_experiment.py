@@ -127,7 +127,7 @@ def test_quick_has_the_vapor_row(quick_run: tuple[Path, dict]) -> None:
     state = json.loads((out / "state.json").read_text())
     assert {"vapor_render", "vapor_train", "vapor_predict"} <= set(state["done"])
     ds = Dataset.open(out / "dataset")
-    stride = summary["config"]["vapor_options"].get("ref_stride", 2)
+    stride = summary["config"]["vapor_config"]["ref_stride"]
     with np.load(out / "vapor" / "predictions.npz") as z:
         for q in ds.queries("eval"):
             fix, params = z[f"{q.name}/fix_xy"], z[f"{q.name}/params"]
@@ -351,9 +351,9 @@ def test_resume_skips_finished_steps_and_reproduces(quick_run: tuple[Path, dict]
 
 def test_other_config_in_same_folder_is_refused(quick_run: tuple[Path, dict]) -> None:
     out, _ = quick_run
-    cfg = ExperimentConfig.load(profile="quick", overrides={"epochs": 4})
-    with pytest.raises(ValueError, match=r"state\.json: setting 'epochs' differs: stored \d+, "
-                       r"now 4; use a fresh --out folder"):  # fmt: skip
+    cfg = ExperimentConfig.load(profile="quick", overrides={"train.epochs": 4})
+    with pytest.raises(ValueError, match=r"state\.json: setting 'train.epochs' differs: stored "
+                       r"\d+, now 4; use a fresh --out folder"):  # fmt: skip
         run_experiment(cfg, out, progress=False)
 
 
@@ -364,7 +364,7 @@ def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
     State(tmp_path, cfg).mark("dataset", 1.0)
     renamed = ExperimentConfig.load(
         profile="quick",
-        overrides={"name": "x", "plot_every": 3, "device": "auto", "packed_training": True,
+        overrides={"name": "x", "plot_every": 3, "device": "auto", "train.packed": True,
                    "threads": 1},
     )  # fmt: skip
     # "auto": valid with or without CUDA; the device, the packed training path and the thread
@@ -379,10 +379,10 @@ def test_state_ignores_settings_that_change_no_result(tmp_path: Path) -> None:
 def test_demo_and_paper_profiles_train_packed() -> None:
     """The demo and paper profiles train through the packed path; the quick one (make test's run)
     keeps the padded path end to end; the default is the padded path."""
-    assert ExperimentConfig.load(profile="paper").packed_training
-    assert ExperimentConfig.load(profile="demo").packed_training
-    assert not ExperimentConfig.load(profile="quick").packed_training
-    assert not ExperimentConfig().packed_training
+    assert ExperimentConfig.load(profile="paper").train.packed
+    assert ExperimentConfig.load(profile="demo").train.packed
+    assert not ExperimentConfig.load(profile="quick").train.packed
+    assert not ExperimentConfig().train.packed
     with pytest.raises(ValueError, match="threads must be >= 0"):
         ExperimentConfig.load(profile="quick", overrides={"threads": -1})
 

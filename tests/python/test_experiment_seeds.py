@@ -26,7 +26,7 @@ from kse.experiment.config import CONFIG_DIR  # noqa: E402
 FAST: dict[str, Any] = {
     "vapor": False,
     "components": [1],
-    "epochs": 1,
+    "train.epochs": 1,
     "levels": [0.0, 0.01],
     "threads": 1,
 }

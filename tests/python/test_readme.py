@@ -51,8 +51,8 @@ FENCE = re.compile(r"^```(\w*)$", re.M)
 
 # flags appended to each kse sub-command of a block (see the module docstring)
 SIM_FLAGS = {
-    "demo": ["--quick", "--set", "vapor=false", "--set", "components=[3]", "--set", "epochs=1",
-             "--set", "levels=[0.01]", "--no-progress"],
+    "demo": ["--quick", "--set", "vapor=false", "--set", "components=[3]", "--set",
+             "train.epochs=1", "--set", "levels=[0.01]", "--no-progress"],
 }  # fmt: skip
 PHOTO_FLAGS = {
     "index": ["--max-keypoints", "600", "--clusters", "16", "--pca", "32", "--no-progress"],

@@ -6,9 +6,15 @@ from __future__ import annotations
 import argparse
 import json
 import time
+import warnings
 from pathlib import Path
 
 from kse.cli._help import int_at_least
+
+# kse.experiment.STEP_NAMES (the CLI does not import kse.experiment to build its parser;
+# tests/python/test_experiment_steps.py checks that they agree)
+STEPS = ("simulate", "train", "predict", "vapor", "correlation", "fig3", "table", "confidence",
+         "plots", "report")  # fmt: skip
 
 
 def _common(p: argparse.ArgumentParser) -> None:
@@ -19,7 +25,16 @@ def _common(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=JSON",
-        help="override one config key, e.g. --set epochs=5 (repeatable)",
+        help="override one config key, e.g. --set train.epochs=5 or --set vapor=false "
+        "(repeatable; a section's key dotted)",
+    )
+    p.add_argument(
+        "--from",
+        dest="rerun_from",
+        default=None,
+        metavar="STEP",
+        help="on the run in --out, run STEP and the steps after it again (their checkpoints "
+        "dropped), resuming those before it; steps: " + ", ".join(STEPS),
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
@@ -109,7 +124,9 @@ def _go(config: str | None, profile: str, args: argparse.Namespace) -> int:
     pin_cpu_kernels()  # before anything imports torch (docs/kse-net.md, "Reproducible training")
     from kse.experiment import ExperimentConfig, run_experiment
 
-    cfg = ExperimentConfig.load(config, profile=profile, overrides=_overrides(args))
+    with warnings.catch_warnings():  # an old flat key (--set epochs=3): say where it went
+        warnings.filterwarnings("default", category=DeprecationWarning, module="kse")
+        cfg = ExperimentConfig.load(config, profile=profile, overrides=_overrides(args))
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     t0 = time.time()
     engine = getattr(args, "engine", "serial")
@@ -129,6 +146,7 @@ def _go(config: str | None, profile: str, args: argparse.Namespace) -> int:
         seeds=getattr(args, "seeds", 1),
         engine=engine,
         address=getattr(args, "address", None),
+        rerun_from=args.rerun_from,
     )
     print()
     print((out / "table1.md").read_text())

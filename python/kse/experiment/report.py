@@ -5,7 +5,6 @@ consistency and trajectory plots, and report.md."""
 from __future__ import annotations
 
 import json
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -291,7 +290,7 @@ def write_report(
     rec = "".join(f"- {cond}: {format_recall(r)}\n" for cond, r in (recall or {}).items())
     rec = rec or "- (the dataset keeps no retrieval candidates)\n"
     cal = _coverage_md(calib)
-    cfg_json = json.dumps(asdict(cfg), indent=2)
+    cfg_json = json.dumps(cfg.to_dict(), indent=2)
     timings = ", ".join(f"{k} {v:.0f} s" for k, v in state.d["timings"].items())
     conf = _confidence_md(confidence)
     return f"""# kse experiment `{cfg.name}` (seed {cfg.seed})

@@ -1,5 +1,5 @@
 # SPDX-License-Identifier: Apache-2.0
-"""run_experiment: the steps of kse.experiment in order (see the package doc)."""
+"""run_experiment: the steps of kse.experiment (STEPS, kse.experiment.pipeline) in order."""
 
 from __future__ import annotations
 
@@ -7,7 +7,6 @@ import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +14,24 @@ import numpy as np
 
 from kse.experiment.config import ExperimentConfig
 from kse.experiment.engine import make_map
+from kse.experiment.pipeline import (
+    Confidence,
+    Fig3,
+    Lookups,
+    Models,
+    Nets,
+    Plots,
+    Report,
+    Run,
+    SeedLookups,
+    Step,
+    Table,
+    Vapor,
+    World,
+    forget_from,
+    run_steps,
+    step_index,
+)
 from kse.experiment.regime import regime_sigmas
 from kse.experiment.report import (
     confidence_section,
@@ -53,10 +70,7 @@ from kse.io.atomic import write_json_atomic, write_text_atomic
 from kse.io.dataset import Dataset, Traversal
 from kse.net.repro import pin_cpu_kernels, record, training_numerics
 
-__all__ = ["run_experiment"]
-
-# one seed's (mixtures(q, method), error correlations, sigmas(q, method)) (_seed_lookups)
-SeedLookups = tuple[Callable[[Query, str], np.ndarray], dict[str, Any], Any]
+__all__ = ["STEPS", "STEP_NAMES", "run_experiment"]
 
 
 def _seed_rows(cfg: ExperimentConfig, vapor: bool, first: bool) -> list[tuple[int, dict[str, Any]]]:
@@ -107,7 +121,7 @@ def _tables(
     eval_q: list[Query], lookups: dict[int, SeedLookups], vapor: VaporModel | None,
     progress: bool, engine: Any,
 ) -> dict[int, list[dict[str, Any]]]:  # fmt: skip
-    """Step 6 for every seed: the rows of Table I it runs (_seed_rows) as row_task jobs on the
+    """Step table for every seed: the rows of Table I it runs (_seed_rows) as row_task jobs on the
     engine; each finished row goes to its seed's table1.partial.json at once, the finished
     table to table1.json (resumed when done)."""
     from tqdm import tqdm
@@ -205,7 +219,7 @@ def _train(
     cfg: ExperimentConfig, data: FitData, val_q: list[Query], seeds: list[int], out: Path,
     states: dict[int, State], progress: bool, engine: Any,
 ) -> dict[int, list[KseNetModel]]:  # fmt: skip
-    """Step 2 for every seed: KSE-Net per K (train_task jobs on the engine, each seed in its own
+    """Step train for every seed: KSE-Net per K (train_task jobs on the engine, each seed in its own
     folder, seed_dir), recalibrated on the held-out drives val_q; each seed's state is marked
     as each training ends. Returns the nets of every seed."""
     nets = {
@@ -238,27 +252,11 @@ def _train(
     return nets
 
 
-def _uncertainty_models(
-    cfg: ExperimentConfig, data: FitData, val_q: list[Query], queries: list[Query],
-    seeds: list[int], out: Path, states: dict[int, State], progress: bool, engine: Any,
-) -> tuple[dict[int, list[KseNetModel]], ConstantCovariance, NkpmBaseline]:  # fmt: skip
-    """Steps 2.-4.: KSE-Net per K and seed (trained, recalibrated on the held-out drives val_q,
-    then predicted on all queries in one step per seed), the constant covariance and the n_kpm
-    baseline."""
-    nets = _train(cfg, data, val_q, seeds, out, states, progress, engine)
-    for s in seeds:
-        predict_all(nets[s], queries, states[s], seed_dir(out, s, seeds[0]))
-    const, nkpm = ConstantCovariance(), NkpmBaseline(cfg.nkpm_bins)
-    const.fit(data)
-    nkpm.fit(data)
-    return nets, const, nkpm
-
-
 def _seed_lookups(
     cfg: ExperimentConfig, nets: dict[int, list[KseNetModel]], baselines: list[Any],
     vapor: VaporModel | None, fit_q: list[Query], out: Path,
 ) -> dict[int, SeedLookups]:  # fmt: skip
-    """Steps 4b.-c. per seed: the time correlation of the fix errors per uncertainty model and
+    """Step correlation per seed: the time correlation of the fix errors per uncertainty model and
     the correlated part's size per recalibration regime, on the held-out drives fit_q. Returns
     per seed (mixtures(q, method), corr, sigmas(q, method))."""
     seeds = list(nets)
@@ -328,7 +326,7 @@ def _summary(
     correlations, the recommended row, VAPOR, the confidence scores, the figures, the step
     timings and the wall time since t_start."""
     return {
-        "config": asdict(cfg),
+        "config": cfg.to_dict(),
         "recall": _recall(refs, eval_q),
         "conditions": conditions,
         "table1": table,
@@ -396,91 +394,186 @@ def _seeds_info(
 def _setup(
     cfg: ExperimentConfig, out: Path, state: State, progress: bool
 ) -> tuple[Path, Dataset, list[Traversal], list[Query], list[Query], list[Query]]:
-    """Step 1: the dataset (simulated unless given) and its training / evaluation / held-out
-    queries."""
+    """The dataset (simulated unless given) and its training / evaluation / held-out queries."""
     ds_dir = Path(cfg.dataset) if cfg.dataset else out / "dataset"
     simulate_world(cfg, state, ds_dir, out, progress)
     ds = Dataset.open(ds_dir)
     refs = [ds.load(name) for name in ds.references()]
-    train_q = prepare(ds, "train", cfg.len, refs)
-    eval_q = prepare(ds, "eval", cfg.len, refs)
-    val_q = prepare(ds, "val", cfg.len, refs, required=False)  # held-out drives (recalibration)
+    length = cfg.train.model.len
+    train_q = prepare(ds, "train", length, refs)
+    eval_q = prepare(ds, "eval", length, refs)
+    val_q = prepare(ds, "val", length, refs, required=False)  # held-out drives (recalibration)
     return ds_dir, ds, refs, train_q, eval_q, val_q
+
+
+# ----------------------------------------------------------------------------------------------
+# the steps (kse.experiment.pipeline): fn(run, *the artifacts of the steps it needs)
+
+
+def simulate_step(run: Run) -> World:
+    """The world (state.json: dataset) or the given dataset, its queries with their D_kpm and
+    the training queries' train / validation split."""
+    ds_dir, ds, refs, train_q, eval_q, val_q = _setup(run.cfg, run.out, run.state, run.progress)
+    return World(ds_dir, ds, refs, train_q, eval_q, val_q, fit_data(train_q, run.cfg))
+
+
+def train_step(run: Run, world: World) -> Nets:
+    """KSE-Net per K and seed: trained (the best validation epoch), its post-hoc recalibration
+    fitted on the held-out drives, exported (state.json: train_k<K>)."""
+    return Nets(_train(run.cfg, world.data, world.val_q, run.seeds, run.out, run.states,
+                       run.progress, run.engine))  # fmt: skip
+
+
+def predict_step(run: Run, world: World, nets: Nets) -> Models:
+    """Every net's mixtures of every query (state.json: predict, predictions.npz), the constant
+    covariance and the n_kpm baseline."""
+    queries = world.eval_q + world.train_q + world.val_q
+    for s in run.seeds:
+        predict_all(nets.by_seed[s], queries, run.states[s], run.seed_dir(s))
+    const, nkpm = ConstantCovariance(), NkpmBaseline(run.cfg.nkpm_bins)
+    const.fit(world.data)
+    nkpm.fit(world.data)
+    return Models(nets.by_seed, const, nkpm)
+
+
+def vapor_step(run: Run, world: World) -> Vapor:
+    """Table I's row 1, the VAPOR-style pose regressor (state.json: vapor_render, vapor_train,
+    vapor_predict)."""
+    return Vapor(_vapor(run.cfg, world.ds, world.refs, world.eval_q, run.out, run.state,
+                        run.progress))  # fmt: skip
+
+
+def correlation_step(run: Run, world: World, models: Models, vapor: Vapor) -> Lookups:
+    """The time correlation of the fix errors per uncertainty model and the correlated part's
+    size per recalibration regime, on the held-out drives (error_correlation.json)."""
+    by_seed = _seed_lookups(run.cfg, models.nets, [models.const, models.nkpm], vapor.model,
+                            world.fit_q, run.out)  # fmt: skip
+    return Lookups(by_seed, run.seeds[0])
+
+
+def fig3_step(run: Run, world: World, models: Models, vapor: Vapor, lookups: Lookups) -> Fig3:
+    """Fig. 3, the measurement-level calibration (the first seed's KSE-Net)."""
+    assert models.const.cov is not None
+    raw = max(models.nets[run.seeds[0]], key=lambda n: n.k).raw_params
+    return Fig3(plot_fig3(world.eval_q, lookups.mixtures, models.const.cov, run.cfg, run.out,
+                          raw, vapor.model))  # fmt: skip
+
+
+def table_step(run: Run, world: World, models: Models, vapor: Vapor, lookups: Lookups) -> Table:
+    """Table I per seed (state.json: table1, table1.json; resumed row by row from
+    table1.partial.json); several seeds: the mean ± sd of the KSE-Net rows; table1.md, .csv."""
+    eval_q, seeds = world.eval_q, run.seeds
+    tables = _tables(run.cfg, run.out, seeds, run.states, eval_q, lookups.by_seed, vapor.model,
+                     run.progress, run.engine)  # fmt: skip
+    table, info = tables[seeds[0]], None
+    if len(seeds) > 1:
+        table, info = aggregate_seeds(tables, seeds)
+    vapor_info = _vapor_summary(vapor.model, table, eval_q)
+    assert models.const.cov is not None
+    md = _write_table1(run.out, table, world.conditions, eval_q, models.const.cov, vapor_info,
+                       info)  # fmt: skip
+    return Table(tables, table, info, vapor_info, md)
+
+
+def confidence_step(run: Run, world: World, lookups: Lookups) -> Confidence:
+    """The confidence scores of the fixes (kse.eval.confidence; SUE fitted on the held-out
+    drives)."""
+    return Confidence(confidence_section(world.eval_q, world.fit_q, lookups.mixtures, run.cfg,
+                                         run.out))  # fmt: skip
+
+
+def plots_step(run: Run, world: World, lookups: Lookups, table: Table) -> Plots:
+    """The trajectory plots (the largest K) and the filter-consistency panels."""
+    mixtures, corr, sigmas = lookups.by_seed[run.seeds[0]]
+    kfig = max(run.cfg.components)
+    traj = plot_trajectories(world.eval_q, mixtures, f"k{kfig}", run.cfg, run.out, corr, sigmas)
+    consistency = plot_consistency_panels(table.table, world.eval_q, mixtures, corr, run.cfg,
+                                          run.out, sigmas)  # fmt: skip
+    return Plots(traj, consistency)
+
+
+def report_step(
+    run: Run, world: World, lookups: Lookups, fig3: Fig3, table: Table, confidence: Confidence,
+    plots: Plots,
+) -> Report:  # fmt: skip
+    """summary.json and report.md."""
+    summary = _summary(
+        run.cfg, run.state, run.t_start, world.ds_dir, world.refs, world.eval_q, world.conditions,
+        table.table, fig3.rows, lookups.corr, table.vapor, confidence.result, plots.trajectories,
+        plots.consistency,
+    )  # fmt: skip
+    if table.seeds is not None:
+        summary["seeds"] = _seeds_info(table.seeds, run.out, run.states, lookups.by_seed)
+    write_json_atomic(run.out / "summary.json", summary)
+    report = write_report(run.cfg, table.markdown, fig3.rows, plots.trajectories,
+                          plots.consistency, run.state, world.ds, summary["recall"], table.vapor,
+                          confidence.result)  # fmt: skip
+    write_text_atomic(run.out / "report.md", report)
+    return Report(summary)
+
+
+def _step(fn: Callable[..., Any], needs: tuple[str, ...], output: type, **keep: Any) -> Step:
+    """A Step named after fn (``<name>_step``), its doc fn's first sentence."""
+    doc = (fn.__doc__ or "").split("\n\n")[0]
+    return Step(fn.__name__.removesuffix("_step"), fn, needs, output, " ".join(doc.split()),
+                **keep)  # fmt: skip
+
+
+# The experiment's steps in order (docs/experiment.md, "Steps"); a step's markers and files are
+# what it resumes from, and what `kse experiment --from STEP` drops.
+STEPS: tuple[Step, ...] = (
+    _step(simulate_step, (), World, markers=("dataset",)),
+    _step(train_step, ("simulate",), Nets, markers=("train_k*",),
+          files=("models/k*/checkpoint.pt", "models/k*/best.pt")),
+    _step(predict_step, ("simulate", "train"), Models, markers=("predict",)),
+    _step(vapor_step, ("simulate",), Vapor, markers=("vapor_*",)),
+    _step(correlation_step, ("simulate", "predict", "vapor"), Lookups,
+          files=("error_correlation.json",)),
+    _step(fig3_step, ("simulate", "predict", "vapor", "correlation"), Fig3),
+    _step(table_step, ("simulate", "predict", "vapor", "correlation"), Table, markers=("table1",),
+          files=("table1.json", "table1.partial.json")),
+    _step(confidence_step, ("simulate", "correlation"), Confidence),
+    _step(plots_step, ("simulate", "correlation", "table"), Plots),
+    _step(report_step, ("simulate", "correlation", "fig3", "table", "confidence", "plots"),
+          Report),
+)  # fmt: skip
+STEP_NAMES = tuple(s.name for s in STEPS)
 
 
 def run_experiment(
     cfg: ExperimentConfig, out_dir: str | os.PathLike[str], progress: bool = True,
     seeds: int = 1, engine: str = "serial", address: str | None = None,
+    rerun_from: str | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """Run (or resume) the experiment into out_dir; returns the summary written to
-    out_dir/summary.json (Table I rows, calibration coverage, file paths, wall time).
-    seeds: train KSE-Net with this many training seeds (cfg.seed, cfg.seed + 1, ...) and
-    report Table I's KSE-Net cells as mean ± sd over them (kse.experiment.seeds); engine:
+    """Run (or resume) the experiment into out_dir: every step of STEPS in order; returns the
+    summary written to out_dir/summary.json (Table I rows, calibration coverage, file paths,
+    wall time). seeds: train KSE-Net with this many training seeds (cfg.seed, cfg.seed + 1, ...)
+    and report Table I's KSE-Net cells as mean ± sd over them (kse.experiment.seeds); engine:
     "serial" or "ray" (at ``address``), where the trainings and Table I's rows run
-    (kse.experiment.engine; the results are the same)."""
+    (kse.experiment.engine; the results are the same). rerun_from: a step's name: on the run
+    already in out_dir, run that step and every step after it again (their markers and files
+    dropped, kse.experiment.pipeline.forget_from); the steps before it resume."""
     pin_cpu_kernels()  # applies when torch is not loaded yet (kse.net.repro)
     import torch
 
     cfg.validate()
     seed_list = _seed_list(cfg, seeds)
     out = Path(out_dir)
+    if rerun_from is not None:
+        step_index(STEPS, rerun_from)
+        if not (out / "state.json").is_file():
+            raise ValueError(f"--from {rerun_from}: {out} holds no run (no state.json) to rerun")
     out.mkdir(parents=True, exist_ok=True)
     state = State(out, cfg)
     t_start = time.time()
     torch.set_num_threads(cfg.threads or max(1, os.cpu_count() or 1))
     tasks = make_map(engine, address)  # ray is imported here, and only for engine "ray"
     try:
-        return _run(cfg, out, state, seed_list, t_start, progress, tasks)
+        states = _seed_states(cfg, out, state, seed_list)
+        run = Run(cfg, out, seed_list, states, progress, tasks, t_start)
+        if rerun_from is not None:
+            forget_from(run, STEPS, rerun_from)
+        report: Report = run_steps(run, STEPS)["report"]
+        return report.summary
     finally:
         tasks.close()
-
-
-def _run(
-    cfg: ExperimentConfig, out: Path, state: State, seeds: list[int], t_start: float,
-    progress: bool, engine: Any,
-) -> dict[str, Any]:  # fmt: skip
-    """run_experiment's steps (the package doc) for the training seeds ``seeds``."""
-    ds_dir, ds, refs, train_q, eval_q, val_q = _setup(cfg, out, state, progress)
-    conditions = [q.tr.condition for q in eval_q]
-    data = fit_data(train_q, cfg)
-    states = _seed_states(cfg, out, state, seeds)
-
-    # 2.-4. the uncertainty models, KSE-Net per seed
-    queries = eval_q + train_q + val_q
-    nets, const, nkpm = _uncertainty_models(
-        cfg, data, val_q, queries, seeds, out, states, progress, engine
-    )
-    # 4a. Table I's row 1: the VAPOR-style pose regressor (fixes of its own)
-    vapor = _vapor(cfg, ds, refs, eval_q, out, state, progress)
-    # 4b.-c. time correlation of the fix errors per uncertainty model, and the correlated part's
-    # size per recalibration regime, on the held-out drives (the training drives without them)
-    lookups = _seed_lookups(cfg, nets, [const, nkpm], vapor, val_q or train_q, out)
-    mixtures, corr, sigmas = lookups[seeds[0]]
-
-    # 5. Fig. 3 (the first seed's KSE-Net)
-    assert const.cov is not None
-    raw = max(nets[seeds[0]], key=lambda n: n.k).raw_params
-    calib_rows = plot_fig3(eval_q, mixtures, const.cov, cfg, out, raw, vapor)
-    # 6. Table I, per seed; several seeds: the mean ± sd of the KSE-Net rows
-    tables = _tables(cfg, out, seeds, states, eval_q, lookups, vapor, progress, engine)
-    table, info = tables[seeds[0]], None
-    if len(seeds) > 1:
-        table, info = aggregate_seeds(tables, seeds)
-    vapor_info = _vapor_summary(vapor, table, eval_q)
-    md = _write_table1(out, table, conditions, eval_q, const.cov, vapor_info, info)
-    confidence = confidence_section(eval_q, val_q or train_q, mixtures, cfg, out)  # kse.eval
-    # 7. trajectories + report
-    kfig = max(cfg.components)
-    traj = plot_trajectories(eval_q, mixtures, f"k{kfig}", cfg, out, corr, sigmas)
-    consistency = plot_consistency_panels(table, eval_q, mixtures, corr, cfg, out, sigmas)
-    summary = _summary(
-        cfg, state, t_start, ds_dir, refs, eval_q, conditions, table, calib_rows, corr,
-        vapor_info, confidence, traj, consistency,
-    )  # fmt: skip
-    if info is not None:
-        summary["seeds"] = _seeds_info(info, out, states, lookups)
-    write_json_atomic(out / "summary.json", summary)
-    report = write_report(cfg, md, calib_rows, traj, consistency, state, ds, summary["recall"],
-                     vapor_info, confidence)  # fmt: skip
-    write_text_atomic(out / "report.md", report)
-    return summary

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
@@ -17,7 +17,7 @@ import numpy as np
 from kse import _core
 from kse.dkpm import dkpm_for_traversal
 from kse.eval import measurement as ev
-from kse.experiment.config import ExperimentConfig
+from kse.experiment.config import ExperimentConfig, upgrade_config_record
 from kse.io.atomic import atomic_write, write_json_atomic
 from kse.io.dataset import Dataset, Traversal
 from kse.io.resume import config_differences
@@ -32,16 +32,21 @@ __all__ = [
 ]
 
 
-# ExperimentConfig keys that change no result (the run's name, how often plots draw an
-# ellipse) or change it only within float rounding (the device, the packed training path, the
-# thread count): a resumed run may change them.
-RESUME_IGNORED = ("name", "plot_every", "device", "packed_training", "threads")
+# ExperimentConfig keys (dotted in a section) that change no result (the run's name, how often
+# plots draw an ellipse) or change it only within float rounding (the device, the packed
+# training path, the thread count): a resumed run may change them.
+RESUME_IGNORED = ("name", "plot_every", "device", "train.packed", "threads")
 
 
 class State:
+    """``<out>/state.json``: the run's config (ExperimentConfig.to_dict) and its finished steps
+    (``done``: a step's name -> its info, ``timings``). A folder with one resumes when its config
+    equals this one but for RESUME_IGNORED; a config recorded in the flat layout of older runs
+    is read onto the sections first (upgrade_config_record) and written so at the next mark."""
+
     def __init__(self, out: Path, cfg: ExperimentConfig) -> None:
         self.path = out / "state.json"
-        cfg_d = asdict(cfg)
+        cfg_d = cfg.to_dict()
         if self.path.is_file():
             try:
                 self.d = json.loads(self.path.read_text())
@@ -49,6 +54,7 @@ class State:
                 raise ValueError(f"{self.path}: not valid JSON ({exc})") from exc
             if not isinstance(self.d, dict) or not isinstance(self.d.get("config"), dict):
                 raise ValueError(f"{self.path}: config: missing (not a kse experiment state)")
+            self.d["config"] = upgrade_config_record(self.d["config"])
             diff = config_differences(self.d["config"], cfg_d, RESUME_IGNORED, where="stored")
             if diff:
                 raise ValueError(
@@ -65,6 +71,17 @@ class State:
         self.d["done"][step] = info if info is not None else True
         self.d["timings"][step] = round(seconds, 2)
         write_json_atomic(self.path, self.d)
+
+    def forget(self, steps: list[str]) -> list[str]:
+        """Drop these done-markers (and their timings) so that the steps run again; returns
+        those that were there."""
+        gone = [s for s in steps if s in self.d["done"]]
+        for s in gone:
+            del self.d["done"][s]
+            self.d["timings"].pop(s, None)
+        if gone:
+            write_json_atomic(self.path, self.d)
+        return gone
 
 
 def log(msg: str) -> None:
@@ -157,7 +174,7 @@ def fit_data(train_q: list[Query], cfg: ExperimentConfig) -> FitData:
 def simulate_world(
     cfg: ExperimentConfig, state: State, ds_dir: Path, out: Path, progress: bool
 ) -> None:
-    """Step 1: simulate the world into ds_dir (unless done or a dataset is given)."""
+    """Step simulate: simulate the world into ds_dir (unless done or a dataset is given)."""
     if cfg.dataset or state.done("dataset"):
         return
     from kse.sim import SimConfig, error_summary, plot_error_histograms, simulate
@@ -263,9 +280,8 @@ class KseNetModel:
 
     def fit(self, data: FitData, calib: list[Query] | None = None) -> None:
         from kse.net.checkpoint import load_checkpoint
-        from kse.net.model import ModelConfig
         from kse.net.predictor import export_model
-        from kse.net.train import TrainConfig, train
+        from kse.net.train import train
 
         cfg, k, step = self.cfg, self.k, f"train_k{self.k}"
         if self.state.done(step):
@@ -273,24 +289,9 @@ class KseNetModel:
         t0 = time.time()
         log(
             f"training KSE-Net K={k}: {len(data.data_tr)} training / {len(data.data_va)} "
-            f"validation fixes, {cfg.epochs} epochs"
+            f"validation fixes, {cfg.train.epochs} epochs"
         )
-        model_kw: dict[str, Any] = {"k": k, "len": cfg.len}
-        if cfg.point_widths is not None:
-            model_kw["point_widths"] = tuple(cfg.point_widths)
-        tcfg = TrainConfig(
-            model=ModelConfig(**model_kw),
-            lr=cfg.lr,
-            batch_size=cfg.batch_size,
-            lambda_reg=cfg.lambda_reg,
-            grad_clip=cfg.grad_clip,
-            epochs=cfg.epochs,
-            seed=self.seed + k,
-            progress=self.progress,
-            device=cfg.device,
-            packed=cfg.packed_training,
-            num_threads=cfg.threads,  # 0: kse.net.repro.TRAIN_THREADS, the same on every machine
-        )
+        tcfg = cfg.train_config(k, self.seed, self.progress)  # the train section, this K, seed
         resume = (self.dir / "checkpoint.pt").is_file()
         res = train(tcfg, data.data_tr, val=data.data_va, out_dir=self.dir, resume=resume)
         model = res.model.cpu()  # recalibration and export on the CPU, as in a CPU run
@@ -309,7 +310,7 @@ class KseNetModel:
             time.time() - t0,
             {
                 "best_epoch": res.best_epoch,
-                "epochs": cfg.epochs,
+                "epochs": cfg.train.epochs,
                 "best_val_nll": res.best_val,
                 "recalibration": None if recal is None else recal.to_dict(),
             },
@@ -342,7 +343,7 @@ class KseNetModel:
 
 
 def predict_all(nets: list[KseNetModel], queries: list[Query], state: State, out: Path) -> None:
-    """Step 3: every net's mixtures of every query, in one predictions.npz (resumable)."""
+    """Step predict: every net's mixtures of every query, in one predictions.npz (resumable)."""
     from kse.net.predictor import load_model
 
     pred_path = out / "predictions.npz"

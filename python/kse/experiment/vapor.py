@@ -107,7 +107,7 @@ class VaporModel:
         from kse.net.vapor import VaporConfig
 
         self.cfg, self.state, self.progress = cfg, state, progress
-        self.vcfg = VaporConfig.from_dict(cfg.vapor_options)
+        self.vcfg = VaporConfig.from_dict(cfg.vapor_config.to_dict(), where="vapor_config")
         self.dir = out / "vapor"
         self.seed = cfg.seed + SEED_OFFSET
         self.pred: dict[str, np.ndarray] = {}

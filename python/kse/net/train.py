@@ -99,6 +99,24 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if isinstance(self.model, dict):
             self.model = ModelConfig(**self.model)
+        self.validate()
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any] | None, where: str = "train") -> TrainConfig:
+        """A TrainConfig from a JSON mapping (``model`` a mapping of ModelConfig's keys); an
+        unknown key is a ValueError naming it as ``<where>.<key>``."""
+        raw = dict(raw or {})
+        model = raw.get("model", {})
+        unknown = sorted(set(raw) - set(cls.__dataclass_fields__))
+        if isinstance(model, dict):
+            known = set(ModelConfig.__dataclass_fields__)
+            unknown += sorted(f"model.{k}" for k in set(model) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown keys {unknown}")
+        return cls(**raw)
+
+    def validate(self) -> None:
+        """The checks of every TrainConfig (run at construction; again for one changed since)."""
         if self.batch_size < 1 or self.epochs < 0 or not self.lr > 0 or self.lambda_reg < 0:
             raise ValueError("need batch_size >= 1, epochs >= 0, lr > 0, lambda_reg >= 0")
         if not 0 <= self.val_fraction < 1:
