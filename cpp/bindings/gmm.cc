@@ -460,6 +460,9 @@ void bind_batched_covs(py::module_& m) {
         return reshaped(out, {static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k), 2, 2});
       },
       py::arg("params"), "R_k of eq. (4) for params (N, K, 4) -> (N, K, 2, 2).");
+}
+
+void bind_car_to_inertial(py::module_& m) {
   m.def(
       "car_to_inertial_batch",
       [](const py::object& covs, const py::object& headings) {
@@ -505,6 +508,7 @@ void bind_gmm(py::module_& m) {
   bind_gates(m);
   bind_batched_levels(m);
   bind_batched_covs(m);
+  bind_car_to_inertial(m);
 }
 
 }  // namespace kse::py

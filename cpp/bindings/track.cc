@@ -1,9 +1,11 @@
 // SPDX-License-Identifier: Apache-2.0
 // Bindings of the whole-traversal runner (kse/filter.h; kse/track.h after the header split):
 // TrackConfig (nested like the C++ struct, repr = its constructor call, with_overrides for
-// nested override dicts), TrackResult and run_track (GIL released).
+// nested override dicts), TrackResult and run_track (GIL released), TrackEvaluation and
+// evaluate_track, position_nees_batch.
 #include "kse/track.h"
 
+#include <memory>
 #include <optional>
 #include <string>
 #include <vector>
@@ -130,7 +132,29 @@ struct PyTrackResult {
   std::int64_t n_consistent_restarts = 0, longest_rejected_run = 0;
   double n_r = 0.0, track_to_fixes = 0.0, fix_to_fix = 0.0;
   FilterCounters counters;
+  std::shared_ptr<const TrackResult> track;  // the C++ result, for evaluate_track
 };
+
+/// The Python view of a TrackEvaluation.
+struct PyTrackEvaluation {
+  py::object error, level, level_exact, nees, inside, credibility, credibility_exact;
+  double d_err = 0.0, anees = 0.0, fix_error = 0.0;
+};
+
+PyTrackEvaluation to_python(const TrackEvaluation& e) {
+  PyTrackEvaluation p;
+  p.error = to_numpy(e.error);
+  p.level = to_numpy(e.level);
+  p.level_exact = to_numpy(e.level_exact);
+  p.nees = to_numpy(e.nees);
+  p.inside = to_numpy(e.inside);
+  p.credibility = to_numpy(e.credibility);
+  p.credibility_exact = to_numpy(e.credibility_exact);
+  p.d_err = e.d_err;
+  p.anees = e.anees;
+  p.fix_error = e.fix_error;
+  return p;
+}
 
 void ground_truth_fields(const TrackResult& r, PyTrackResult& p) {
   if (!r.has_ground_truth) {
@@ -150,8 +174,11 @@ void ground_truth_fields(const TrackResult& r, PyTrackResult& p) {
   p.fix_error = py::float_(r.fix_error);
 }
 
-PyTrackResult to_python(const TrackResult& r) {
+PyTrackResult to_python(TrackResult&& result) {
+  const auto shared = std::make_shared<const TrackResult>(std::move(result));
+  const TrackResult& r = *shared;
   PyTrackResult p;
+  p.track = shared;
   p.states = to_numpy(r.states);
   p.covs = stack_numpy(r.covs);
   p.has_fix = flags_to_numpy(r.has_fix);
@@ -230,7 +257,82 @@ PyTrackResult run_track_py(const py::object& t_obj, const py::object& fixes_obj,
     py::gil_scoped_release release;
     r = run_track(tm, fm, mm, config, gm, sm);
   }
-  return to_python(r);
+  return to_python(std::move(r));
+}
+
+PyTrackEvaluation evaluate_track_py(const PyTrackResult& result, const py::object& gt_obj) {
+  KSE_CHECK(result.track, "result: must be a TrackResult of run_track");
+  const TrackResult& r = *result.track;
+  const auto n = static_cast<py::ssize_t>(r.states.rows());
+  const Array gt = as_array(gt_obj, "ground_truth");
+  KSE_CHECK(gt.ndim() == 2 && gt.shape(0) == n && gt.shape(1) == 2,
+            "ground_truth: must have shape (N, 2) = (" << n << ", 2), got " << shape_str(gt));
+  const Eigen::Map<const RowsX2> gm(gt.data(), n, 2);
+  TrackEvaluation e;
+  {
+    py::gil_scoped_release release;
+    e = evaluate_track(r, gm);
+  }
+  return to_python(e);
+}
+
+// position_nees of each row: errors (N, 2), covs (N, d, d), d >= 2 (the leading 2x2 block).
+py::object position_nees_py(const py::object& errors_obj, const py::object& covs_obj) {
+  const Array e = as_array(errors_obj, "errors");
+  KSE_CHECK(e.ndim() == 2 && e.shape(1) == 2,
+            "errors: must have shape (N, 2), got " << shape_str(e));
+  const py::ssize_t n = e.shape(0);
+  const Array p = as_array(covs_obj, "covs");
+  KSE_CHECK(
+      p.ndim() == 3 && p.shape(0) == n && p.shape(1) >= 2 && p.shape(1) == p.shape(2),
+      "covs: must have shape (" << n << ", 2, 2) (or (N, d, d), d >= 2), got " << shape_str(p));
+  const py::ssize_t d = n > 0 ? p.shape(1) : 2;
+  Eigen::VectorXd out(n);
+  {
+    py::gil_scoped_release release;
+    for (py::ssize_t i = 0; i < n; ++i) {
+      const double* c = p.data() + i * d * d;
+      const Mat2 cov = (Mat2() << c[0], c[1], c[d], c[d + 1]).finished();
+      out(i) = position_nees(Vec2(e.data()[2 * i], e.data()[2 * i + 1]), cov);
+    }
+  }
+  return to_numpy(out);
+}
+
+void bind_track_evaluation(py::module_& m) {
+  py::class_<PyTrackEvaluation> cls(
+      m, "TrackEvaluation",
+      "The statistics of Table I of one track against its ground truth (evaluate_track): per "
+      "step (N) error, level, level_exact, nees, inside (N, 3) at the initialised steps (0 at "
+      "the others); d_err, credibility (3), credibility_exact (3), anees over the steps from the "
+      "start on; fix_error (the raw fixes' d_err).");
+  const std::pair<const char*, py::object PyTrackEvaluation::*> arrays[] = {
+      {"error", &PyTrackEvaluation::error},
+      {"level", &PyTrackEvaluation::level},
+      {"level_exact", &PyTrackEvaluation::level_exact},
+      {"nees", &PyTrackEvaluation::nees},
+      {"inside", &PyTrackEvaluation::inside},
+      {"credibility", &PyTrackEvaluation::credibility},
+      {"credibility_exact", &PyTrackEvaluation::credibility_exact},
+  };
+  for (const auto& [name, member] : arrays) cls.def_readonly(name, member);
+  cls.def_readonly("d_err", &PyTrackEvaluation::d_err);
+  cls.def_readonly("anees", &PyTrackEvaluation::anees);
+  cls.def_readonly("fix_error", &PyTrackEvaluation::fix_error);
+  cls.def("__repr__", [](const PyTrackEvaluation& e) {
+    std::ostringstream os;
+    os << "TrackEvaluation(N=" << py::len(e.error) << ", d_err=" << e.d_err << ", anees=" << e.anees
+       << ")";
+    return os.str();
+  });
+  m.def("evaluate_track", &evaluate_track_py, py::arg("result"), py::arg("ground_truth"),
+        "The statistics of Table I of a run_track result (with or without ground truth) against "
+        "ground_truth (N, 2): the same numbers, bit for bit, as run_track with that ground truth "
+        "(GIL released).");
+  m.def("position_nees_batch", &position_nees_py, py::arg("errors"), py::arg("covs"),
+        "Position NEES e^T P^-1 e per row of errors (N, 2) and covs (N, 2, 2) (or (N, d, d): "
+        "the leading 2x2 block); singular P by the rule of kse.eval.nees_position (0 or +inf "
+        "per zero-variance direction), NaN for a non-finite row (GIL released).");
 }
 
 void bind_track_result(py::module_& m) {
@@ -329,6 +431,7 @@ double noise_scale_py(const py::object& z_obj, const py::object& mean_obj,
 void bind_track(py::module_& m) {
   bind_track_config(m);
   bind_track_result(m);
+  bind_track_evaluation(m);
   m.def("run_track", &run_track_py, py::arg("t"), py::arg("fixes"), py::arg("mixtures"),
         py::arg("config") = TrackConfig{}, py::arg("ground_truth") = py::none(),
         py::arg("error_sigma") = py::none(),

@@ -1,7 +1,8 @@
 // SPDX-License-Identifier: Apache-2.0
 // Whole-traversal runner: a loop over kse::Tracker (tracker.cc: SPF or GSF over fixes and
 // car-frame noise mixtures, with gating (eqs. 12, 15), time-correlated fix errors, lost-track
-// restarts), plus the evaluation of Table I over the rows (d_err, credibility, NEES, n_r, guard).
+// restarts) into a TrackResult (n_r, guard), then, with ground truth, evaluate_track over it
+// (track_eval.cc: d_err, credibility, NEES).
 #include "kse/track.h"
 
 #include <Eigen/Cholesky>
@@ -168,9 +169,9 @@ double median_of(std::vector<double>& v) {
 // The summary's guard (TrackResult): the longest run of rejected fixes, the track's median
 // distance from the fixes and the fixes' median distance from their neighbours' interpolation.
 void guard(TrackResult& res, const Eigen::Ref<const Eigen::VectorXd>& t,
-           const Eigen::Ref<const RowsX2>& fixes, const Eigen::Ref<const RowsX2>& gt) {
+           const Eigen::Ref<const RowsX2>& fixes) {
   std::int64_t run = 0;
-  std::vector<double> to_track, to_fix, raw;
+  std::vector<double> to_track, to_fix;
   Eigen::Index prev = -1, prev2 = -1;
   for (Eigen::Index i = 0; i < t.size(); ++i) {
     if (!res.has_fix[i]) continue;
@@ -179,7 +180,6 @@ void guard(TrackResult& res, const Eigen::Ref<const Eigen::VectorXd>& t,
     const Vec2 z = fixes.row(i).transpose();
     if (res.initialized[i])
       to_track.push_back((res.states.row(i).head<2>().transpose() - z).norm());
-    if (res.has_ground_truth) raw.push_back((gt.row(i).transpose() - z).norm());
     if (prev2 >= 0) {  // the middle fix prev against the interpolation of prev2 and i
       const double w = (t(prev) - t(prev2)) / (t(i) - t(prev2));
       const Vec2 a = fixes.row(prev2).transpose(), m = fixes.row(prev).transpose();
@@ -190,15 +190,10 @@ void guard(TrackResult& res, const Eigen::Ref<const Eigen::VectorXd>& t,
   }
   res.track_to_fixes = median_of(to_track);
   res.fix_to_fix = median_of(to_fix);
-  if (!raw.empty()) {
-    double sum = 0.0;
-    for (const double r : raw) sum += r;
-    res.fix_error = sum / static_cast<double>(raw.size());
-  }
 }
 
 // The result's arrays for n steps, before any row is in.
-void allocate(TrackResult& res, Eigen::Index n, bool has_gt) {
+void allocate(TrackResult& res, Eigen::Index n) {
   res.states.resize(n, 5);
   res.covs.assign(n, Mat5::Zero());
   res.rejected.assign(n, 0);
@@ -209,18 +204,11 @@ void allocate(TrackResult& res, Eigen::Index n, bool has_gt) {
   res.coasted.assign(n, 0);
   res.nis = Eigen::VectorXd::Constant(n, std::numeric_limits<double>::quiet_NaN());
   res.noise_scale = Eigen::VectorXd::Ones(n);
-  res.has_ground_truth = has_gt;
-  if (has_gt) {
-    res.error = Eigen::VectorXd::Zero(n);
-    res.level = Eigen::VectorXd::Zero(n);
-    res.level_exact = Eigen::VectorXd::Zero(n);
-    res.nees = Eigen::VectorXd::Zero(n);
-    res.inside = Eigen::Matrix<bool, Eigen::Dynamic, 3>::Constant(n, 3, false);
-  }
+  res.position.assign(n, PositionDistribution{});
 }
 
-// One final row of the Tracker into the result (the evaluation only on initialised rows).
-void store(TrackResult& res, const TrackerRow& row) {
+// One final row of the Tracker into the result (its position distribution on initialised rows).
+void store(TrackResult& res, TrackerRow& row) {
   const Eigen::Index i = row.index;
   res.states.row(i) = row.state.transpose();
   res.covs[i] = row.cov;
@@ -232,12 +220,22 @@ void store(TrackResult& res, const TrackerRow& row) {
   res.coasted[i] = row.coasted;
   res.nis(i) = row.nis;
   res.noise_scale(i) = row.noise_scale;
-  if (!res.has_ground_truth || !row.initialized) return;
-  res.error(i) = row.error;
-  res.level(i) = row.level;
-  res.level_exact(i) = row.level_exact;
-  res.nees(i) = row.nees;
-  for (int k = 0; k < 3; ++k) res.inside(i, k) = row.level <= kCredibilityLevels[k];
+  if (row.initialized && row.position) res.position[i] = std::move(*row.position);
+}
+
+// The statistics of evaluate_track into the result's ground-truth fields.
+void set_statistics(TrackResult& res, TrackEvaluation&& ev) {
+  res.has_ground_truth = true;
+  res.error = std::move(ev.error);
+  res.level = std::move(ev.level);
+  res.level_exact = std::move(ev.level_exact);
+  res.nees = std::move(ev.nees);
+  res.inside = std::move(ev.inside);
+  res.d_err = ev.d_err;
+  res.credibility = ev.credibility;
+  res.credibility_exact = ev.credibility_exact;
+  res.anees = ev.anees;
+  res.fix_error = ev.fix_error;
 }
 
 }  // namespace
@@ -253,16 +251,20 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
   const Eigen::Index n = t.size();
   const bool sig = error_sigma.size() > 0;
   TrackResult res;
-  allocate(res, n, ground_truth.rows() == n);
+  allocate(res, n);
   res.has_fix = std::move(has_fix);
-  Tracker tracker(config, TrackerOptions{sig, false, false});
+  res.fixes = fixes;
+  TrackerOptions options;
+  options.error_sigma = sig;
+  options.provisional = false;
+  options.position_distribution = true;
+  Tracker tracker(config, options);
   TrackerRow row;
   for (Eigen::Index i = 0; i < n; ++i) {
-    std::optional<Vec2> fix, gt;
+    std::optional<Vec2> fix;
     if (res.has_fix[i]) fix = fixes.row(i).transpose();
-    if (res.has_ground_truth) gt = ground_truth.row(i).transpose();
     (void)tracker.step(t(i), fix, mixtures.middleRows(i * k, k),
-                       sig && res.has_fix[i] ? error_sigma(i) : kNaN, gt);
+                       sig && res.has_fix[i] ? error_sigma(i) : kNaN);
     while (tracker.pop_final(row)) store(res, row);
   }
   tracker.finish();
@@ -279,8 +281,8 @@ TrackResult run_track(const Eigen::Ref<const Eigen::VectorXd>& t,
   res.n_flips = c.n_flips;
   res.n_restarts = c.n_restarts;
   res.n_consistent_restarts = c.n_consistent_restarts;
-  if (res.has_ground_truth) detail::summarise(res, start);
-  guard(res, t, fixes, ground_truth);
+  guard(res, t, fixes);
+  if (ground_truth.rows() == n) set_statistics(res, evaluate_track(res, ground_truth));
   return res;
 }
 

@@ -99,11 +99,8 @@ class SpfAdapter final : public TrackFilter {
       cov = 0.5 * (cov + cov.transpose()).eval();
     }
   }
-  [[nodiscard]] double level(const Vec2& truth) const override {
-    return probability_level(vehicle_position<N>(f_.state(), f_.factor()), truth);
-  }
-  [[nodiscard]] double level_exact(const Vec2& truth) const override {
-    return level(truth);  // one Gaussian: the chi2_2 level is exact
+  [[nodiscard]] PositionDistribution position_distribution() const override {
+    return PositionDistribution{vehicle_position<N>(f_.state(), f_.factor()), std::nullopt};
   }
   [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
   [[nodiscard]] std::int64_t merges() const override { return 0; }
@@ -172,11 +169,8 @@ class GsfAdapter final : public TrackFilter {
     cov = t * p * t.transpose();
     cov = 0.5 * (cov + cov.transpose()).eval();
   }
-  [[nodiscard]] double level(const Vec2& truth) const override {
-    return probability_level(position_mixture(), truth);
-  }
-  [[nodiscard]] double level_exact(const Vec2& truth) const override {
-    return hpd_level(position_mixture(), truth);
+  [[nodiscard]] PositionDistribution position_distribution() const override {
+    return PositionDistribution{Gaussian2{}, position_mixture()};
   }
   [[nodiscard]] FilterCounters counters() const override { return f_.counters(); }
   [[nodiscard]] std::int64_t merges() const override { return f_.merges(); }

@@ -74,14 +74,12 @@ struct FilterHolder {
   explicit operator bool() const { return p != nullptr; }
 };
 
-// The evaluation of a row against the ground truth g (run_track's evaluate_step).
-void evaluate(TrackerRow& row, const Vec2& g, const Vec2& est, const Mat2& pc, double level,
-              double level_exact) {
-  row.error = (g - est).norm();
-  row.level = level;
-  row.level_exact = level_exact;
-  const Vec2 e = g - est;
-  row.nees = e.dot(pc.ldlt().solve(e));
+// The row's evaluation against the ground truth (evaluate_step, as evaluate_track's).
+void set_evaluation(TrackerRow& row, const StepEvaluation& e) {
+  row.error = e.error;
+  row.level = e.level;
+  row.level_exact = e.level_exact;
+  row.nees = e.nees;
 }
 
 void set_mixture(TrackerRow& row, const Gmm2& m) {
@@ -825,15 +823,18 @@ void Tracker::Impl::record(std::int64_t i) {
   } else {
     filter_->vehicle_moments(row_.state, row_.cov);
   }
-  if (s.has_gt) {
+  if (s.has_gt || o_.position_distribution) {
     const Vec2 est = row_.state.head<2>();
     const Mat2 pc = row_.cov.topLeftCorner<2, 2>();
+    PositionDistribution d;
     if (bridged) {
-      const double level = probability_level(Gaussian2{est, pc}, s.gt);
-      evaluate(row_, s.gt, est, pc, level, level);
+      d.gaussian = Gaussian2{est, pc};
     } else {
-      evaluate(row_, s.gt, est, pc, filter_->level(s.gt), filter_->level_exact(s.gt));
+      d = filter_->position_distribution();
+      if (d.mixture) d.gaussian = Gaussian2{est, pc};
     }
+    if (s.has_gt) set_evaluation(row_, evaluate_step(s.gt, est, pc, d));
+    if (o_.position_distribution) row_.position = std::move(d);
   }
   if (o_.position_mixture) {
     if (bridged) {
@@ -1021,6 +1022,8 @@ std::vector<std::uint8_t> Tracker::to_bytes() const {
             "to_bytes: a Tracker with a custom initiator cannot be checkpointed");
   KSE_CHECK(builtin<BuiltinRestartPolicy>(o.restart),
             "to_bytes: a Tracker with a custom restart policy cannot be checkpointed");
+  KSE_CHECK(!o.position_distribution,
+            "to_bytes: a Tracker with position_distribution cannot be checkpointed");
   detail::Writer w;
   w.header();
   impl_->write(w);

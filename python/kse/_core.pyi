@@ -60,6 +60,7 @@ __all__: list[str] = [
     "SigmaPointParams",
     "SquareRootUkf",
     "TrackConfig",
+    "TrackEvaluation",
     "TrackResult",
     "Tracker",
     "TrackerCounters",
@@ -76,6 +77,7 @@ __all__: list[str] = [
     "covs_from_params_batch",
     "ctrv_process_noise",
     "ctrv_transition",
+    "evaluate_track",
     "gm_gate",
     "hpd_level",
     "hpd_level_batch",
@@ -87,6 +89,7 @@ __all__: list[str] = [
     "mixture_chi2_gate",
     "noise_scale_estimate",
     "normal_quantile",
+    "position_nees_batch",
     "probability_level",
     "probability_level_batch",
     "run_track",
@@ -805,6 +808,33 @@ class TrackResult(metaclass=_Pybind11Type):
     @property
     def track_to_fixes(self) -> float: ...
 
+class TrackEvaluation(metaclass=_Pybind11Type):
+    """
+    The statistics of Table I of one track against its ground truth (evaluate_track): per step (N) error, level, level_exact, nees, inside (N, 3) at the initialised steps (0 at the others); d_err, credibility (3), credibility_exact (3), anees over the steps from the start on; fix_error (the raw fixes' d_err).
+    """
+
+    def __repr__(self) -> str: ...
+    @property
+    def anees(self) -> float: ...
+    @property
+    def credibility(self) -> _F64: ...
+    @property
+    def credibility_exact(self) -> _F64: ...
+    @property
+    def d_err(self) -> float: ...
+    @property
+    def error(self) -> _F64: ...
+    @property
+    def fix_error(self) -> float: ...
+    @property
+    def inside(self) -> _Bool: ...
+    @property
+    def level(self) -> _F64: ...
+    @property
+    def level_exact(self) -> _F64: ...
+    @property
+    def nees(self) -> _F64: ...
+
 class TrackerCounters(metaclass=_Pybind11Type):
     """
     The cumulative counters of a Tracker, as of a step.
@@ -1275,6 +1305,11 @@ def ctrv_transition(
     CTRV transition of [x, y, theta, v, theta_dot] over dt (OU yaw rate if tau is finite).
     """
 
+def evaluate_track(result: TrackResult, ground_truth: _ArrayLike) -> TrackEvaluation:
+    """
+    The statistics of Table I of a run_track result (with or without ground truth) against ground_truth (N, 2): the same numbers, bit for bit, as run_track with that ground truth (GIL released).
+    """
+
 @typing.overload
 def gm_gate(
     innovation: _ArrayLike,
@@ -1376,6 +1411,11 @@ def noise_scale_estimate(
 def normal_quantile(p: typing.SupportsFloat | typing.SupportsIndex) -> float:
     """
     Standard normal quantile Phi^-1(p) (like scipy.special.ndtri), 0 < p < 1.
+    """
+
+def position_nees_batch(errors: _ArrayLike, covs: _ArrayLike) -> _F64:
+    """
+    Position NEES e^T P^-1 e per row of errors (N, 2) and covs (N, 2, 2) (or (N, d, d): the leading 2x2 block); singular P by the rule of kse.eval.nees_position (0 or +inf per zero-variance direction), NaN for a non-finite row (GIL released).
     """
 
 @typing.overload

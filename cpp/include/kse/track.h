@@ -2,8 +2,8 @@
 #pragma once
 /// Whole-traversal runner: the SPF or the GSF over fixes and car-frame noise mixtures, with chi2
 /// gating (eq. 12), GM gating (eq. 15), time-correlated fix errors, lost-track restarts and the
-/// evaluation of Table I. Units: metres, seconds, radians; positions in the inertial frame; noise
-/// mixtures arrive in the car frame.
+/// evaluation of Table I (evaluate_track). Units: metres, seconds, radians; positions in the
+/// inertial frame; noise mixtures arrive in the car frame.
 
 #include <Eigen/Core>
 #include <cstdint>
@@ -12,6 +12,7 @@
 #include <vector>
 
 #include "kse/ctrv.h"
+#include "kse/gmm.h"
 #include "kse/gsf.h"
 #include "kse/sr_ukf.h"
 
@@ -96,7 +97,17 @@ struct TrackConfig {
   void check() const;
 };
 
-/// Output of run_track, one row per time stamp.
+/// The position distribution of one step, what evaluate_step scores the truth against: one
+/// Gaussian (the SPF's vehicle position, or a row bridged by a start's line fit: both levels are
+/// its chi2_2 level) or the GSF bank's position mixture (the paper's level probability_level of
+/// the mixture, the exact level its hpd_level).
+struct PositionDistribution {
+  Gaussian2 gaussian;           ///< the Gaussian; with a mixture, the row's moments (unused)
+  std::optional<Gmm2> mixture;  ///< the GSF bank's mixture; none: the Gaussian is the distribution
+};
+
+/// Output of run_track, one row per time stamp: the track, and what evaluate_track needs to score
+/// it (fixes, position); with ground truth also the statistics of evaluate_track.
 struct TrackResult {
   Eigen::MatrixXd states;                 ///< (N, 5) posterior mean at every step
   std::vector<Mat5> covs;                 ///< N posterior covariances
@@ -129,6 +140,13 @@ struct TrackResult {
   std::int64_t longest_rejected_run = 0;
   double track_to_fixes = std::numeric_limits<double>::quiet_NaN();
   double fix_to_fix = std::numeric_limits<double>::quiet_NaN();
+  /// (N, 2) the fixes as given (NaN rows: no fix), for evaluate_track's fix_error.
+  Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor> fixes;
+  /// (N) each initialised step's position distribution (default-constructed at the others), for
+  /// evaluate_track's levels.
+  std::vector<PositionDistribution> position;
+  // With ground truth: the fields of evaluate_track(*this, ground_truth) (TrackEvaluation),
+  // which run_track calls; NaN / empty otherwise.
   /// With ground truth: mean |gt - fix| over the steps with a fix (the raw fixes' d_err).
   double fix_error = std::numeric_limits<double>::quiet_NaN();
   // With ground truth (empty otherwise); statistics over initialised steps only:
@@ -162,9 +180,64 @@ struct TrackResult {
 /// The credibility levels of Table I.
 inline constexpr double kCredibilityLevels[3] = {0.683, 0.954, 0.997};
 
+/// The position NEES e^T P^-1 e of one step: error e = truth - estimate, P the position
+/// covariance (its off-diagonal averaged where the two differ). For a positive-definite P (the
+/// smaller eigenvalue above 1e-12 times the larger) e.dot(P.ldlt().solve(e)). Otherwise P is
+/// singular and nothing throws: an eigen-direction with eigenvalue <= 1e-12 times the largest
+/// (negative ones included) counts as zero variance, and the error component along it
+/// contributes 0 when at most 1e-9 times the largest standard deviation (the pseudo-inverse
+/// NEES), +inf otherwise. NaN when e or P has a non-finite entry. (kse.eval.nees_position.)
+[[nodiscard]] double position_nees(const Vec2& error, const Mat2& cov);
+
+/// One step's evaluation against its true position (TrackEvaluation, TrackerRow).
+struct StepEvaluation {
+  double error = 0.0;        ///< |truth - estimate|
+  double level = 0.0;        ///< the paper's probability level of the truth under position
+  double level_exact = 0.0;  ///< the exact (highest-density) level
+  double nees = 0.0;         ///< position_nees(truth - estimate, cov)
+};
+
+/// The evaluation of one step: estimate and cov the moment-matched position (the row's state and
+/// covariance), position its distribution (PositionDistribution: one Gaussian gives
+/// probability_level(gaussian, truth) for both levels; a mixture probability_level(mixture,
+/// truth) and hpd_level(mixture, truth)). Throws InvalidArgument (from those) on a non-finite
+/// truth or an invalid Gaussian.
+[[nodiscard]] StepEvaluation evaluate_step(const Vec2& truth, const Vec2& estimate, const Mat2& cov,
+                                           const PositionDistribution& position);
+
+/// The statistics of Table I of one track against the ground truth (evaluate_track). Per step
+/// (N) values at the initialised steps and 0 at the others; the summaries over the steps from
+/// the first initialised one on (the start).
+struct TrackEvaluation {
+  Eigen::VectorXd error;                                  ///< |gt - estimate|
+  Eigen::VectorXd level;                                  ///< the paper's level (StepEvaluation)
+  Eigen::VectorXd level_exact;                            ///< the exact level
+  Eigen::VectorXd nees;                                   ///< position NEES (position_nees)
+  Eigen::Matrix<bool, Eigen::Dynamic, 3> inside;          ///< level <= kCredibilityLevels
+  double d_err = 0.0;                                     ///< mean error
+  Eigen::Vector3d credibility = Eigen::Vector3d::Zero();  ///< fractions inside (level)
+  Eigen::Vector3d credibility_exact = Eigen::Vector3d::Zero();  ///< ... by level_exact
+  double anees = 0.0;                                           ///< mean NEES (2 when consistent)
+  /// Mean |gt - fix| over the steps with a fix (the raw fixes' d_err; NaN without fixes).
+  double fix_error = std::numeric_limits<double>::quiet_NaN();
+};
+
+/// Scores a track (run_track's result, with or without ground truth) against the ground truth
+/// (N, 2), finite: evaluate_step at every initialised step from the track's states, covs and
+/// position, the summaries over the steps from the start on (NaN summaries when no step is
+/// initialised), fix_error from the track's fixes. run_track with ground truth fills its fields
+/// from this function, so evaluate_track(run_track(..., no ground truth), gt) gives them bit for
+/// bit. Throws InvalidArgument naming the argument (track, ground_truth) on sizes that disagree.
+[[nodiscard]] TrackEvaluation evaluate_track(
+    const TrackResult& track,
+    const Eigen::Ref<const Eigen::Matrix<double, Eigen::Dynamic, 2, Eigen::RowMajor>>&
+        ground_truth);
+
 /// Filters one traversal: t (N) strictly increasing; fixes (N, 2) with NaN rows = no fix;
 /// mixtures (N*K, 4) rows (w, sigma_x, sigma_y, rho) in the car frame, step-major (row i*K + k),
-/// rotated to inertial with the predicted heading; ground_truth (N, 2) or empty. SPF updates
+/// rotated to inertial with the predicted heading; ground_truth (N, 2) or empty: with it, the
+/// result's statistics are those of evaluate_track(result, ground_truth), which the runner calls
+/// after the run (the filter never sees the ground truth). SPF updates
 /// with the condensed mixture (eq. 9); GSF with the mixture. Credibility: SPF by Mahalanobis
 /// (chi2_2), GSF by the bank's position mixture (kse::probability_level). Sigmas must be at
 /// least 1e-6 m (a sharper fix would make the filter's covariance singular). Weights must sum to 1

@@ -48,7 +48,8 @@ struct TrackerRow {
   double gate_statistic = std::numeric_limits<double>::quiet_NaN();
   double gate_threshold = std::numeric_limits<double>::quiet_NaN();
   /// With the step's ground truth, on initialised rows (NaN otherwise): |gt - estimate|, the
-  /// paper's level, the exact level and the position NEES (TrackResult).
+  /// paper's level, the exact level and the position NEES (kse::evaluate_step, the function
+  /// evaluate_track calls per step).
   bool has_ground_truth = false;
   double error = std::numeric_limits<double>::quiet_NaN();
   double level = std::numeric_limits<double>::quiet_NaN();
@@ -59,6 +60,9 @@ struct TrackerRow {
   std::vector<double> mixture_weights;
   std::vector<Vec2> mixture_means;
   std::vector<Mat2> mixture_covs;
+  /// With TrackerOptions::position_distribution, on initialised final rows: the distribution
+  /// evaluate_step scores the truth against (run_track keeps it in TrackResult::position).
+  std::optional<PositionDistribution> position;
   TrackerCounters counters;  ///< as of this step
 };
 
@@ -78,6 +82,9 @@ struct TrackerOptions {
   std::shared_ptr<Gate> gate = nullptr;
   std::shared_ptr<Initiator> initiator = nullptr;
   std::shared_ptr<RestartPolicy> restart = nullptr;
+  /// Final initialised rows carry their PositionDistribution (TrackerRow::position; run_track
+  /// sets it). Not part of a checkpoint: to_bytes throws InvalidArgument with it.
+  bool position_distribution = false;
 };
 
 /// The online runner (see the top of this header). Copyable (value semantics: a copy resumes
@@ -136,7 +143,8 @@ class Tracker {
   /// doubles); from_bytes rebuilds a Tracker that continues bit for bit. Throws InvalidArgument
   /// ("bytes: ...") on bytes that are not such a checkpoint. to_bytes throws InvalidArgument
   /// ("to_bytes: a Tracker with a custom gate cannot be checkpointed") with a component that is
-  /// not a built-in; from_bytes gives a Tracker without components (the built-ins).
+  /// not a built-in, or with TrackerOptions::position_distribution; from_bytes gives a Tracker
+  /// without components (the built-ins) and without position_distribution.
   [[nodiscard]] std::vector<std::uint8_t> to_bytes() const;
   [[nodiscard]] static Tracker from_bytes(const std::uint8_t* data, std::size_t size);
   [[nodiscard]] static Tracker from_bytes(const std::vector<std::uint8_t>& bytes);

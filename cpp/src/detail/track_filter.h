@@ -59,10 +59,9 @@ class TrackFilter {
   virtual bool canonicalize() = 0;
   // Moments of the vehicle state [x, y, theta, v, theta_dot] (the fix error marginalised out).
   virtual void vehicle_moments(Vec5& mean, Mat5& cov) const = 0;
-  // The paper's level of the true position (SPF: chi2_2; GSF: the 1-D mixture level) and the
-  // exact level (the mass of the position distribution that is denser than the truth).
-  [[nodiscard]] virtual double level(const Vec2& truth) const = 0;
-  [[nodiscard]] virtual double level_exact(const Vec2& truth) const = 0;
+  // The distribution evaluate_step scores the true position against: the SPF's one Gaussian of
+  // the vehicle position, the GSF's position mixture (its gaussian left to the caller).
+  [[nodiscard]] virtual PositionDistribution position_distribution() const = 0;
   [[nodiscard]] virtual FilterCounters counters() const = 0;
   [[nodiscard]] virtual std::int64_t merges() const = 0;
   // The position covariance that sigma points miss over a long prediction (docs/filters.md,

@@ -1,7 +1,7 @@
 // SPDX-License-Identifier: Apache-2.0
 #pragma once
 // The pieces of run_track (private to libkse): the step noise in the inertial frame, the
-// initialisation from the fixes (track_init.cc) and the per-step evaluation (track_eval.cc).
+// initialisation from the fixes (track_init.cc).
 #include <Eigen/Core>
 #include <cstdint>
 #include <vector>
@@ -84,8 +84,5 @@ struct RunFit {
 };
 [[nodiscard]] RunFit fit_run(const TrackInputs& in, const std::vector<Eigen::Index>& idx,
                              const TrackConfig& c);
-
-// The summary statistics of res over the initialised steps start..N-1.
-void summarise(TrackResult& res, Eigen::Index start);
 
 }  // namespace kse::detail

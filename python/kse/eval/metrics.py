@@ -4,7 +4,8 @@
 * ``CREDIBILITY_LEVELS``: the 68.3 / 95.4 / 99.7 % levels of Table I and Fig. 3;
 * ``coverage``: the fraction of d^2 values inside each level's chi2_2 region (Fig. 3, the
   measurement-level credibility), with ``chi2_2_ppf``;
-* ``nees`` (full state) and ``nees_position`` (position block, singular P handled),
+* ``nees`` (full state) and ``nees_position`` (position block, singular P handled; the C++
+  kse::position_nees of kse.evaluate_track),
   ``windowed_mean_nees`` and ``nees_band`` (filter consistency over a drive);
 * ``coverage_standard_error``: how precise one drive's coverage is, given that neighbouring
   fixes share their errors (effective sample size and a moving-block bootstrap);
@@ -15,7 +16,8 @@
 
 kse.eval.measurement, kse.track.consistency and kse.track.filters re-export the names they have
 always offered.
-This module imports numpy only (scipy on first use of nees_band).
+This module imports numpy only (scipy on first use of nees_band, kse._core on first use of
+nees_position).
 """
 
 from __future__ import annotations
@@ -142,32 +144,14 @@ def nees_position(errors: npt.ArrayLike, covs: npt.ArrayLike) -> _F64:
     positive semi-definite, included) counts as zero variance; the error component along it
     contributes 0 when below 1e-9 * the largest standard deviation (the error lies in the range
     of P: the pseudo-inverse NEES) and +inf otherwise (the filter claims zero variance where
-    there is an error)."""
-    e = np.asarray(errors, dtype=np.float64)
-    if e.ndim != 2 or e.shape[1] != 2:
-        raise ValueError(f"errors: must have shape (N, 2), got {e.shape}")
-    p = as_covs2(covs, "covs", e.shape[0])
-    ok = np.isfinite(e).all(axis=1) & np.isfinite(p).all(axis=(1, 2))
-    out = np.full(e.shape[0], np.nan)
-    if not ok.any():
-        return out
-    e, p = e[ok], p[ok]
-    l1, l2, ang = eig2(p)
-    cs, sn = np.cos(ang), np.sin(ang)
-    u1 = cs * e[:, 0] + sn * e[:, 1]  # component along the l1 eigenvector
-    u2 = -sn * e[:, 0] + cs * e[:, 1]
-    big = np.maximum(l1, 0.0)
-    tol_l = 1e-12 * big
-    tol_e = 1e-9 * np.sqrt(big)
+    there is an error).
 
-    def term(u: _F64, lam: _F64) -> _F64:
-        reg = lam > tol_l
-        with np.errstate(divide="ignore", invalid="ignore"):
-            q = np.where(reg, u * u / np.where(reg, lam, 1.0), 0.0)
-        return np.where(reg, q, np.where(np.abs(u) <= tol_e, 0.0, np.inf))
+    One implementation: kse._core.position_nees_batch, the C++ kse::position_nees that
+    kse.evaluate_track and the Tracker's rows use (for a positive-definite P it solves with an
+    LDLT factorisation, so it may differ from an explicit inverse in the last bit)."""
+    from kse import _core
 
-    out[ok] = term(u1, l1) + term(u2, l2)
-    return out
+    return np.asarray(_core.position_nees_batch(errors, covs), dtype=np.float64)
 
 
 def windowed_mean_nees(nees: npt.ArrayLike, window: int) -> _F64:

@@ -183,6 +183,7 @@ def plot_consistency_panels(
                     t=q.tr.t[on],
                     covs=np.asarray(res.covs)[on, :2, :2],
                     error_xy=(q.tr.gt_xy - np.asarray(res.states)[:, :2])[on],
+                    nees=np.asarray(res.nees)[on],  # the track's own (kse.evaluate_track)
                     rejected=np.asarray(res.rejected)[on],
                     restarts=np.asarray(res.restarted)[on],
                 )

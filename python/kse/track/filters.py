@@ -8,6 +8,7 @@ Example::
     res = kse.run_track(t, fixes, mixtures, kse.TrackConfig(filter="gsf", gating="gm",
                         reject_level=0.01), ground_truth=gt)
     res.states, res.covs, res.rejected, res.d_err, res.credibility, res.n_r
+    ev = kse.evaluate_track(kse.run_track(t, fixes, mixtures, cfg), gt)  # the same statistics
 
 Online, one step at a time (the same rows as run_track, docs/filters.md "Online")::
 
@@ -34,10 +35,12 @@ from kse._core import (
     Tracker,
     TrackerCounters,
     TrackerRow,
+    TrackEvaluation,
     TrackResult,
     UpdateInfo,
     ctrv_process_noise,
     ctrv_transition,
+    evaluate_track,
     noise_scale_estimate,
     run_track,
     wrap_angle,
@@ -58,6 +61,7 @@ __all__ = [
     "SigmaPointParams",
     "SquareRootUkf",
     "TrackConfig",
+    "TrackEvaluation",
     "TrackResult",
     "Tracker",
     "TrackerCounters",
@@ -65,6 +69,7 @@ __all__ = [
     "UpdateInfo",
     "ctrv_process_noise",
     "ctrv_transition",
+    "evaluate_track",
     "nees",
     "noise_scale_estimate",
     "run_track",
