@@ -256,8 +256,9 @@ class JsonReader {
 /// Keys of error_correlation.json beside share, tau and max_sigma: the per-regime sizes and the
 /// experiment's choice of error model, which kse localize reads and kse track (like this
 /// program) reads past (python/kse/track/configure.py, REGIME_KEYS).
-const char* const kRegimeKeys[] = {"regime_sigma", "regime_scale", "regime_fit",
-                                   "share_loss",   "regime_loss",  "error_model"};
+const char* const kRegimeKeys[] = {"regime_sigma", "regime_scale",  "regime_fit",
+                                   "regime_base",  "regime_scales", "regime_refine",
+                                   "share_loss",   "regime_loss",   "error_model"};
 
 /// A number field of the file ("share must be a number, got ...").
 double json_number(const Json& v, const std::string& key, bool null_is_inf) {

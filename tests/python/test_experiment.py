@@ -76,7 +76,7 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
     assert (rec["filter"], rec["gating"], rec["mixture"]) == ("gsf", "mixture_chi2", "k3")
     # its error model: the one of lower filtered-credibility loss on the val drives
     k3 = corr["k3"]
-    assert k3["regime_loss"] == min(f["loss"] for f in k3["regime_fit"])
+    assert k3["regime_loss"] == min(f["loss"] for f in k3["regime_fit"] + k3["regime_refine"])
     chosen = "regime" if k3["regime_loss"] < k3["share_loss"] else "correlated"
     assert (rec["error_model"], rec["level"]) == (k3["error_model"], 0.01) == (chosen, 0.01)
     for key in ("k1", "k3"):  # the per-regime sizes: one per recalibration regime, > 0
@@ -86,6 +86,13 @@ def test_quick_produces_every_row_and_figure(quick_run: tuple[Path, dict]) -> No
         assert len(c["regime_sigma"]) == n_reg and min(c["regime_sigma"]) > 0
         assert c["regime_scale"] in [f["scale"] for f in c["regime_fit"]]
         assert c["regime_scale"] == min(c["regime_fit"], key=lambda f: f["loss"])["scale"]
+        # refined per regime from that scale: the sizes are the chosen scales x the base, and
+        # the choice is the lowest loss evaluated
+        chosen = min(c["regime_refine"], key=lambda f: f["loss"])
+        np.testing.assert_allclose(chosen["scales"], c["regime_scales"], rtol=1e-12)
+        np.testing.assert_allclose(
+            c["regime_sigma"], np.multiply(c["regime_scales"], c["regime_base"]), rtol=1e-12
+        )
         beside = json.loads((out / "models" / key / "error_correlation.json").read_text())
         assert beside == c
     # Recall@N of the simulated retrieval per evaluation drive (its candidates are stored)
@@ -428,6 +435,41 @@ def test_coverage_spread_resimulates_the_world_with_more_drives(
         spread(out, 1, tmp_path)
 
 
+def test_track_spread_runs_the_recommended_row_on_fresh_drives(
+    quick_run: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """scripts/track_spread.py: on the run's evaluation drives its cells are Table I's
+    recommended row (the same filter, mixtures and error sizes); the fresh drives are planned
+    after the run's own val drives and are none of the run's; the pooled cells are the
+    step-weighted means of the drives'."""
+    from kse.io.dataset import Dataset
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "scripts"))
+    from track_spread import track_spread
+
+    out, summary = quick_run
+    res = track_spread(out, 1, tmp_path)
+    rec = summary["table1"][summary["recommended_row"] - 1]
+    evals = [d for d in res["drives"] if d["split"] == "eval"]
+    assert [d["condition"] for d in evals] == ["sunny", "night", "snowy"]
+    for d in evals:
+        want = rec["results"][d["condition"]]
+        assert d["credibility_exact"] == want["credibility_exact"], d["name"]
+        assert d["d_err"] == pytest.approx(want["d_err"], abs=5e-4)
+    own = {tr.name for tr in Dataset.open(out / "dataset").queries()}
+    fresh = [d["name"] for d in res["drives"] if d["split"] == "fresh"]
+    assert len(fresh) == 3 and not set(fresh) & own
+    assert all(n.startswith("val_") for n in fresh)
+    for c, stat in res["conditions"].items():
+        mine = [d for d in res["drives"] if d["condition"] == c]
+        steps = np.array([d["steps"] for d in mine], float)
+        cells = np.array([d["credibility_exact"] for d in mine])
+        assert stat["drives"] == 2
+        np.testing.assert_allclose(stat["pooled"], steps @ cells / steps.sum(), atol=0.11)
+    with pytest.raises(ValueError, match="drives: must be >= 1"):
+        track_spread(out, 0, tmp_path)
+
+
 def test_regime_scale_walk_finds_the_grid_minimum() -> None:
     """_walk_scale on losses with a known minimum: the grid point nearest it (log scale), a
     minimum beyond the grid stops at its end, few evaluations; the result is the lowest seen."""
@@ -448,6 +490,43 @@ def test_regime_scale_walk_finds_the_grid_minimum() -> None:
         assert len(calls) == len(set(calls)) <= REGIME_SCALE_STEPS + 3
         assert [f["scale"] for f in fit] == sorted(f["scale"] for f in fit)
         assert min(fit, key=lambda f: f["loss"])["scale"] == REGIME_SCALE_RATIO**k
+
+
+def test_vertex_is_the_parabolas_minimum() -> None:
+    """_vertex on a parabola a (x - m)^2 + b sampled at -1, 0, 1: m itself where 0 is the
+    lowest sample (|m| <= 1/2), 0 where it is not or the samples are not convex."""
+    from kse.experiment.regime import _vertex
+
+    for a, m, b in ((1.0, 0.3, 2.0), (5.0, -0.45, 0.0), (0.2, 0.0, 7.0), (3.0, 0.5, 1.0)):
+        q = [a * (x - m) ** 2 + b for x in (-1.0, 0.0, 1.0)]
+        assert _vertex(*q) == pytest.approx(m, abs=1e-12)
+    assert _vertex(1.0, 2.0, 3.0) == 0.0  # the middle is not the lowest: no bracket
+    assert _vertex(1.0, 1.0, 1.0) == 0.0  # flat
+
+
+def test_refine_per_regime_finds_each_regimes_minimum() -> None:
+    """_refine_per_regime on a separable quadratic in the exponents with a known minimum per
+    regime: the grid walk lands on the nearest grid point of each, the vertex on the minimum
+    itself (exact for a parabola); a regime without val fixes keeps k0; the evaluations are
+    unique, in order, and the result is the lowest of them."""
+    from kse.experiment.regime import REGIME_SCALE_RATIO, _refine_per_regime
+
+    target = np.array([1.3, -0.4, 2.0, 0.0])
+    active = np.array([True, True, True, False])
+    calls: list[tuple[float, ...]] = []
+
+    def loss(x: np.ndarray) -> float:
+        calls.append(tuple(x))
+        return float(np.sum(((x - target) * [1.0, 2.0, 0.5, 1.0]) ** 2))
+
+    x, fit = _refine_per_regime(loss, 1, active)
+    np.testing.assert_allclose(x[:3], target[:3], atol=1e-9)
+    assert x[3] == 1.0  # inactive: k0
+    assert len(calls) == len(set(calls)) == len(fit)
+    best = min(fit, key=lambda e: e["loss"])
+    np.testing.assert_allclose(best["scales"], REGIME_SCALE_RATIO**x, rtol=1e-12)
+    again, fit2 = _refine_per_regime(loss, 1, active)
+    assert np.array_equal(again, x) and fit2 == fit  # deterministic
 
 
 def test_table_layout_is_the_papers() -> None:

@@ -87,6 +87,61 @@ def _own_filter(net: KseNetModel, c: dict[str, Any], cfg: ExperimentConfig, mode
     return track_config({**spec, "mixture": net.key, "error_model": model}, cfg, {net.key: c})
 
 
+def _vertex(lower: float, mid: float, upper: float) -> float:
+    """The offset in (-1/2, 1/2) of the minimum of the parabola through (-1, lower), (0, mid),
+    (1, upper) when mid is the lowest of the three (0 otherwise): successive parabolic
+    interpolation's step (Brent, "Algorithms for Minimization without Derivatives", 1973,
+    ch. 5)."""
+    curv = lower - 2.0 * mid + upper
+    if not (mid <= lower and mid <= upper and curv > 0):
+        return 0.0
+    return 0.5 * (lower - upper) / curv
+
+
+def _refine_per_regime(
+    loss: Any, k0: int, active: np.ndarray
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """From the one scale RATIO**k0 (_walk_scale), a scale per regime: two sweeps of a walk of
+    each active regime's own k on the grid (the others held; _walk_scale's rule), then each
+    regime's parabolic vertex between its grid neighbours (_vertex), kept when it does not
+    raise the loss. ``loss(x)`` takes the exponents (n_regimes,) of RATIO; the regimes that no
+    val fix falls in (not ``active``) keep k0. Returns the exponents and every evaluation
+    ({"scales", "loss"}, in order), deterministic."""
+    seen: dict[tuple[float, ...], float] = {}
+    order: list[tuple[float, ...]] = []
+
+    def f(x: np.ndarray) -> float:
+        key = tuple(round(float(v), 9) for v in x)
+        if key not in seen:
+            seen[key] = float(loss(np.asarray(key)))
+            order.append(key)
+        return seen[key]
+
+    x = np.full(len(active), float(k0))
+    for _ in range(2):
+        before = x.copy()
+        for r in np.flatnonzero(active):
+            e = np.eye(len(x))[r]
+            moves = [
+                (f(x + d * e), d) for d in (-1.0, 0.0, 1.0) if abs(x[r] + d) <= REGIME_SCALE_STEPS
+            ]
+            step = min(moves)[1]  # towards the lower neighbour (ties: the smaller scale)
+            while step and abs(x[r] + step) <= REGIME_SCALE_STEPS and f(x + step * e) < f(x):
+                x = x + step * e
+        if np.array_equal(x, before):
+            break
+    v = x.copy()
+    for r in np.flatnonzero(active):
+        e = np.eye(len(x))[r]
+        if abs(x[r]) < REGIME_SCALE_STEPS:  # both grid neighbours exist
+            v[r] = x[r] + _vertex(f(x - e), f(x), f(x + e))
+    if f(v) <= f(x):
+        x = v
+    x = np.array([round(float(k), 9) for k in x])  # the exponents the loss was evaluated at
+    fit = [{"scales": [REGIME_SCALE_RATIO**k for k in key], "loss": seen[key]} for key in order]
+    return x, fit
+
+
 def _fit_regime(
     net: KseNetModel,
     c: dict[str, Any],
@@ -107,11 +162,24 @@ def _fit_regime(
                              fit_q=fit_q, mixtures=mixtures)  # fmt: skip
     k_best, fit = _walk_scale(loss)
     best = REGIME_SCALE_RATIO**k_best
-    c.update(regime_sigma=[float(v) for v in best * base], regime_scale=best, regime_fit=fit)
+    counts = np.bincount(np.concatenate(list(regimes.values())), minlength=len(base))
+    x, refine = _refine_per_regime(
+        lambda xs: loss(REGIME_SCALE_RATIO ** np.asarray(xs)), k_best, counts > 0
+    )
+    scales = REGIME_SCALE_RATIO**x
+    c.update(
+        regime_sigma=[float(v) for v in scales * base],
+        regime_scale=best,
+        regime_fit=fit,
+        regime_base=[float(v) for v in base],
+        regime_scales=[float(v) for v in scales],
+        regime_refine=refine,
+    )
     log(
         f"fix-error correlation per regime ({net.key}): sigma "
-        f"{', '.join(f'{v:.2f}' for v in best * base)} m (scale {best:.3g} of the "
-        f"autocovariance's, fitted on {len(fit_q)} held-out drives)"
+        f"{', '.join(f'{v:.2f}' for v in scales * base)} m (scales "
+        f"{', '.join(f'{v:.3g}' for v in scales)} of the autocovariance's, fitted on "
+        f"{len(fit_q)} held-out drives)"
     )
 
 
@@ -128,7 +196,7 @@ def _choose_error_model(
     (_own_filter) nearer 68.3 / 95.4 / 99.7 % (_filtered_loss; a tie keeps the share model, the
     simpler one). Adds share_loss, regime_loss and error_model to c."""
     share_loss = _filtered_loss(net.key, _own_filter(net, c, cfg, "correlated"), fit_q, mixtures)
-    regime_loss = min(f["loss"] for f in c["regime_fit"])
+    regime_loss = min(f["loss"] for f in c["regime_fit"] + c.get("regime_refine", []))
     choice = "regime" if regime_loss < share_loss else "correlated"
     c.update(share_loss=share_loss, regime_loss=regime_loss, error_model=choice)
     log(

@@ -28,7 +28,8 @@ RECOMMENDED: dict[str, Any] = {"filter": "gsf", "gating": "mixture_chi2", "level
 # fit, and the error model the experiment's val drives chose ("correlated": the share model;
 # "regime": the per-regime sizes)
 REGIME_KEYS = (
-    "regime_sigma", "regime_scale", "regime_fit", "share_loss", "regime_loss", "error_model",
+    "regime_sigma", "regime_scale", "regime_fit", "regime_base", "regime_scales",
+    "regime_refine", "share_loss", "regime_loss", "error_model",
 )  # fmt: skip
 
 
