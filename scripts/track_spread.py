@@ -10,6 +10,10 @@ inside the 68.3 / 95.4 / 99.7 % regions) and d_err, and per condition the cells 
 evaluation drive and its fresh drives (docs/experiment.md, "Fresh drives").
 
     PYTHONPATH=python:build/python python scripts/track_spread.py OUT [--drives 2] [--work DIR]
+        [--seed-dir OUT/seeds/seed<S>]
+
+``--seed-dir``: another training seed of a ``kse experiment --seeds N`` run (its models,
+error_correlation.json and predictions.npz; the world is OUT's).
 
 The evaluation drives are the run's own (its dataset and predictions.npz), so their cells are
 Table I's recommended row. The fresh drives come from the re-simulated world, whose
@@ -44,7 +48,9 @@ def _drive(name: str, split: str, cond: str, inside: np.ndarray, err: np.ndarray
             "d_err": round(float(err.mean()), 3)}  # fmt: skip
 
 
-def track_spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
+def track_spread(
+    out: Path, drives: int, work: Path, seed_dir: Path | None = None
+) -> dict[str, Any]:
     """{"key", "error_model", "drives": [{name, split ("eval" | "fresh"), condition, steps,
     credibility_exact (3, %), d_err}], "conditions": {c: {"drives", "pooled" (3, %), "d_err",
     "sd" (3, over the condition's drives)}}}."""
@@ -64,10 +70,11 @@ def track_spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
         raise ValueError(f"{out}: ran on a dataset folder, not a simulated world")
     cfg = ExperimentConfig.from_dict(raw)
     key = f"k{max(cfg.components)}"
-    corr = json.loads((out / "models" / key / "error_correlation.json").read_text())
+    own_dir = out if seed_dir is None else seed_dir  # the training seed's models and predictions
+    corr = json.loads((own_dir / "models" / key / "error_correlation.json").read_text())
     model_kind = corr.get("error_model", "correlated")
     tc = track_config({**RECOMMENDED, "mixture": key, "error_model": model_kind}, cfg, {key: corr})
-    model = load_model(out / "models" / key / "kse_net.pt")
+    model = load_model(own_dir / "models" / key / "kse_net.pt")
     rc = model.recalibration
 
     def sigma(dk: np.ndarray, mask: np.ndarray, refs: Any, n: int) -> np.ndarray | None:
@@ -94,7 +101,7 @@ def track_spread(out: Path, drives: int, work: Path) -> dict[str, Any]:
         return rows
 
     own = Dataset.open(out / "dataset")
-    with np.load(out / "predictions.npz") as z:
+    with np.load(own_dir / "predictions.npz") as z:
         preds = {k: z[k] for k in z.files if k.endswith(f"/{key}")}
     rows = run(own, "eval", set(), lambda tr, *_: preds[f"{tr.name}/{key}"].astype(np.float64))
     sim = SimConfig.load(cfg.sim_config, profile=cfg.sim_profile)
@@ -125,9 +132,10 @@ def main() -> None:
     ap.add_argument("out", type=Path, help="a finished experiment folder (a simulated world)")
     ap.add_argument("--drives", type=int, default=2, help="fresh drives per condition")
     ap.add_argument("--work", type=Path, default=None, help="where the new world is written")
+    ap.add_argument("--seed-dir", type=Path, default=None, help="another training seed's folder")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
-        res = track_spread(a.out, a.drives, a.work or Path(tmp))
+        res = track_spread(a.out, a.drives, a.work or Path(tmp), a.seed_dir)
     print(f"recommended row ({res['key']}, {res['error_model']} errors): exact credibility (%)\n")
     print("| drive | split | steps | 68.3 / 95.4 / 99.7 % | d_err (m) |\n|---|---|---|---|---|")
     for r in res["drives"]:
