@@ -84,13 +84,14 @@ def track_spread(
         return np.asarray(corr["regime_sigma"], np.float64)[reg]
 
     def run(ds: Dataset, split: str, skip: set[str], params: Any) -> list[Any]:
-        sizes = [ds.load(name).frame_sizes() for name in ds.references()]
+        names = ds.references()
+        sizes = [ds.load(name).frame_sizes() for name in names]
         rows = []
         for tr in ds.queries(split=split):
             if tr.name in skip:
                 continue
             dk, mask, _ = dkpm_for_traversal(tr, model.len, sizes)
-            refs = tr.fix_references(ds.references())
+            refs = tr.fix_references(names)
             p = params(tr, dk, mask, refs)
             assert tr.fix_xy is not None
             res = kse.run_track(tr.t, tr.fix_xy, p, tc, ground_truth=tr.gt_xy,

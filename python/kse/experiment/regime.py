@@ -25,10 +25,22 @@ REGIME_SCALE_RATIO = 1.2
 REGIME_SCALE_STEPS = 6
 
 
+def _walk(f: Any, start: int = 0) -> int:
+    """Walk the exponent k of RATIO**k from ``start`` towards its lower neighbour (ties: the
+    smaller scale) while the loss ``f(k)`` falls, inside [-STEPS, STEPS]; returns where it
+    stops (a local minimum on the log grid; deterministic)."""
+    moves = [d for d in (-1, 0, 1) if abs(start + d) <= REGIME_SCALE_STEPS]
+    step = min(moves, key=lambda d: f(start + d))
+    k = start + step
+    while step and abs(k + step) <= REGIME_SCALE_STEPS and f(k + step) < f(k):
+        k += step
+    return k
+
+
 def _walk_scale(loss: Any) -> tuple[int, list[dict[str, float]]]:
     """The k in [-STEPS, STEPS] of the lowest loss(RATIO**k) found by walking from k = 0 in the
-    descending direction until the loss rises (a local minimum on the log grid; deterministic,
-    typically 3-5 evaluations). Returns k and every evaluation, in scale order."""
+    descending direction until the loss rises (_walk; typically 3-5 evaluations). Returns k and
+    every evaluation, in scale order."""
     seen: dict[int, float] = {}
 
     def f(k: int) -> float:
@@ -36,10 +48,7 @@ def _walk_scale(loss: Any) -> tuple[int, list[dict[str, float]]]:
             seen[k] = float(loss(REGIME_SCALE_RATIO**k))
         return seen[k]
 
-    k = min((-1, 0, 1), key=f)  # towards the lower neighbour (ties: the smaller scale)
-    step = k
-    while step and abs(k + step) <= REGIME_SCALE_STEPS and f(k + step) < f(k):
-        k += step
+    _walk(f)
     fit = [{"scale": REGIME_SCALE_RATIO**j, "loss": seen[j]} for j in sorted(seen)]
     return min(seen, key=lambda j: (seen[j], j)), fit
 
@@ -117,21 +126,20 @@ def _refine_per_regime(
             order.append(key)
         return seen[key]
 
+    def along(x: np.ndarray, r: int, k: int) -> np.ndarray:
+        y = x.copy()
+        y[r] = k
+        return y
+
     x = np.full(len(active), float(k0))
     for _ in range(2):
         before = x.copy()
-        for r in np.flatnonzero(active):
-            e = np.eye(len(x))[r]
-            moves = [
-                (f(x + d * e), d) for d in (-1.0, 0.0, 1.0) if abs(x[r] + d) <= REGIME_SCALE_STEPS
-            ]
-            step = min(moves)[1]  # towards the lower neighbour (ties: the smaller scale)
-            while step and abs(x[r] + step) <= REGIME_SCALE_STEPS and f(x + step * e) < f(x):
-                x = x + step * e
+        for r in map(int, np.flatnonzero(active)):
+            x = along(x, r, _walk(lambda k, x=x, r=r: f(along(x, r, k)), int(x[r])))
         if np.array_equal(x, before):
             break
     v = x.copy()
-    for r in np.flatnonzero(active):
+    for r in map(int, np.flatnonzero(active)):
         e = np.eye(len(x))[r]
         if abs(x[r]) < REGIME_SCALE_STEPS:  # both grid neighbours exist
             v[r] = x[r] + _vertex(f(x - e), f(x), f(x + e))
