@@ -120,8 +120,13 @@ def _run(args: argparse.Namespace) -> int:
     )
     note = apply_error_args(cfg, args)
     line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    res: Any
+    if args.scale_bank:
+        res = _run_bank(args, cfg, d)
+        line += f"; a bank of {len(res.scales)} filters over the fixes' sigma scale"
+    else:
+        res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     print(f"kse track: {line}")
-    res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
     write_track_csv(args.output, d["t"], res)
     msg = f"kse track: {len(d['t'])} steps, {res.n_fixes} fixes, n_r = {res.n_r:.4f}"
     c = res.credibility
@@ -159,6 +164,19 @@ def _run(args: argparse.Namespace) -> int:
             every=args.every,
         )
     return 0
+
+
+def _run_bank(args: argparse.Namespace, cfg: Any, d: dict[str, Any]) -> Any:
+    """--scale-bank: kse.track.bank.run_track_bank with the default bank."""
+    from kse.track.bank import run_track_bank
+
+    if args.noise_scale:
+        raise ValueError("--scale-bank: cannot be combined with --noise-scale (the bank is the "
+                         "scale's estimate)")  # fmt: skip
+    if cfg.error_share != 0.0:
+        raise ValueError("--scale-bank: cannot be combined with a correlated error share "
+                         "(--error-correlation / --error-share)")  # fmt: skip
+    return run_track_bank(d["t"], d["fixes"], d["mixtures"], cfg, ground_truth=d["ground_truth"])
 
 
 def _write_interchange(args: argparse.Namespace, d: dict[str, Any], res: Any) -> None:
@@ -209,6 +227,8 @@ def register_track(subparsers: Any) -> None:
     p.add_argument("--beta", type=float, default=2.0, help="sigma-point prior knowledge")
     p.add_argument("--kappa", type=float, default=0.0, help="sigma-point scaling")
     p.add_argument("--max-components", type=int, metavar="N", default=6, help="GSF mixture cap")
+    p.add_argument("--scale-bank", action="store_true",
+                   help="a bank of filters over the sigma scale (docs/filters.md)")  # fmt: skip
     add_error_args(p)
     p.add_argument("--plot", default=None, help="write a PNG of the track with ellipses")
     p.add_argument("--every", type=int, default=10, help="an ellipse every N steps")
