@@ -275,6 +275,39 @@ def test_localize_images_alone_and_its_rosbag(
     assert "against --min-inliers 100000: try --min-inliers " in err[-1]
 
 
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_localize_with_the_scale_bank(
+    photos: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """kse localize --noise-scale bank: the track is run_track_bank's on the fixes and mixtures
+    it writes, the summary gives the bank's scale; kse follow refuses the bank (it is online)."""
+    from kse.track.bank import run_track_bank
+
+    model = _tiny_model(tmp_path / "net.pt")
+    out = tmp_path / "loc"
+    rc = kse_main(["localize", "--index", str(photos["idx"]), "--model", str(model),
+                   "--no-progress", "--jobs", "1", "--images", str(photos["queries"]), "--out",
+                   str(out), "--min-inliers", "8", "--noise-scale", "bank"])  # fmt: skip
+    assert rc == 0, capsys.readouterr().err
+    assert "a bank of 9 filters over the fixes' sigma scale" in capsys.readouterr().out
+    summary = json.loads((out / "summary.json").read_text())
+    fx = np.genfromtxt(out / "fixes.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    mx = np.loadtxt(out / "mixtures.csv", delimiter=",", skiprows=1)
+    t = mx[:, 0]
+    fixes = np.c_[fx["x"], fx["y"]].astype(float)
+    mix = mx[:, 1:].reshape(len(t), -1, 4)
+    b = run_track_bank(t, fixes, mix)
+    tr = np.genfromtxt(out / "track.csv", delimiter=",", names=True)
+    ok = b.initialized
+    np.testing.assert_allclose(np.c_[tr["x"], tr["y"]][ok], b.states[ok, :2], atol=1e-6)
+    assert summary["noise_scale_final"] == pytest.approx(b.noise_scale[b.has_fix][-1], rel=1e-6)
+    rc = kse_main(["follow", "--index", str(photos["idx"]), "--model", str(model),
+                   "--noise-scale", "bank"])  # fmt: skip
+    assert rc == 2 and "--noise-scale bank: the scale bank runs over a whole drive" in (
+        capsys.readouterr().err
+    )
+
+
 def test_localize_plain_folder_without_gps_runs_at_fps(
     photos: dict[str, Path], tmp_path: Path
 ) -> None:

@@ -202,16 +202,16 @@ def test_bank_refuses_bad_arguments(kwargs: dict, match: str) -> None:
 
 
 def test_cli_track_scale_bank(tmp_path: Path) -> None:
-    """`kse track --scale-bank` writes the bank's track (equal to run_track_bank's) and names
-    the bank and its scale; combined with --noise-scale or a correlated share it exits 2 naming
-    the flag."""
+    """`kse track --noise-scale bank` writes the bank's track (equal to run_track_bank's) and
+    names the bank and its scale; with a correlated share it exits 2 naming the options; a
+    window that is neither an integer >= 0 nor `bank` is refused by argparse."""
     name, t, fixes, mix, s = DRIVES[4]
     hdr = "t,x,y," + ",".join(f"w{k},sx{k},sy{k},rho{k}" for k in range(3)) + ",gt_x,gt_y"
     rows = np.hstack([t[:, None], fixes, mix.reshape(len(t), -1), s[:, :2]])
     src = tmp_path / "in.csv"
     np.savetxt(src, rows, delimiter=",", header=hdr, comments="", fmt="%.17g")
     cmd = [sys.executable, "-m", "kse", "track", str(src), str(tmp_path / "out.csv")]
-    out = subprocess.run([*cmd, "--scale-bank"], capture_output=True, text=True)
+    out = subprocess.run([*cmd, "--noise-scale", "bank"], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert "a bank of 9 filters over the fixes' sigma scale" in out.stdout
     b = run_track_bank(t, fixes, mix, ground_truth=s[:, :2])  # the recommended gsf, mixture chi2
@@ -221,8 +221,9 @@ def test_cli_track_scale_bank(tmp_path: Path) -> None:
     ok = b.initialized
     np.testing.assert_allclose(track["x"][ok], b.states[ok, 0], rtol=1e-12, atol=1e-9)
     np.testing.assert_array_equal(track["rejected"].astype(bool), b.rejected)
-    for extra, what in ((["--noise-scale", "20"], "--noise-scale"),
-                        (["--error-share", "0.4"], "correlated error share")):  # fmt: skip
-        bad = subprocess.run([*cmd, "--scale-bank", *extra], capture_output=True, text=True)
-        assert bad.returncode == 2 and "--scale-bank: cannot be combined" in bad.stderr, bad.stderr
-        assert what in bad.stderr
+    bad = subprocess.run([*cmd, "--noise-scale", "bank", "--error-share", "0.4"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2, bad.stderr
+    assert "--noise-scale bank: cannot be combined with --error-correlation" in bad.stderr
+    bad = subprocess.run([*cmd, "--noise-scale", "banks"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "--noise-scale" in bad.stderr, bad.stderr

@@ -222,6 +222,7 @@ def localize(
     regime_sigma: Sequence[float] | None = None,
     on_error: Callable[[str, Exception], Exception] | None = None,
     fix_rule: Any = None,
+    scale_bank: bool = False,
 ) -> Localization:
     """Localise the images against the index, predict their mixtures with ``model`` (a
     kse.net.predictor.Predictor) and filter them (``track_config``: a kse.TrackConfig, default
@@ -234,7 +235,8 @@ def localize(
     ``regime_sigma``: the correlated part's size per recalibration regime (the experiment's
     error_correlation.json; track_config.error_share must be 0): each fix gets its regime's as
     run_track's error_sigma (docs/filters.md, "The correlated part per fix"); the prior's own
-    track runs without it. ``on_error``, ``fix_rule``: as kse.frontend.localize_images'."""
+    track runs without it. ``on_error``, ``fix_rule``: as kse.frontend.localize_images'.
+    ``scale_bank``: the scale bank instead of run_track (_filter)."""
     import kse
 
     ck = Path(checkpoint) if checkpoint is not None else None
@@ -273,8 +275,27 @@ def localize(
     sigma = None
     if regime_sigma is not None:
         sigma = regime_error_sigma(model, rows, mask, res.fix_xy, regime_sigma, refs)
-    track = kse.run_track(t, res.fix_xy, mix, cfg, gps, error_sigma=sigma)
+    track = _filter(t, res.fix_xy, mix, cfg, gps, sigma, scale_bank)
     return Localization(list(paths), t, gps, res, n_kpm, mix, track, index, Path(root))
+
+
+def _filter(
+    t: np.ndarray, fix_xy: np.ndarray, mix: np.ndarray, cfg: Any, gps: np.ndarray | None,
+    sigma: np.ndarray | None, scale_bank: bool,
+) -> Any:  # fmt: skip
+    """kse.run_track, or with scale_bank the scale bank (kse.track.bank.run_track_bank, its
+    default bank over cfg, whose noise_scale_window and error_share must be 0; no correlated
+    state; no levels: d_err against gps only)."""
+    import kse
+
+    if not scale_bank:
+        return kse.run_track(t, fix_xy, mix, cfg, gps, error_sigma=sigma)
+    from kse.track.bank import run_track_bank
+
+    if sigma is not None:
+        raise ValueError("scale_bank: cannot be combined with regime_sigma (the bank has no "
+                         "correlated fix-error state)")  # fmt: skip
+    return run_track_bank(t, fix_xy, mix, cfg, ground_truth=gps, levels=False)
 
 
 def _apply_prior(

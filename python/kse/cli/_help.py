@@ -34,6 +34,14 @@ class HelpFormatter(argparse.RawDescriptionHelpFormatter):
         return f"{text} (default: %(default)s)" if text else "(default: %(default)s)"
 
 
+def noise_scale_value(value: str) -> int | str:
+    """An argparse ``type`` for --noise-scale: a window of W >= 0 fixes, or ``bank`` (the scale
+    bank, kse.track.bank)."""
+    if value == "bank":
+        return value
+    return int(int_at_least(0)(value))
+
+
 def int_at_least(low: int) -> Any:
     """An argparse ``type``: an integer >= ``low`` (argparse names the option in its error)."""
 

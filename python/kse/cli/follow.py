@@ -100,6 +100,9 @@ def _localizer(args: argparse.Namespace) -> Any:
     from kse.cli.frontend import fix_rule_of, label_source, min_inliers_for, verify_config
     from kse.frontend.matching import MnnRatioMatcher
 
+    if args.noise_scale == "bank":
+        raise ValueError("--noise-scale bank: the scale bank runs over a whole drive (kse track, "
+                         "kse localize); kse follow is online: use a window W")  # fmt: skip
     cfg, regime, line = online_track_settings(args, args.model)
     print(f"kse follow: {line}", file=sys.stderr)
     verify = verify_config(args)

@@ -719,7 +719,8 @@ def _localize_one(
             matcher=MnnRatioMatcher(ratio=args.ratio), labels=label_source(args), top_n=args.top_n,
             checkpoint=out / ".partial", restart=args.restart, progress=not args.no_progress,
             verify=verify, min_inliers=min_inliers, jobs=args.jobs, heading=q.heading,
-            prior=args.prior, regime_sigma=regime, on_error=on_error, fix_rule=rule, **extra,
+            prior=args.prior, regime_sigma=regime, on_error=on_error, fix_rule=rule,
+            scale_bank=args.noise_scale == "bank", **extra,
         )  # fmt: skip
     except NoFixError as exc:  # say why, as the error line
         diag = no_fix_diagnosis(idx, exc.results, min_inliers, verify.enabled, fix_rule=rule)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from kse.cli._help import int_at_least
+from kse.cli._help import noise_scale_value
 from kse.track.configure import RECOMMENDED, configuration_line
 
 __all__ = [
@@ -39,11 +39,33 @@ def add_filter_args(p: argparse.ArgumentParser) -> None:
         "--level", type=float, default=RECOMMENDED["level"], help="rejection level 1 - alpha"
     )
     # TrackConfig.noise_scale_window: 20 for a model from another domain on sparse fixes with
-    # the GSF; it hurts dense time-correlated fixes (docs/filters.md, "Noise scale")
+    # the GSF; it hurts dense time-correlated fixes (docs/filters.md, "Noise scale"); "bank":
+    # the scale bank (kse.track.bank, docs/filters.md "Scale bank"), offline only
     p.add_argument(
-        "--noise-scale", type=int_at_least(0), default=0, metavar="W",
-        help="online sigma scale, W fixes (0 = off)",
+        "--noise-scale", type=noise_scale_value, default=0, metavar="W|bank",
+        help="online sigma scale: W fixes, or bank",
     )  # fmt: skip
+
+
+def window(args: argparse.Namespace) -> int:
+    """TrackConfig.noise_scale_window of --noise-scale (0 with the bank)."""
+    return 0 if args.noise_scale == "bank" else int(args.noise_scale)
+
+
+def bank_line(args: argparse.Namespace, line: str) -> str:
+    """The configuration line with the bank named (--noise-scale bank)."""
+    if args.noise_scale != "bank":
+        return line
+    return line + "; a bank of 9 filters over the fixes' sigma scale (no correlated state)"
+
+
+def check_bank(args: argparse.Namespace) -> None:
+    """--noise-scale bank runs without the correlated fix-error state: refuse its options."""
+    if args.noise_scale == "bank" and (
+        args.error_correlation is not None or args.error_share or args.error_tau is not None
+    ):
+        raise ValueError("--noise-scale bank: cannot be combined with --error-correlation, "
+                         "--error-share or --error-tau (no correlated state)")  # fmt: skip
 
 
 def add_error_args(p: argparse.ArgumentParser, group: Any = None) -> None:
@@ -91,8 +113,12 @@ def online_track_settings(
         filter=args.filter,
         gating=args.gating,
         reject_level=args.level,
-        noise_scale_window=args.noise_scale,
+        noise_scale_window=window(args),
     )
+    check_bank(args)
+    if args.noise_scale == "bank":  # no correlated state: the model's sizes are not read
+        return cfg, None, bank_line(args, configuration_line(args.filter, args.gating, args.level,
+                                                             "white fix errors"))  # fmt: skip
     note, regime = error_settings(cfg, args, model, per_regime=True)
     line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
     return cfg, regime, line
@@ -116,17 +142,19 @@ def _run(args: argparse.Namespace) -> int:
         ),
         sigma_points=kse.SigmaPointParams(alpha=args.alpha, beta=args.beta, kappa=args.kappa),
         gsf=kse.GsfOptions(max_components=args.max_components),
-        noise_scale_window=args.noise_scale,
+        noise_scale_window=window(args),
     )
+    check_bank(args)
     note = apply_error_args(cfg, args)
-    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    line = configuration_line(args.filter, args.gating, args.level, note, window(args))
+    print(f"kse track: {bank_line(args, line)}")
     res: Any
-    if args.scale_bank:
-        res = _run_bank(args, cfg, d)
-        line += f"; a bank of {len(res.scales)} filters over the fixes' sigma scale"
+    if args.noise_scale == "bank":
+        from kse.track.bank import run_track_bank
+
+        res = run_track_bank(d["t"], d["fixes"], d["mixtures"], cfg, ground_truth=d["ground_truth"])
     else:
         res = kse.run_track(d["t"], d["fixes"], d["mixtures"], cfg, d["ground_truth"])
-    print(f"kse track: {line}")
     write_track_csv(args.output, d["t"], res)
     msg = f"kse track: {len(d['t'])} steps, {res.n_fixes} fixes, n_r = {res.n_r:.4f}"
     c = res.credibility
@@ -164,19 +192,6 @@ def _run(args: argparse.Namespace) -> int:
             every=args.every,
         )
     return 0
-
-
-def _run_bank(args: argparse.Namespace, cfg: Any, d: dict[str, Any]) -> Any:
-    """--scale-bank: kse.track.bank.run_track_bank with the default bank."""
-    from kse.track.bank import run_track_bank
-
-    if args.noise_scale:
-        raise ValueError("--scale-bank: cannot be combined with --noise-scale (the bank is the "
-                         "scale's estimate)")  # fmt: skip
-    if cfg.error_share != 0.0:
-        raise ValueError("--scale-bank: cannot be combined with a correlated error share "
-                         "(--error-correlation / --error-share)")  # fmt: skip
-    return run_track_bank(d["t"], d["fixes"], d["mixtures"], cfg, ground_truth=d["ground_truth"])
 
 
 def _write_interchange(args: argparse.Namespace, d: dict[str, Any], res: Any) -> None:
@@ -227,8 +242,6 @@ def register_track(subparsers: Any) -> None:
     p.add_argument("--beta", type=float, default=2.0, help="sigma-point prior knowledge")
     p.add_argument("--kappa", type=float, default=0.0, help="sigma-point scaling")
     p.add_argument("--max-components", type=int, metavar="N", default=6, help="GSF mixture cap")
-    p.add_argument("--scale-bank", action="store_true",
-                   help="a bank of filters over the sigma scale (docs/filters.md)")  # fmt: skip
     add_error_args(p)
     p.add_argument("--plot", default=None, help="write a PNG of the track with ellipses")
     p.add_argument("--every", type=int, default=10, help="an ellipse every N steps")

@@ -65,9 +65,10 @@ DEFAULT_PRIOR_TAU = math.log(2.0)
 class BankResult:
     """run_track_bank's output: N steps, M members.
 
-    states (N, 5), covs (N, 5, 5): the members' mixture moment-matched (NaN before the first
-    initialised step); initialized, has_fix, rejected (N,) bool: rejected = the fix was rejected
-    by the members that hold more than half of the weight; rejected_weight (N,) that weight;
+    states (N, 5), covs (N, 5, 5): the members' mixture moment-matched where a member is
+    initialised, elsewhere the heaviest member's row (run_track's: before the start, its
+    state); initialized, has_fix, rejected (N,) bool: rejected = the fix was rejected by the
+    members that hold more than half of the weight; rejected_weight (N,) that weight;
     weights (N, M): the members' weights after the step; scales (M,); noise_scale (N,): exp of
     the weights' mean of ln s (the scale in force); restarts, restarts_consistent, offered (N,)
     bool: the heaviest member restarted there (after a lost track; from consistent rejected
@@ -291,12 +292,15 @@ def run_track_bank(
     switch: float = DEFAULT_SWITCH,
     outlier: float = DEFAULT_OUTLIER,
     prior_tau: float = DEFAULT_PRIOR_TAU,
+    levels: bool = True,
 ) -> BankResult:
     """Filter a traversal with a bank of Trackers over the fixes' noise scale (module doc):
     t (N,), fixes (N, 2) (NaN: no fix), mixtures (N, K, 4) in the car frame as run_track's;
     config: the members' TrackConfig (noise_scale_window and error_share 0; default the
     recommended GSF with the mixture chi2 gate at 1 %, without the correlated state); scales (M,)
-    increasing (default bank_scales(config)); ground_truth (N, 2) for the evaluation. The
+    increasing (default bank_scales(config)); ground_truth (N, 2) for the evaluation (levels:
+    also the paper's and the exact HPD level of every step, the slow part; without, d_err and
+    ANEES only). The
     weights start from the log-normal prior (prior_tau) and after each fix are
     w_m <- (1 - switch) w_m p_m(fix) / sum_n w_n p_n(fix) + switch / M, p_m from
     fix_log_likelihood. Raises ValueError naming the argument."""
@@ -314,7 +318,7 @@ def run_track_bank(
     if gt is not None and (gt.shape != fixes.shape or not np.all(np.isfinite(gt))):
         raise ValueError(f"ground_truth: must be finite with shape {fixes.shape}")
     rows, weights = _run_members(t, fixes, mixtures, config, sc, switch, outlier, prior_tau)
-    return _assemble(t, fixes, sc, rows, weights, gt, config.filter == FilterKind.spf)
+    return _assemble(t, fixes, sc, rows, weights, gt, config.filter == FilterKind.spf, levels)
 
 
 def _levels(
@@ -333,7 +337,7 @@ def _levels(
 
 def _assemble(
     t: np.ndarray, fixes: np.ndarray, sc: np.ndarray, rows: list[dict[int, TrackerRow]],
-    weights: np.ndarray, gt: np.ndarray | None, spf: bool,
+    weights: np.ndarray, gt: np.ndarray | None, spf: bool, levels: bool,
 ) -> BankResult:  # fmt: skip
     """The members' rows step by step as one BankResult (the estimate: _mix_step over the
     members initialised at the step, their weights renormalised)."""
@@ -354,7 +358,8 @@ def _assemble(
         before = rows[k][i - 1].counters.n_fixes if i > 0 else 0
         offered[i] = top.counters.n_fixes > before
         w = weights[i] * ok
-        if not ok.any() or w.sum() <= 0:
+        if not ok.any() or w.sum() <= 0:  # as run_track: the heaviest member's row (its start)
+            states[i], covs[i] = top.state, top.cov
             continue
         init[i] = True
         states[i], covs[i], gmm = _mix_step(
@@ -362,7 +367,8 @@ def _assemble(
         )
         if gt is not None:
             err[i] = float(np.linalg.norm(gt[i] - states[i, :2]))
-            lev[i], lev_x[i] = _levels(gmm, states[i], covs[i], gt[i], spf)
+            if levels:
+                lev[i], lev_x[i] = _levels(gmm, states[i], covs[i], gt[i], spf)
     has = np.all(np.isfinite(fixes), axis=1)
     res = BankResult(
         t=t, fixes=fixes, states=states, covs=covs, initialized=init, has_fix=has,
@@ -376,24 +382,28 @@ def _assemble(
             float(np.linalg.norm(gt[has] - fixes[has], axis=1).mean()) if has.any() else None
         )
         if init.any():
-            _summarise(res, gt, err, lev, lev_x)
+            _summarise(res, gt, err, lev, lev_x, levels)
     return res
 
 
 def _summarise(
-    res: BankResult, gt: np.ndarray, err: np.ndarray, lev: np.ndarray, lev_x: np.ndarray
-) -> None:
-    """d_err, credibility, credibility_exact and ANEES over the steps from the first initialised
-    one on, with run_track's convention (kse::evaluate_track): a step after the start without an
-    estimate counts with error, level and NEES 0."""
+    res: BankResult, gt: np.ndarray, err: np.ndarray, lev: np.ndarray, lev_x: np.ndarray,
+    levels: bool,
+) -> None:  # fmt: skip
+    """d_err, ANEES and (with levels) credibility and credibility_exact over the steps from the
+    first initialised one on, with run_track's convention (kse::evaluate_track): a step after
+    the start without an estimate counts with error, level and NEES 0."""
     start = int(np.argmax(res.initialized))
     ok = res.initialized
     nees = np.zeros(len(err))
     nees[ok] = position_nees_batch(gt[ok] - res.states[ok, :2], res.covs[ok, :2, :2])
-    res.error, res.level, res.level_exact = err, lev, lev_x
-    e, lp, lx = (np.nan_to_num(a[start:], nan=0.0) for a in (err, lev, lev_x))
-    lv = np.asarray(CREDIBILITY_LEVELS)
-    res.d_err = float(e.mean())
+    res.error = err
+    res.d_err = float(np.nan_to_num(err[start:], nan=0.0).mean())
     res.anees = float(nees[start:].mean())
+    if not levels:
+        return
+    res.level, res.level_exact = lev, lev_x
+    lp, lx = (np.nan_to_num(a[start:], nan=0.0) for a in (lev, lev_x))
+    lv = np.asarray(CREDIBILITY_LEVELS)
     res.credibility = (lp[:, None] <= lv[None]).mean(axis=0)
     res.credibility_exact = (lx[:, None] <= lv[None]).mean(axis=0)
