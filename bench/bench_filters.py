@@ -66,6 +66,16 @@ def run(quick: bool) -> str:
     gsf_c = kse.TrackConfig(filter="gsf", gsf={"max_components": 3}, error_share=0.5, error_tau=5.0)
     gsf_c_s = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c), max(3, reps // 3))
     gsf_c_gt = _best(lambda: kse.run_track(t, fixes, mix3, gsf_c, gt), max(3, reps // 3))
+    # the scale bank (kse.track.bank): 9 Trackers weighed in Python, on the first nb steps, against
+    # the one GSF with the online noise scale (W = 20) on the same steps
+    from kse.track.bank import run_track_bank
+
+    nb = 300 if quick else 2000
+    gsf_w = kse.TrackConfig(filter="gsf", gsf={"max_components": 3}, noise_scale_window=20)
+    gsf_w_s = _best(lambda: kse.run_track(t[:nb], fixes[:nb], mix3[:nb], gsf_w), 3)
+    bank_s = _best(
+        lambda: run_track_bank(t[:nb], fixes[:nb], mix3[:nb], gsf_cfg), 1 if quick else 2
+    )
     fp_steps = 300 if quick else 2000
     fp_us = _filterpy_us_per_step(t, fixes, mix1, fp_steps)
     spf_us, gsf_us = spf_s / n * 1e6, gsf_s / n * 1e6
@@ -123,6 +133,22 @@ def run(quick: bool) -> str:
             f"{gsf_c_gt / n * 1e6:.2f}",
             "-",
             "-",
+            "-",
+            "-",
+        ),
+        (
+            f"GSF, K = 3, cap 3, online noise scale W = 20 ({nb:,} steps)",
+            f"{gsf_w_s / nb * 1e6:.2f}",
+            "-",
+            "-",
+            "-",
+            "-",
+        ),
+        (
+            f"scale bank: 9 of the same GSF without W, weighed in Python ({nb:,} steps)",
+            f"{bank_s / nb * 1e6:.0f}",
+            "-",
+            f"{bank_s / gsf_w_s:.0f}x the W = 20 GSF's time",
             "-",
             "-",
         ),
