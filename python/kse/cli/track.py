@@ -56,7 +56,12 @@ def bank_line(args: argparse.Namespace, line: str) -> str:
     """The configuration line with the bank named (--noise-scale bank)."""
     if args.noise_scale != "bank":
         return line
-    return line + "; a bank of 9 filters over the fixes' sigma scale (no correlated state)"
+    from kse.track.bank import DEFAULT_MEMBERS
+
+    return (
+        line
+        + f"; a bank of {DEFAULT_MEMBERS} filters over the fixes' sigma scale (no correlated state)"
+    )
 
 
 def check_bank(args: argparse.Namespace) -> None:
@@ -120,7 +125,7 @@ def online_track_settings(
         return cfg, None, bank_line(args, configuration_line(args.filter, args.gating, args.level,
                                                              "white fix errors"))  # fmt: skip
     note, regime = error_settings(cfg, args, model, per_regime=True)
-    line = configuration_line(args.filter, args.gating, args.level, note, args.noise_scale)
+    line = configuration_line(args.filter, args.gating, args.level, note, window(args))
     return cfg, regime, line
 
 

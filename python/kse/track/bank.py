@@ -158,9 +158,9 @@ def bank_scales(config: TrackConfig, members: int = DEFAULT_MEMBERS) -> np.ndarr
     config.noise_scale_max."""
     if members < 1:
         raise ValueError(f"members: must be >= 1, got {members}")
-    lo, hi = math.log(config.noise_scale_min), math.log(config.noise_scale_max)
     if members == 1:
         return np.array([1.0])
+    lo, hi = math.log(config.noise_scale_min), math.log(config.noise_scale_max)
     return np.exp(np.linspace(lo, hi, members))
 
 
@@ -194,24 +194,25 @@ def _check(
 
 
 def fix_log_likelihood(
-    row: TrackerRow, fix: np.ndarray, mixture: np.ndarray, scale: float, outlier: float
-) -> float:
+    row: TrackerRow, fix: np.ndarray, weights: np.ndarray, car_covs: np.ndarray, scale: float,
+    outlier: float,
+) -> float:  # fmt: skip
     """log p(fix | a member's prediction) for the member's predicted row (Tracker.predict, with
-    position_mixture): sum_j sum_k a_j w_k N(fix; mu_j, P_j + scale^2 R_k), R_k the fix's
-    component covariances turned into the inertial frame by the predicted heading, mixed with
-    the uniform outlier density; NaN where the member has no prediction yet."""
+    position_mixture): sum_j sum_k a_j w_k N(fix; mu_j, P_j + scale^2 R_k), w_k the fix's
+    component weights (K,) and R_k its component covariances car_covs (K, 2, 2, car frame)
+    turned into the inertial frame by the predicted heading, mixed with the uniform outlier
+    density; NaN where the member has no prediction yet."""
     if not np.all(np.isfinite(row.state)):
         return math.nan
     a = np.asarray(row.mixture_weights)
     mu = np.asarray(row.mixture_means).reshape(-1, 2)
     p = np.asarray(row.mixture_covs).reshape(-1, 2, 2)
-    car = covs_from_params_batch(mixture[None])[0]  # (K, 2, 2)
-    r = car_to_inertial_batch(car, np.full(len(car), row.state[2])) * scale**2
+    r = car_to_inertial_batch(car_covs, np.full(len(car_covs), row.state[2])) * scale**2
     s = p[:, None] + r[None]  # (J, K, 2, 2)
     d = fix[None, None] - mu[:, None]
     q = np.einsum("jki,jkil,jkl->jk", d, np.linalg.inv(s), d)
     lp = -0.5 * q - 0.5 * np.log(np.linalg.det(s)) - math.log(2 * math.pi)
-    lp += np.log(a)[:, None] + np.log(mixture[:, 0])[None]
+    lp += np.log(a)[:, None] + np.log(weights)[None]
     inlier = float(logsumexp(lp))
     if outlier == 0.0:
         return inlier
@@ -219,16 +220,12 @@ def fix_log_likelihood(
     return float(np.logaddexp(math.log1p(-outlier) + inlier, math.log(outlier) + u))
 
 
-def _members(config: TrackConfig, scales: np.ndarray) -> list[Tracker]:
-    return [Tracker(config, position_mixture=True) for _ in scales]
-
-
 def _run_members(
     t: np.ndarray, fixes: np.ndarray, mixtures: np.ndarray, config: TrackConfig,
     scales: np.ndarray, switch: float, outlier: float, prior_tau: float,
 ) -> tuple[list[dict[int, TrackerRow]], np.ndarray]:  # fmt: skip
     """Every member's final rows by step index, and the weights (N, M) after each step."""
-    trackers = _members(config, scales)
+    trackers = [Tracker(config, position_mixture=True) for _ in scales]
     m = len(scales)
     logw = -(np.log(scales) ** 2) / (2 * prior_tau**2)
     logw -= logsumexp(logw)
@@ -237,8 +234,9 @@ def _run_members(
     for i, ti in enumerate(t):
         has = bool(np.all(np.isfinite(fixes[i])))
         if has and m > 1:
+            car = covs_from_params_batch(mixtures[i][None])[0]  # (K, 2, 2), once for all members
             pred = [tr.predict(float(ti)) for tr in trackers]
-            ll = np.array([fix_log_likelihood(p, fixes[i], mixtures[i], s, outlier)
+            ll = np.array([fix_log_likelihood(p, fixes[i], mixtures[i, :, 0], car, s, outlier)
                            for p, s in zip(pred, scales, strict=True)])  # fmt: skip
             if np.all(np.isfinite(ll)):  # every member predicts (not while a start is pending)
                 logw = logw + ll
